@@ -1,0 +1,382 @@
+"""Pneumatic-muscle plant models of the paper, pure Python (no rclpy).
+
+Two plants, both selectable in a scenario:
+
+* :class:`BenchmarkPlant` -- "the paper's benchmark": the normalized model (2)
+  ``x'' + B x' + K x = (a x' + b x + c) u`` with the time-varying, piecewise
+  ``B(t)``, ``K(t)`` of Fig. 2 and the constants ``a, b, c`` of Section V.
+* :class:`PhysicalPlant` -- the three-element model (1)
+  ``M x_s'' + B(P) x_s' + K(P) x_s = F(P) - M g`` with the Section V
+  coefficients (pressures in Pa), reported in the normalized coordinates
+  ``x = x_s - x0``, ``u = P - P0`` so that the same controller drives it.
+
+Units (the one place that states them; see also README "Units"): SI
+throughout -- metres, seconds, newtons, pascals -- except the control input
+``u = P - P0`` of the benchmark, which the paper fixes in **kPa** (Section V:
+P0 = 338.536 kPa, the K branch switches at P = 330 kPa).  The ROS interface
+carries absolute pressure in Pa; only the pure core speaks kPa.
+
+Decisions on what the paper leaves open (READING_NOTES items 4 and 5):
+
+* Inflation versus deflation is decided by the sign of dP/dt.  Under a
+  zero-order-hold command dP/dt is an impulse at each sample, so the branch
+  for the interval ``[t_k, t_k+1)`` is *inflation* when ``u_k > u_{k-1}``,
+  *deflation* when ``u_k < u_{k-1}``, and unchanged when they are equal.  A
+  simulation starts in the inflation branch with ``u_{-1} = 0``.
+* The K branch is chosen by the absolute pressure of the held command:
+  ``P = P0 + u <= 330 kPa``.
+* The coefficients quoted for (1) do not reproduce the quoted (2) values;
+  both plants are kept, and :meth:`PhysicalPlant.normalized` gives the exact
+  reduction of (1) to (2).  Note that the reduction gives
+  ``c = (F1 - K1 x0) / M``; the paper prints ``+ K1 x0`` (a sign typo: expand
+  ``K(P) x_s = (K1 P0 + K0 + K1 u)(x + x0)``).
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field, replace
+from typing import Any, Protocol
+
+import numpy as np
+
+from .numerics import ARRAY, SCALAR, Ops
+
+__all__ = [
+    "STANDARD_GRAVITY",
+    "BenchmarkParameters",
+    "PhysicalParameters",
+    "NormalizedCoefficients",
+    "Friction",
+    "SensorNoise",
+    "Plant",
+    "BenchmarkPlant",
+    "PhysicalPlant",
+    "PlantSimulator",
+]
+
+STANDARD_GRAVITY = 9.80665  # m/s^2
+PA_PER_KPA = 1000.0
+
+
+@dataclass(frozen=True)
+class BenchmarkParameters:
+    """Normalized model (2) with Fig. 2's time-varying B(t), K(t).
+
+    ``B_in(t) = 0.69 + 0.069 sin(4 pi t)``, ``B_de(t) = 0.72 + 0.072 sin(4 pi t)``,
+    ``K_{P<=330kPa}(t) = 5.27 + 0.53 sin(4 pi t)``,
+    ``K_{P>330kPa}(t) = 4.01 + 0.4 sin(4 pi t)``;
+    ``a = 0.5e-4``, ``b = 0.6e-2``, ``c = 0.05`` (Section V).  Units: B in 1/s,
+    K in 1/s^2, a in m/(s kPa) per (m/s), b in 1/(s^2 kPa), c in m/(s^2 kPa).
+    """
+
+    damping_inflation_mean: float = 0.69
+    damping_inflation_amplitude: float = 0.069
+    damping_deflation_mean: float = 0.72
+    damping_deflation_amplitude: float = 0.072
+    stiffness_low_pressure_mean: float = 5.27
+    stiffness_low_pressure_amplitude: float = 0.53
+    stiffness_high_pressure_mean: float = 4.01
+    stiffness_high_pressure_amplitude: float = 0.4
+    variation_frequency: float = 2.0  # Hz: sin(4 pi t)
+    a: float = 0.5e-4
+    b: float = 0.6e-2
+    c: float = 0.05
+    nominal_pressure_kpa: float = 338.536
+    stiffness_switch_pressure_kpa: float = 330.0
+
+    @property
+    def stiffness_switch_u(self) -> float:
+        """The K branch boundary in the control coordinate u = P - P0 (kPa)."""
+        return self.stiffness_switch_pressure_kpa - self.nominal_pressure_kpa
+
+    def sup_stiffness(self) -> float:
+        return max(self.stiffness_low_pressure_mean + abs(self.stiffness_low_pressure_amplitude),
+                   self.stiffness_high_pressure_mean + abs(self.stiffness_high_pressure_amplitude))
+
+    def sup_damping(self) -> float:
+        return max(self.damping_inflation_mean + abs(self.damping_inflation_amplitude),
+                   self.damping_deflation_mean + abs(self.damping_deflation_amplitude))
+
+
+@dataclass(frozen=True)
+class NormalizedCoefficients:
+    """Constant coefficients of the form (2) (B, K in SI; a, b, c per kPa)."""
+
+    B: float
+    K: float
+    a: float
+    b: float
+    c: float
+    x0: float
+
+
+@dataclass(frozen=True)
+class PhysicalParameters:
+    """Three-element model (1) with the Section V coefficients (pressure in Pa).
+
+    ``B(P) = 2.27e-4 P + 2435`` (inflation), ``3.2e-3 P + 2522`` (deflation);
+    ``K(P) = -0.21 P + 9e4`` (P <= 3.3e5 Pa), ``0.011 P + 1.8e4`` (P > 3.3e5 Pa);
+    ``F(P) = 0.0022 P - 202.32``; a 35 N load; ``P0 = 338.536 kPa``.
+    """
+
+    damping_inflation_slope: float = 2.27e-4
+    damping_inflation_offset: float = 2435.0
+    damping_deflation_slope: float = 3.2e-3
+    damping_deflation_offset: float = 2522.0
+    stiffness_low_slope: float = -0.21
+    stiffness_low_offset: float = 9.0e4
+    stiffness_high_slope: float = 0.011
+    stiffness_high_offset: float = 1.8e4
+    stiffness_switch_pressure: float = 3.3e5  # Pa
+    force_slope: float = 0.0022
+    force_offset: float = -202.32
+    load_weight: float = 35.0  # N
+    gravity: float = STANDARD_GRAVITY
+    nominal_pressure: float = 338536.0  # Pa
+
+    @property
+    def mass(self) -> float:
+        return self.load_weight / self.gravity
+
+    def _stiffness_branch(self, pressure: float) -> tuple[float, float]:
+        if pressure <= self.stiffness_switch_pressure:
+            return self.stiffness_low_slope, self.stiffness_low_offset
+        return self.stiffness_high_slope, self.stiffness_high_offset
+
+    def equilibrium_contraction(self) -> float:
+        """x0 solving K(P0) x0 = F(P0) - M g (paper, after (1))."""
+        k1, k0 = self._stiffness_branch(self.nominal_pressure)
+        p0 = self.nominal_pressure
+        return (self.force_slope * p0 + self.force_offset - self.load_weight) / (k1 * p0 + k0)
+
+    def normalized(self, inflating: bool = True) -> NormalizedCoefficients:
+        """Exact reduction of (1) to (2) around (P0, x0), in P0's K branch.
+
+        With ``x = x_s - x0`` and ``u = P - P0``::
+
+            B = (B1 P0 + B0)/M, K = (K1 P0 + K0)/M,
+            a = -B1/M, b = -K1/M, c = (F1 - K1 x0)/M.
+
+        a, b, c are returned per kPa (u in kPa), B and K in SI.
+        """
+        m = self.mass
+        p0 = self.nominal_pressure
+        if inflating:
+            b1, b0 = self.damping_inflation_slope, self.damping_inflation_offset
+        else:
+            b1, b0 = self.damping_deflation_slope, self.damping_deflation_offset
+        k1, k0 = self._stiffness_branch(p0)
+        x0 = self.equilibrium_contraction()
+        return NormalizedCoefficients(
+            B=(b1 * p0 + b0) / m,
+            K=(k1 * p0 + k0) / m,
+            a=-b1 / m * PA_PER_KPA,
+            b=-k1 / m * PA_PER_KPA,
+            c=(self.force_slope - k1 * x0) / m * PA_PER_KPA,
+            x0=x0,
+        )
+
+
+@dataclass(frozen=True)
+class Friction:
+    """Optional friction d(x, t) of (3), as an acceleration (m/s^2).
+
+    ``d = -(coulomb * tanh(x2 / velocity_scale) + viscous * x2)``: smooth, so
+    locally Lipschitz (Assumption 1) with
+    ``|d(x) - d(x_r)| <= (coulomb / velocity_scale + viscous) |e2|``,
+    which :meth:`lipschitz_bound` returns as the beta of (4).  Off by default.
+    """
+
+    coulomb: float = 0.0
+    viscous: float = 0.0
+    velocity_scale: float = 0.01
+
+    @property
+    def enabled(self) -> bool:
+        return self.coulomb != 0.0 or self.viscous != 0.0
+
+    def lipschitz_bound(self) -> float:
+        return abs(self.coulomb) / self.velocity_scale + abs(self.viscous)
+
+
+@dataclass(frozen=True)
+class SensorNoise:
+    """Optional zero-mean Gaussian noise on the measured x1 (m) and x2 (m/s)."""
+
+    position_std: float = 0.0
+    velocity_std: float = 0.0
+    seed: int = 0
+
+    @property
+    def enabled(self) -> bool:
+        return self.position_std > 0.0 or self.velocity_std > 0.0
+
+
+class Plant(Protocol):
+    """A plant in the normalized coordinates of (2)/(3): x1 (m), x2 (m/s), u (kPa)."""
+
+    name: str
+    friction: Friction
+
+    def accelerations(self, t: Any, x1: Any, x2: Any, u: Any, inflating: Any,
+                      high_pressure: Any, ops: Ops) -> Any:
+        """dx2/dt of (3) under command u held on the given branches."""
+
+    def is_high_pressure(self, u: Any, ops: Ops) -> Any:
+        """True where the held command puts P above the K switch pressure."""
+
+    def gain(self, x1: Any, x2: Any) -> Any:
+        """The input gain g(x) of (3) (for bounds and checks; not used to simulate)."""
+
+
+def _friction_acceleration(friction: Friction, x2: Any, ops: Ops) -> Any:
+    return -(friction.coulomb * ops.tanh(x2 / friction.velocity_scale) + friction.viscous * x2)
+
+
+@dataclass(frozen=True)
+class BenchmarkPlant:
+    """The paper's benchmark: (2)/(3) with Fig. 2 parameters."""
+
+    params: BenchmarkParameters = field(default_factory=BenchmarkParameters)
+    friction: Friction = field(default_factory=Friction)
+    name: str = "benchmark"
+
+    def coefficients(self, t: Any, inflating: Any, high_pressure: Any, ops: Ops) -> tuple[Any, Any]:
+        """(B(t), K(t)) of Fig. 2 on the given inflation and pressure branches."""
+        p = self.params
+        s = ops.sin(2.0 * math.pi * p.variation_frequency * t)
+        damping = ops.where(inflating,
+                            p.damping_inflation_mean + p.damping_inflation_amplitude * s,
+                            p.damping_deflation_mean + p.damping_deflation_amplitude * s)
+        stiffness = ops.where(high_pressure,
+                              p.stiffness_high_pressure_mean + p.stiffness_high_pressure_amplitude * s,
+                              p.stiffness_low_pressure_mean + p.stiffness_low_pressure_amplitude * s)
+        return damping, stiffness
+
+    def is_high_pressure(self, u: Any, ops: Ops) -> Any:
+        return u > self.params.stiffness_switch_u
+
+    def gain(self, x1: Any, x2: Any) -> Any:
+        p = self.params
+        return p.a * x2 + p.b * x1 + p.c
+
+    def accelerations(self, t: Any, x1: Any, x2: Any, u: Any, inflating: Any,
+                      high_pressure: Any, ops: Ops) -> Any:
+        p = self.params
+        damping, stiffness = self.coefficients(t, inflating, high_pressure, ops)
+        accel = -stiffness * x1 - damping * x2 + (p.a * x2 + p.b * x1 + p.c) * u
+        if self.friction.enabled:
+            accel = accel + _friction_acceleration(self.friction, x2, ops)
+        return accel
+
+
+@dataclass(frozen=True)
+class PhysicalPlant:
+    """Model (1) integrated in (x_s, P), reported as x = x_s - x0, u = (P - P0) in kPa."""
+
+    params: PhysicalParameters = field(default_factory=PhysicalParameters)
+    friction: Friction = field(default_factory=Friction)
+    name: str = "physical"
+
+    @property
+    def x0(self) -> float:
+        return self.params.equilibrium_contraction()
+
+    def is_high_pressure(self, u: Any, ops: Ops) -> Any:
+        p = self.params
+        return p.nominal_pressure + u * PA_PER_KPA > p.stiffness_switch_pressure
+
+    def gain(self, x1: Any, x2: Any) -> Any:
+        n = self.params.normalized()
+        return n.a * x2 + n.b * x1 + n.c
+
+    def accelerations(self, t: Any, x1: Any, x2: Any, u: Any, inflating: Any,
+                      high_pressure: Any, ops: Ops) -> Any:
+        p = self.params
+        pressure = p.nominal_pressure + u * PA_PER_KPA
+        damping = ops.where(inflating,
+                            p.damping_inflation_slope * pressure + p.damping_inflation_offset,
+                            p.damping_deflation_slope * pressure + p.damping_deflation_offset)
+        stiffness = ops.where(high_pressure,
+                              p.stiffness_high_slope * pressure + p.stiffness_high_offset,
+                              p.stiffness_low_slope * pressure + p.stiffness_low_offset)
+        contraction = x1 + self.x0
+        force = p.force_slope * pressure + p.force_offset
+        accel = (force - p.load_weight - damping * x2 - stiffness * contraction) / p.mass
+        if self.friction.enabled:
+            accel = accel + _friction_acceleration(self.friction, x2, ops)
+        return accel
+
+
+class PlantSimulator:
+    """Integrates a plant under a zero-order-hold command, one sample at a time.
+
+    Classical RK4 with ``substeps`` steps per sample period ``dt``.  The
+    inflation/deflation and K branches are fixed over a sample interval (they
+    depend on the held command only, see the module docstring), so the
+    right-hand side is smooth within each RK4 step.
+
+    ``x1``, ``x2`` may be floats (one system) or arrays of shape ``(S,)``
+    (a batch of systems integrated together); the backend follows.
+    """
+
+    def __init__(self, plant: Plant, dt: float, x1: Any = 0.0, x2: Any = 0.0,
+                 t0: float = 0.0, substeps: int = 1) -> None:
+        if not dt > 0.0 or not math.isfinite(dt):
+            raise ValueError(f"sample period dt = {dt!r} must be a positive finite number")
+        if int(substeps) != substeps or substeps < 1:
+            raise ValueError(f"substeps = {substeps!r} must be a whole number >= 1")
+        self.plant = plant
+        self.dt = float(dt)
+        self.substeps = int(substeps)
+        batch = np.ndim(x1) > 0 or np.ndim(x2) > 0
+        self._ops = ARRAY if batch else SCALAR
+        if batch:
+            shape = np.broadcast_shapes(np.shape(x1), np.shape(x2))
+            self.x1: Any = np.broadcast_to(np.asarray(x1, dtype=float), shape).copy()
+            self.x2: Any = np.broadcast_to(np.asarray(x2, dtype=float), shape).copy()
+            self.inflating: Any = np.ones(shape, dtype=bool)
+            self.previous_command: Any = np.zeros(shape)
+        else:
+            self.x1 = float(x1)
+            self.x2 = float(x2)
+            self.inflating = True
+            self.previous_command = 0.0
+        self.t = float(t0)
+        self.steps_taken = 0
+        self._t0 = float(t0)
+
+    def step(self, u: Any) -> None:
+        """Advance one sample period holding command ``u`` (kPa)."""
+        ops = self._ops
+        self.inflating = ops.where(u > self.previous_command, True,
+                                   ops.where(u < self.previous_command, False, self.inflating))
+        self.previous_command = u
+        high = self.plant.is_high_pressure(u, ops)
+        inflating = self.inflating
+        accel = self.plant.accelerations
+        h = self.dt / self.substeps
+        x1, x2 = self.x1, self.x2
+        t = self.t
+        for _ in range(self.substeps):
+            a1 = accel(t, x1, x2, u, inflating, high, ops)
+            y2 = x2 + 0.5 * h * a1
+            a2 = accel(t + 0.5 * h, x1 + 0.5 * h * x2, y2, u, inflating, high, ops)
+            z2 = x2 + 0.5 * h * a2
+            a3 = accel(t + 0.5 * h, x1 + 0.5 * h * y2, z2, u, inflating, high, ops)
+            w2 = x2 + h * a3
+            a4 = accel(t + h, x1 + h * z2, w2, u, inflating, high, ops)
+            x1 = x1 + (h / 6.0) * (x2 + 2.0 * y2 + 2.0 * z2 + w2)
+            x2 = x2 + (h / 6.0) * (a1 + 2.0 * a2 + 2.0 * a3 + a4)
+            t = t + h
+        self.x1, self.x2 = x1, x2
+        self.steps_taken += 1
+        # Time from the step count, not by accumulation, so that sample k is
+        # always at t0 + k dt exactly as the controller and reference see it.
+        self.t = self._t0 + self.steps_taken * self.dt
+
+
+def with_friction(plant: Any, friction: Friction) -> Any:
+    """A copy of ``plant`` with the given friction model."""
+    return replace(plant, friction=friction)

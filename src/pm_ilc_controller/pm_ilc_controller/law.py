@@ -1,0 +1,527 @@
+"""The robust BLF-ILC law of the paper, as a pure core (no rclpy).
+
+Notation follows the paper; equation numbers are the paper's.
+
+* errors ``e1 = x1 - x1r``, ``e2 = x2 - x2r``;
+* stabilizing function ``sigma = x1r' - cos^2(pi e1^2 / (2 kb1^2)) k1 e1``
+  (Section II-B; ``x1r' = x2r``) and fictitious error ``gamma2 = x2 - sigma``;
+* ``sigma'`` derived here, **not** the paper's (7), which is not the derivative
+  of that sigma (READING_NOTES item 1).  With ``phi1 = pi e1^2 / (2 kb1^2)``::
+
+      sigma' = x2r' - k1 e2 [cos^2(phi1) - pi (e1^2 / kb1^2) sin(2 phi1)]
+
+  (``d/dt cos^2(phi1) = -sin(2 phi1) phi1'``, ``phi1' = pi e1 e2 / kb1^2``);
+  pinned by a finite-difference test;
+* control (4) ``u = u_ilc + u_r`` with the robust part, read as the proof (13)
+  uses it (READING_NOTES item 2)::
+
+      u_r = -[ s (alpha |u_ilc| ||e|| + beta ||e|| + |theta_hat^T Delta f|
+                  + |x2r' - sigma'| + |e1| cos^2(phi2) / cos^2(phi1))
+               + k2 gamma2 cos^2(phi2) ] / g_min
+
+  where ``phi2 = pi gamma2^2 / (2 kb2^2)``, ``Delta f = f - f_r = (e1, e2)``
+  and ``s = sgn(gamma2)`` (the paper's exact signum) or, optionally,
+  ``sat(gamma2 / delta)`` (a boundary layer, READING_NOTES item 8);
+* learning laws (5), (6) with the element-wise projection
+  ``proj(v) = clip(v, -v_bar, v_bar)`` (READING_NOTES item 3)::
+
+      u_ilc_i(t)     = proj(u_ilc_{i-1}(t)) - p gamma2 / cos^2(phi2)
+      theta_hat_i(t) = proj(theta_hat_{i-1}(t)) + q gamma2 Delta f / cos^2(phi2)
+
+  ``theta = [-K, -B]`` (3), so ``theta_hat = [theta_hat_1, theta_hat_2]``
+  estimates ``[-K, -B]``;
+* tangent BLF (8) ``V = kb^2/pi tan(pi gamma^2 / (2 kb^2))``: :func:`tangent_blf`.
+
+Sampled at 1 kHz a sample can land on or past a barrier, where ``cos^2`` is 0
+and then grows again (READING_NOTES item 7).  Inside the barrier terms the
+ratios ``|e1|/kb1`` and ``|gamma2|/kb2`` are clamped to
+``barrier_clamp_ratio`` (0.99 by default): every ``1/cos^2`` stays finite and
+every term keeps the sign it has inside the barrier.  The sample is reported
+(``barrier_reached``, the margins go <= 0) and never yields NaN.  Acting on it
+-- a safe pressure, a latched fault -- is the caller's business.
+
+One implementation serves one system on Python floats (a node, the offline
+run) and a batch of parameter sets on arrays of shape ``(S,)`` (a sweep): the
+formulas are written once against :mod:`pm_description.numerics`.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, fields, replace
+from typing import Any, Sequence
+
+import numpy as np
+
+from pm_description.numerics import ARRAY, SCALAR, Ops
+from pm_description.plant import BenchmarkPlant, PhysicalPlant
+from pm_description.scenario import ControllerSettings, ScenarioError
+from pm_description.trajectory import PeriodicReference
+
+from .buffers import LearningBuffers
+
+__all__ = ["BlfIlcLaw", "LawSample", "check_preconditions", "suggest_bounds",
+           "stabilizing_function", "stabilizing_function_derivative", "tangent_blf",
+           "desired_input"]
+
+HALF_PI = 0.5 * math.pi
+
+
+def tangent_blf(gamma: Any, kb: Any) -> Any:
+    """Tangent barrier Lyapunov function (8): ``kb^2/pi tan(pi gamma^2 / (2 kb^2))``.
+
+    Finite only for ``|gamma| < kb``; returns ``inf`` at or beyond the barrier.
+    """
+    gamma = np.asarray(gamma, dtype=float)
+    kb = np.asarray(kb, dtype=float)
+    ratio_sq = (gamma / kb) ** 2
+    with np.errstate(invalid="ignore", over="ignore"):
+        value = kb * kb / math.pi * np.tan(HALF_PI * ratio_sq)
+    return np.where(ratio_sq < 1.0, value, np.inf)
+
+
+def stabilizing_function(e1: Any, x2r: Any, k1: Any, kb1: Any) -> Any:
+    """sigma = x1r' - cos^2(pi e1^2 / (2 kb1^2)) k1 e1 (Section II-B), inside the barrier."""
+    return x2r - np.cos(HALF_PI * (e1 / kb1) ** 2) ** 2 * k1 * e1
+
+
+def stabilizing_function_derivative(e1: Any, e2: Any, x2r_dot: Any, k1: Any, kb1: Any) -> Any:
+    """d sigma / dt, derived (replaces the paper's (7), see the module docstring)."""
+    r_sq = (e1 / kb1) ** 2
+    phi = HALF_PI * r_sq
+    return x2r_dot - k1 * e2 * (np.cos(phi) ** 2 - math.pi * r_sq * np.sin(2.0 * phi))
+
+
+class LawSample:
+    """What the law computed for one sample (one object, updated in place).
+
+    Every attribute is a float for one system, or an array of shape ``(S,)``
+    for a batch.  The same object is returned by every :meth:`BlfIlcLaw.step`
+    call: copy values out before the next call if they must be kept.
+    """
+
+    __slots__ = ("u", "u_ilc", "u_r", "e1", "e2", "sigma", "sigma_dot", "gamma2",
+                 "theta_hat_1", "theta_hat_2", "margin_e1", "margin_gamma2",
+                 "barrier_reached")
+
+    def __init__(self) -> None:
+        self.u: Any = 0.0
+        self.u_ilc: Any = 0.0
+        self.u_r: Any = 0.0
+        self.e1: Any = 0.0
+        self.e2: Any = 0.0
+        self.sigma: Any = 0.0
+        self.sigma_dot: Any = 0.0
+        self.gamma2: Any = 0.0
+        self.theta_hat_1: Any = 0.0
+        self.theta_hat_2: Any = 0.0
+        #: ``1 - |e1|/kb1`` and ``1 - |gamma2|/kb2``: > 0 inside the barriers.
+        self.margin_e1: Any = 1.0
+        self.margin_gamma2: Any = 1.0
+        #: True where the sample is at or past a barrier (a margin <= 0).
+        self.barrier_reached: Any = False
+
+    def as_dict(self) -> dict[str, Any]:
+        return {name: getattr(self, name) for name in self.__slots__}
+
+
+class BlfIlcLaw:
+    """Control law (4) with learning laws (5)-(6) over iterations of N samples.
+
+    Usage, per iteration (alignment condition: no reset between iterations)::
+
+        law.start_iteration()
+        for k in range(N):
+            out = law.step(k, x1, x2, x1r[k], x2r[k], x2r_dot[k])
+            ...apply out.u...
+        buffers = law.finish_iteration()   # u_ilc_i[k], theta_hat_i[k], saved if wanted
+
+    An iteration that is started but not finished is discarded: the next
+    :meth:`start_iteration` learns again from the last *finished* iteration.
+
+    ``settings`` fields may be floats, or arrays of shape ``batch_shape`` for a
+    sweep over parameter sets; then the states and references passed to
+    :meth:`step` broadcast against ``batch_shape``.
+    """
+
+    def __init__(self, settings: ControllerSettings, samples_per_iteration: int,
+                 batch_shape: tuple[int, ...] = (),
+                 initial_buffers: LearningBuffers | None = None) -> None:
+        if int(samples_per_iteration) != samples_per_iteration or samples_per_iteration < 2:
+            raise ValueError(f"samples_per_iteration = {samples_per_iteration!r} must be a "
+                             "whole number >= 2")
+        if len(batch_shape) > 1:
+            raise ValueError(f"batch_shape = {batch_shape} must be () or (S,)")
+        check_settings(settings)
+        self.settings = settings
+        self.samples = int(samples_per_iteration)
+        self.batch_shape = tuple(batch_shape)
+        self._ops: Ops = SCALAR if self.batch_shape == () else ARRAY
+        self._load_settings(settings)
+        if initial_buffers is None:
+            initial_buffers = LearningBuffers.zeros(self.samples, self.batch_shape)
+        self._set_finished(initial_buffers)
+        self._current_u: Any = None
+        self._current_th1: Any = None
+        self._current_th2: Any = None
+        self.sample = LawSample()
+        self.in_iteration = False
+
+    # -- settings ---------------------------------------------------------
+    def _load_settings(self, s: ControllerSettings) -> None:
+        conv = float if self.batch_shape == () else (
+            lambda v: np.broadcast_to(np.asarray(v, dtype=float), self.batch_shape).copy())
+        self._p = conv(s.p)
+        self._q = conv(s.q)
+        self._k1 = conv(s.k1)
+        self._k2 = conv(s.k2)
+        self._kb1 = conv(s.kb1)
+        self._kb2 = conv(s.kb2)
+        self._g_min = conv(s.g_min)
+        self._alpha = conv(s.alpha)
+        self._beta = conv(s.beta)
+        self._u_bar = conv(s.u_ilc_bound)
+        self._th_bar_1 = conv(s.theta_bound[0])
+        self._th_bar_2 = conv(s.theta_bound[1])
+        self._clamp = conv(s.barrier_clamp_ratio)
+        self._clamp_sq = self._clamp * self._clamp
+        self._layer = s.switching == "boundary_layer"
+        self._delta = conv(s.boundary_layer_width)
+
+    def update_settings(self, settings: ControllerSettings) -> None:
+        """Take new gains or bounds; allowed only between iterations (never mid-period)."""
+        if self.in_iteration:
+            raise RuntimeError("settings can change only between iterations "
+                               "(call finish_iteration() first)")
+        check_settings(settings)
+        self.settings = settings
+        self._load_settings(settings)
+
+    # -- learning buffers -------------------------------------------------
+    def _set_finished(self, buffers: LearningBuffers) -> None:
+        if buffers.samples != self.samples or buffers.batch_shape != self.batch_shape:
+            raise ValueError(
+                f"learning buffers hold batch {buffers.batch_shape} x {buffers.samples} "
+                f"samples; this law runs batch {self.batch_shape} x {self.samples}")
+        self.finished = buffers
+        if self.batch_shape == ():
+            self._prev_u: Any = buffers.u_ilc.tolist()
+            self._prev_th1: Any = buffers.theta_hat[:, 0].tolist()
+            self._prev_th2: Any = buffers.theta_hat[:, 1].tolist()
+        else:  # time-major so that [k] selects one sample of every set
+            self._prev_u = np.ascontiguousarray(buffers.u_ilc.T)
+            self._prev_th1 = np.ascontiguousarray(buffers.theta_hat[..., 0].T)
+            self._prev_th2 = np.ascontiguousarray(buffers.theta_hat[..., 1].T)
+
+    @property
+    def completed_iterations(self) -> int:
+        return self.finished.iteration
+
+    def start_iteration(self) -> None:
+        """Begin iteration ``completed_iterations + 1`` from the last finished buffers."""
+        if self.batch_shape == ():
+            self._current_u = [0.0] * self.samples
+            self._current_th1 = [0.0] * self.samples
+            self._current_th2 = [0.0] * self.samples
+        else:
+            shape = (self.samples,) + self.batch_shape
+            self._current_u = np.zeros(shape)
+            self._current_th1 = np.zeros(shape)
+            self._current_th2 = np.zeros(shape)
+        self.in_iteration = True
+        self._visited = 0
+
+    def finish_iteration(self) -> LearningBuffers:
+        """Close the iteration: its u_ilc and theta_hat become the learning buffers."""
+        if not self.in_iteration:
+            raise RuntimeError("finish_iteration() without start_iteration()")
+        if self._visited != self.samples:
+            raise RuntimeError(f"iteration has {self._visited} of {self.samples} samples; "
+                               "every sample k = 0..N-1 must be stepped exactly once, in order")
+        u = np.asarray(self._current_u, dtype=float)
+        th = np.stack([np.asarray(self._current_th1, dtype=float),
+                       np.asarray(self._current_th2, dtype=float)], axis=-1)
+        if self.batch_shape != ():
+            u = np.moveaxis(u, 0, -1)
+            th = np.moveaxis(th, 0, -2)
+        buffers = LearningBuffers(u_ilc=u, theta_hat=th,
+                                  iteration=self.finished.iteration + 1,
+                                  scenario_yaml=self.finished.scenario_yaml)
+        self.in_iteration = False
+        self._set_finished(buffers)
+        return buffers
+
+    # -- the law ----------------------------------------------------------
+    def step(self, k: int, x1: Any, x2: Any, x1r: Any, x2r: Any, x2r_dot: Any) -> LawSample:
+        """Control (4) and learning (5)-(6) for sample ``k`` of the current iteration."""
+        if k != self._visited:
+            raise IndexError(f"sample k = {k} stepped out of order: expected k = {self._visited} "
+                             f"of {self.samples}")
+        out = self._evaluate(x1, x2, x1r, x2r, x2r_dot,
+                             self._prev_u[k], self._prev_th1[k], self._prev_th2[k],
+                             self._p, self._q)
+        self._current_u[k] = out.u_ilc
+        self._current_th1[k] = out.theta_hat_1
+        self._current_th2[k] = out.theta_hat_2
+        self._visited = k + 1
+        return out
+
+    def alignment_step(self, x1: Any, x2: Any, x1r: Any, x2r: Any, x2r_dot: Any) -> LawSample:
+        """The robust part alone (u_ilc = 0, theta_hat = 0, nothing learned).
+
+        Used to track the lead-in onto the orbit before learning starts
+        (READING_NOTES item 6); the learning buffers are untouched.
+        """
+        return self._evaluate(x1, x2, x1r, x2r, x2r_dot, 0.0, 0.0, 0.0, 0.0, 0.0)
+
+    def _evaluate(self, x1: Any, x2: Any, x1r: Any, x2r: Any, x2r_dot: Any,
+                  u_prev: Any, th1_prev: Any, th2_prev: Any, p: Any, q: Any) -> LawSample:
+        ops = self._ops
+        if not ops.all_finite(x1, x2, x1r, x2r, x2r_dot):
+            raise ValueError(f"non-finite input to the law: x1 = {x1!r}, x2 = {x2!r}, "
+                             f"x1r = {x1r!r}, x2r = {x2r!r}, x2r_dot = {x2r_dot!r}")
+        cos, sin, where, absolute = ops.cos, ops.sin, ops.where, ops.abs
+        k1, kb1, kb2, clamp_sq = self._k1, self._kb1, self._kb2, self._clamp_sq
+
+        e1 = x1 - x1r
+        e2 = x2 - x2r
+        # Barrier on e1: phi1 = pi e1^2 / (2 kb1^2), clamped (module docstring).
+        r1_sq = (e1 / kb1) * (e1 / kb1)
+        inside1 = r1_sq < clamp_sq
+        r1c_sq = where(inside1, r1_sq, clamp_sq)
+        phi1 = HALF_PI * r1c_sq
+        c1 = cos(phi1)
+        c1 = c1 * c1
+        sigma = x2r - c1 * k1 * e1
+        # Where clamped, cos^2(phi1) is held constant, so its derivative term is 0.
+        sigma_dot = x2r_dot - k1 * e2 * (c1 - where(inside1, math.pi * r1c_sq * sin(2.0 * phi1),
+                                                     0.0))
+        gamma2 = x2 - sigma
+        r2_sq = (gamma2 / kb2) * (gamma2 / kb2)
+        r2c_sq = where(r2_sq < clamp_sq, r2_sq, clamp_sq)
+        c2 = cos(HALF_PI * r2c_sq)
+        c2 = c2 * c2
+        gain = gamma2 / c2  # gamma2 / cos^2(phi2), the learning direction of (5)-(6)
+
+        # Learning laws (5) and (6), with projection.
+        u_ilc = ops.clip(u_prev, -self._u_bar, self._u_bar) - p * gain
+        th1 = ops.clip(th1_prev, -self._th_bar_1, self._th_bar_1) + q * gain * e1
+        th2 = ops.clip(th2_prev, -self._th_bar_2, self._th_bar_2) + q * gain * e2
+
+        # Robust part (4).
+        if self._layer:
+            s = ops.clip(gamma2 / self._delta, -1.0, 1.0)
+        else:
+            s = ops.sign(gamma2)
+        norm_e = ops.sqrt(e1 * e1 + e2 * e2)
+        magnitude = ((self._alpha * absolute(u_ilc) + self._beta) * norm_e
+                     + absolute(th1 * e1 + th2 * e2)
+                     + absolute(x2r_dot - sigma_dot)
+                     + absolute(e1) * c2 / c1)
+        u_r = -(s * magnitude + self._k2 * gamma2 * c2) / self._g_min
+
+        out = self.sample
+        out.u = u_ilc + u_r
+        out.u_ilc = u_ilc
+        out.u_r = u_r
+        out.e1 = e1
+        out.e2 = e2
+        out.sigma = sigma
+        out.sigma_dot = sigma_dot
+        out.gamma2 = gamma2
+        out.theta_hat_1 = th1
+        out.theta_hat_2 = th2
+        margin1 = 1.0 - absolute(e1) / kb1
+        margin2 = 1.0 - absolute(gamma2) / kb2
+        out.margin_e1 = margin1
+        out.margin_gamma2 = margin2
+        out.barrier_reached = (margin1 <= 0.0) | (margin2 <= 0.0)
+        return out
+
+
+# -- preconditions ----------------------------------------------------------
+
+def _positions(v: Any) -> str:
+    arr = np.atleast_1d(np.asarray(v))
+    if arr.size == 1:
+        return ""
+    return f" (parameter set {int(np.flatnonzero(arr)[0])})"
+
+
+def _fmt(v: Any) -> str:
+    arr = np.asarray(v, dtype=float)
+    if arr.size == 1:
+        return f"{float(arr.reshape(-1)[0]):.6g}"
+    return np.array2string(arr, precision=6)
+
+
+def check_settings(s: ControllerSettings) -> None:
+    """Refuse gains and bounds that no scenario can make valid (signs, ranges, modes)."""
+    problems: list[str] = []
+
+    def need(name: str, value: Any, ok: Any, rule: str) -> None:
+        bad = ~np.asarray(ok)
+        if np.any(bad) or not np.all(np.isfinite(np.asarray(value, dtype=float))):
+            first = np.flatnonzero(np.atleast_1d(bad | ~np.isfinite(np.asarray(value, float))))
+            idx = int(first[0]) if first.size else 0
+            flat = np.atleast_1d(np.asarray(value, dtype=float)).reshape(-1)
+            shown = flat[idx] if flat.size > 1 else flat[0]
+            where = f" (parameter set {idx})" if flat.size > 1 else ""
+            problems.append(f"{name} = {shown:.6g}{where} must be {rule}")
+
+    for name, value in (("gains.p", s.p), ("gains.q", s.q), ("gains.k1", s.k1),
+                        ("gains.k2", s.k2), ("bounds.kb1", s.kb1), ("bounds.kb2", s.kb2),
+                        ("robust.g_min", s.g_min), ("projection.u_ilc_bound", s.u_ilc_bound),
+                        ("projection.theta_bound[0]", s.theta_bound[0]),
+                        ("projection.theta_bound[1]", s.theta_bound[1])):
+        need(name, value, np.asarray(value, dtype=float) > 0.0, "> 0")
+    for name, value in (("robust.alpha", s.alpha), ("robust.beta", s.beta)):
+        need(name, value, np.asarray(value, dtype=float) >= 0.0, ">= 0")
+    clamp = np.asarray(s.barrier_clamp_ratio, dtype=float)
+    need("barrier.clamp_ratio", clamp, (clamp > 0.0) & (clamp < 1.0), "in (0, 1)")
+    if s.switching not in ("sign", "boundary_layer"):
+        problems.append(f"robust.switching = {s.switching!r} must be 'sign' or 'boundary_layer'")
+    elif s.switching == "boundary_layer":
+        need("robust.boundary_layer_width", s.boundary_layer_width,
+             np.asarray(s.boundary_layer_width, dtype=float) > 0.0, "> 0 with a boundary layer")
+    if problems:
+        raise ScenarioError("controller settings refused: " + "; ".join(problems))
+
+
+def desired_input(plant: BenchmarkPlant | PhysicalPlant, reference: PeriodicReference) -> np.ndarray:
+    """u_r(t) of (9) (the input that holds the reference exactly), worst branch.
+
+    From (3): ``x2r' = theta^T f_r + g(x_r) u_r + d(x_r)``.  Returned as
+    ``max |u_r|`` over the inflation/deflation and pressure branches at every
+    sample, shape (N,), in kPa.
+    """
+    t = reference.times
+    x1r, x2r, acc = reference.x1, reference.x2, reference.x2_dot
+    zero = np.zeros_like(t)
+    worst = np.zeros_like(t)
+    for inflating in (True, False):
+        for high in (True, False):
+            a = plant.accelerations(t, x1r, x2r, zero, np.full(t.shape, inflating),
+                                    np.full(t.shape, high), ARRAY)
+            g = plant.gain(x1r, x2r)
+            worst = np.maximum(worst, np.abs((acc - a) / g))
+    return worst
+
+
+def suggest_bounds(plant: BenchmarkPlant | PhysicalPlant, reference: PeriodicReference,
+                   position_limit: float, velocity_limit: float) -> dict[str, float]:
+    """The model-derived limits on the bounds the paper leaves open (READING_NOTES item 3).
+
+    For ``g = a x2 + b x1 + c`` over ``|x1| < ks1``, ``|x2| < ks2``:
+    ``g >= c - |a| ks2 - |b| ks1`` (Property 2) and
+    ``|g(x) - g(x_r)| = |a e2 + b e1| <= sqrt(a^2 + b^2) ||e||`` (Assumption 1);
+    ``beta`` is the friction's Lipschitz bound; ``u_bar >= sup |u_r|`` and
+    ``theta_bar_j >= sup |theta_j|`` (Section III-A).
+    """
+    if isinstance(plant, BenchmarkPlant):
+        a, b, c = plant.params.a, plant.params.b, plant.params.c
+        sup_k, sup_b = plant.params.sup_stiffness(), plant.params.sup_damping()
+    else:
+        n_in, n_de = plant.params.normalized(True), plant.params.normalized(False)
+        a, b, c = n_in.a, n_in.b, n_in.c
+        sup_k, sup_b = abs(n_in.K), max(abs(n_in.B), abs(n_de.B))
+    return {
+        "g_min_at_most": c - abs(a) * velocity_limit - abs(b) * position_limit,
+        "alpha_at_least": math.hypot(a, b),
+        "beta_at_least": plant.friction.lipschitz_bound(),
+        "u_ilc_bound_at_least": float(np.max(desired_input(plant, reference))),
+        "theta_bound_stiffness_at_least": sup_k,
+        "theta_bound_damping_at_least": sup_b,
+    }
+
+
+def check_preconditions(settings: ControllerSettings, reference: PeriodicReference,
+                        position_limit: float, velocity_limit: float,
+                        plant: BenchmarkPlant | PhysicalPlant | None = None,
+                        initial_state: tuple[float, float] | None = None) -> None:
+    """Refuse a scenario that breaks Remark 2 or another precondition of Theorem 1.
+
+    Checks, each reported with its numbers:
+
+    * every gain and bound positive (:func:`check_settings`);
+    * Remark 2: ``kb1 < ks1 - sup|x1r|`` and ``kb2 < ks2 - sup|x2r| - k1 kb1``;
+    * with the plant known: ``g_min <= inf g``, ``alpha``, ``beta`` at least
+      the Lipschitz bounds, ``u_bar >= sup|u_r|``, ``theta_bar >= sup|theta|``;
+    * with the initial state known: ``|e1(0)| < kb1`` and ``|gamma2(0)| < kb2``
+      (the barrier's domain, (8) and (19)).
+
+    ``settings`` may hold arrays (a sweep); the first failing set is named.
+    """
+    check_settings(settings)
+    problems: list[str] = []
+    kb1 = np.asarray(settings.kb1, dtype=float)
+    kb2 = np.asarray(settings.kb2, dtype=float)
+    k1 = np.asarray(settings.k1, dtype=float)
+    sup1, sup2 = reference.sup_position, reference.sup_velocity
+    limit1 = position_limit - sup1
+    bad = kb1 >= limit1
+    if np.any(bad):
+        problems.append(
+            f"Remark 2 requires kb1 < ks1 - sup|x1r|: kb1 = {_fmt(kb1[bad] if kb1.ndim else kb1)}"
+            f"{_positions(bad)} but ks1 - sup|x1r| = {position_limit:.6g} - {sup1:.6g} = "
+            f"{limit1:.6g} m")
+    limit2 = velocity_limit - sup2 - k1 * kb1
+    bad = kb2 >= limit2
+    if np.any(bad):
+        i = int(np.flatnonzero(np.atleast_1d(bad))[0])
+        pick = (lambda v: np.atleast_1d(v)[i] if np.size(v) > 1 else float(v))
+        problems.append(
+            f"Remark 2 requires kb2 < ks2 - sup|x2r| - k1 kb1: kb2 = {pick(kb2):.6g}"
+            f"{_positions(bad)} but {velocity_limit:.6g} - {sup2:.6g} - {pick(k1):.6g} x "
+            f"{pick(kb1):.6g} = {pick(limit2):.6g} m/s")
+    if plant is not None:
+        lim = suggest_bounds(plant, reference, position_limit, velocity_limit)
+        checks = (
+            ("robust.g_min", settings.g_min, lambda v: v <= lim["g_min_at_most"], "<=",
+             lim["g_min_at_most"], "inf g(x) = c - |a| ks2 - |b| ks1 (Property 2)"),
+            ("robust.alpha", settings.alpha, lambda v: v >= lim["alpha_at_least"], ">=",
+             lim["alpha_at_least"], "sqrt(a^2 + b^2), the Lipschitz bound of g (Assumption 1)"),
+            ("robust.beta", settings.beta, lambda v: v >= lim["beta_at_least"] * (1 - 1e-12), ">=",
+             lim["beta_at_least"], "the friction's Lipschitz bound (Assumption 1)"),
+            ("projection.u_ilc_bound", settings.u_ilc_bound,
+             lambda v: v >= lim["u_ilc_bound_at_least"], ">=", lim["u_ilc_bound_at_least"],
+             "sup|u_r(t)|, the desired input along the reference (Section III-A)"),
+            ("projection.theta_bound[0]", settings.theta_bound[0],
+             lambda v: v >= lim["theta_bound_stiffness_at_least"], ">=",
+             lim["theta_bound_stiffness_at_least"], "sup|K(t)|"),
+            ("projection.theta_bound[1]", settings.theta_bound[1],
+             lambda v: v >= lim["theta_bound_damping_at_least"], ">=",
+             lim["theta_bound_damping_at_least"], "sup|B(t)|"),
+        )
+        for name, value, ok, op, limit, why in checks:
+            arr = np.asarray(value, dtype=float)
+            good = ok(arr)
+            if not np.all(good):
+                i = int(np.flatnonzero(~np.atleast_1d(good))[0])
+                shown = np.atleast_1d(arr)[i] if arr.size > 1 else float(arr)
+                problems.append(f"{name} = {shown:.6g}{_positions(~np.atleast_1d(good))} must "
+                                f"be {op} {limit:.6g}, {why}")
+    if initial_state is not None:
+        x1, x2 = initial_state
+        e1 = x1 - float(reference.x1[0])
+        sigma = stabilizing_function(e1, float(reference.x2[0]), k1, kb1)
+        gamma2 = x2 - sigma
+        bad1 = np.abs(e1) >= kb1
+        bad2 = np.abs(gamma2) >= kb2
+        if np.any(bad1) or np.any(bad2):
+            problems.append(
+                f"the barrier needs |e1(0)| < kb1 and |gamma2(0)| < kb2 at the first sample, but "
+                f"x(0) = ({x1:.6g} m, {x2:.6g} m/s) gives |e1(0)| = {_fmt(np.abs(e1))} m "
+                f"(kb1 = {_fmt(kb1)}) and |gamma2(0)| = {_fmt(np.abs(gamma2))} m/s "
+                f"(kb2 = {_fmt(kb2)}); start on the orbit or use a lead-in (READING_NOTES item 6)")
+    if problems:
+        raise ScenarioError("scenario refused: " + "; ".join(problems))
+
+
+def settings_from_arrays(base: ControllerSettings, **arrays: Sequence[float]) -> ControllerSettings:
+    """``base`` with some numeric fields replaced by arrays, for a sweep."""
+    names = {f.name for f in fields(ControllerSettings)}
+    for key in arrays:
+        if key not in names:
+            raise ValueError(f"unknown controller setting {key!r}; settings are {sorted(names)}")
+    return replace(base, **{k: np.asarray(v, dtype=float) for k, v in arrays.items()})
