@@ -6,6 +6,7 @@
   ros__parameters:
     scenario_name: paper_case1
     sample_rate: 1000.0
+    nominal_pressure: 338536.0   # P0 (Pa); u = P - P0 is in kPa inside the law
     constraints:
       position_limit: 0.02     # k_s1 (m): |x1| < 0.02
       velocity_limit: 0.15     # k_s2 (m/s): |x2| < 0.15
@@ -16,7 +17,9 @@
       period: 1.0
       file: ''
     alignment:
-      lead_in_duration: 2.0    # used only when the plant does not start on the orbit
+      lead_in_duration: 1.0    # s; quintic to the orbit's slowest point, then the orbit to phase 0
+      position_tolerance: 1.0e-6  # m: a first state this close to x_r(0) needs no lead-in
+      velocity_tolerance: 1.0e-5  # m/s
 
 pm_sim:
   ros__parameters:
@@ -36,7 +39,6 @@ pm_sim:
         a: 0.5e-4
         b: 0.6e-2
         c: 0.05
-        nominal_pressure_kpa: 338.536
         stiffness_switch_pressure_kpa: 330.0
       friction:                # d(x, t) of (3): off, as in the paper
         coulomb: 0.0

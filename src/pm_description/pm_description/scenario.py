@@ -41,7 +41,7 @@ import yaml
 
 from .plant import (BenchmarkParameters, BenchmarkPlant, Friction, PhysicalParameters,
                     PhysicalPlant, SensorNoise)
-from .trajectory import PeriodicReference, from_file, lead_in, sinusoid
+from .trajectory import PeriodicReference, TrajectoryError, from_file, plan_lead_in, sinusoid
 
 __all__ = ["ScenarioError", "ParamSpec", "SCHEMA", "SHARED", "SIM_NODE", "REFERENCE_NODE",
            "CONTROLLER_NODE", "ControllerSettings", "Scenario", "load_scenario",
@@ -143,10 +143,16 @@ _PHYSICAL_UNITS = {"stiffness_switch_pressure": "Pa", "load_weight": "N", "gravi
                    "nominal_pressure": "Pa"}
 
 
+#: Plant fields set from the shared ``nominal_pressure`` parameter, not per plant.
+_SHARED_PLANT_FIELDS = ("nominal_pressure_kpa", "nominal_pressure")
+
+
 def _build_schema() -> tuple[ParamSpec, ...]:
     specs: list[ParamSpec] = [
         ParamSpec(SHARED, "scenario_name", "unnamed", "", "name of the scenario"),
         ParamSpec(SHARED, "sample_rate", 1000.0, "Hz", "control and simulation sample rate"),
+        ParamSpec(SHARED, "nominal_pressure", 338536.0, "Pa",
+                  "P0: the operating pressure; u = P - P0 (Section V: 338.536 kPa)"),
         ParamSpec(SHARED, "constraints.position_limit", 0.02, "m", "k_s1: |x1| < k_s1"),
         ParamSpec(SHARED, "constraints.velocity_limit", 0.15, "m/s", "k_s2: |x2| < k_s2"),
         ParamSpec(SHARED, "trajectory.kind", "sinusoid", "", "reference kind",
@@ -157,8 +163,13 @@ def _build_schema() -> tuple[ParamSpec, ...]:
         ParamSpec(SHARED, "trajectory.file", "", "",
                   "CSV t,x1r,x2r,x2r_dot (k = 0..N) when trajectory.kind = file; relative "
                   "paths are relative to the scenario file"),
-        ParamSpec(SHARED, "alignment.lead_in_duration", 2.0, "s",
+        ParamSpec(SHARED, "alignment.lead_in_duration", 1.0, "s",
                   "duration of the lead-in onto the orbit when the plant does not start on it"),
+        ParamSpec(SHARED, "alignment.position_tolerance", 1e-6, "m",
+                  "a first state within this of x1r(0) (and velocity_tolerance of x2r(0)) "
+                  "counts as on the orbit: no lead-in"),
+        ParamSpec(SHARED, "alignment.velocity_tolerance", 1e-5, "m/s",
+                  "see alignment.position_tolerance"),
         ParamSpec(SIM_NODE, "plant.model", "benchmark", "", "plant model",
                   choices=("benchmark", "physical")),
         ParamSpec(SIM_NODE, "plant.substeps", 1, "", "RK4 steps per sample period"),
@@ -177,10 +188,14 @@ def _build_schema() -> tuple[ParamSpec, ...]:
         ParamSpec(SIM_NODE, "initial_state.velocity", 0.0, "m/s", "x2(0) when mode = explicit"),
     ]
     for f in fields(BenchmarkParameters):
+        if f.name in _SHARED_PLANT_FIELDS:
+            continue
         specs.append(ParamSpec(SIM_NODE, f"plant.benchmark.{f.name}", float(f.default),
                                _BENCHMARK_UNITS.get(f.name, "SI"),
                                f"normalized model (2) / Fig. 2: {f.name}"))
     for f in fields(PhysicalParameters):
+        if f.name in _SHARED_PLANT_FIELDS:
+            continue
         specs.append(ParamSpec(SIM_NODE, f"plant.physical.{f.name}", float(f.default),
                                _PHYSICAL_UNITS.get(f.name, "SI"),
                                f"three-element model (1) / Section V: {f.name}"))
@@ -268,6 +283,14 @@ class Scenario:
         return 1.0 / self.sample_rate
 
     @property
+    def nominal_pressure(self) -> float:
+        """P0 in Pa."""
+        p0 = float(self.get("nominal_pressure"))
+        if not p0 > 0.0:
+            raise ScenarioError(f"nominal_pressure = {p0!r} Pa must be > 0")
+        return p0
+
+    @property
     def position_limit(self) -> float:
         return float(self.get("constraints.position_limit"))
 
@@ -302,13 +325,15 @@ class Scenario:
             raise ScenarioError(f"plant.friction.velocity_scale = {friction.velocity_scale!r} "
                                 "must be > 0")
         if self.get("plant.model") == "benchmark":
-            params = BenchmarkParameters(**{
-                f.name: float(self.get(f"plant.benchmark.{f.name}"))
-                for f in fields(BenchmarkParameters)})
+            params = BenchmarkParameters(
+                nominal_pressure_kpa=self.nominal_pressure / 1000.0,
+                **{f.name: float(self.get(f"plant.benchmark.{f.name}"))
+                   for f in fields(BenchmarkParameters) if f.name not in _SHARED_PLANT_FIELDS})
             return BenchmarkPlant(params, friction)
-        phys = PhysicalParameters(**{
-            f.name: float(self.get(f"plant.physical.{f.name}"))
-            for f in fields(PhysicalParameters)})
+        phys = PhysicalParameters(
+            nominal_pressure=self.nominal_pressure,
+            **{f.name: float(self.get(f"plant.physical.{f.name}"))
+               for f in fields(PhysicalParameters) if f.name not in _SHARED_PLANT_FIELDS})
         return PhysicalPlant(phys, friction)
 
     def noise(self) -> SensorNoise:
@@ -341,17 +366,15 @@ class Scenario:
         """The lead-in from the initial state onto the orbit, or None when it starts on it."""
         ref = reference if reference is not None else self.reference()
         x1, x2 = self.initial_state(ref)
-        if x1 == float(ref.x1[0]) and x2 == float(ref.x2[0]):
-            return None
-        duration = float(self.get("alignment.lead_in_duration"))
-        if not duration > 0.0:
-            raise ScenarioError(
-                f"initial_state ({x1:g} m, {x2:g} m/s) is off the reference orbit "
-                f"({ref.x1[0]:g} m, {ref.x2[0]:g} m/s) and alignment.lead_in_duration = "
-                f"{duration!r} s: a lead-in longer than 0 s is needed (READING_NOTES item 6)")
-        path = lead_in(x1, x2, (float(ref.x1[0]), float(ref.x2[0]), float(ref.x2_dot[0])),
-                       duration, self.sample_rate)
-        path.check(self.position_limit, self.velocity_limit)
+        try:
+            path = plan_lead_in(ref, x1, x2, float(self.get("alignment.lead_in_duration")),
+                                self.sample_rate,
+                                float(self.get("alignment.position_tolerance")),
+                                float(self.get("alignment.velocity_tolerance")))
+        except TrajectoryError as exc:
+            raise ScenarioError(str(exc)) from None
+        if path is not None:
+            path.check(self.position_limit, self.velocity_limit, periodic=False)
         return path
 
     def controller(self) -> ControllerSettings:

@@ -22,8 +22,8 @@ from pathlib import Path
 
 import numpy as np
 
-__all__ = ["PeriodicReference", "sinusoid", "from_file", "lead_in", "TrajectoryError",
-           "samples_per_period"]
+__all__ = ["PeriodicReference", "sinusoid", "from_file", "lead_in", "plan_lead_in",
+           "TrajectoryError", "samples_per_period"]
 
 
 class TrajectoryError(ValueError):
@@ -88,7 +88,7 @@ class PeriodicReference:
                 abs(self.end_state[1] - float(self.x2[0])))
 
     def check(self, position_limit: float, velocity_limit: float,
-              closure_tolerance: float = 1e-9) -> None:
+              closure_tolerance: float = 1e-9, periodic: bool = True) -> None:
         """Refuse a reference that is not closed or that leaves the constraints.
 
         Property 1 asks ``x_r(0) = x_r(T)``; Section II-B asks the states to stay
@@ -100,7 +100,7 @@ class PeriodicReference:
             if not np.all(np.isfinite(arr)):
                 k = int(np.flatnonzero(~np.isfinite(arr))[0])
                 problems.append(f"{name}[{k}] = {arr[k]} is not finite")
-        gap1, gap2 = self.closure_gap()
+        gap1, gap2 = self.closure_gap() if periodic else (0.0, 0.0)
         scale1 = max(1.0, float(np.max(np.abs(self.x1))))
         scale2 = max(1.0, float(np.max(np.abs(self.x2))))
         if gap1 > closure_tolerance * scale1:
@@ -220,3 +220,40 @@ def lead_in(start_position: float, start_velocity: float, target: tuple[float, f
     acc = np.polynomial.polynomial.polyval(t, acc_c)
     return PeriodicReference(pos, vel, acc, tf, (p1, v1, a1),
                              description=f"lead-in {tf:g} s")
+
+
+def plan_lead_in(reference: PeriodicReference, position: float, velocity: float,
+                 duration: float, sample_rate: float, position_tolerance: float,
+                 velocity_tolerance: float) -> PeriodicReference | None:
+    """The lead-in from a measured state onto the orbit, or None if the state is on it.
+
+    "On the orbit" means within the tolerances of ``(x1r(0), x2r(0))``.
+    Otherwise the lead-in is a quintic of ``duration`` seconds to the orbit's
+    slowest sample ``k*`` (smallest ``|x2r|``, nearest in position on a tie;
+    for the sinusoid, its peak), followed by the orbit itself from ``k*`` to
+    the end of the period: learning iteration 1 then starts at phase 0 on the
+    orbit.  Entering at the slowest point keeps the quintic from overshooting
+    (a quintic from rest straight to ``x2r(0) = 0.03 pi`` must swing 37 mm
+    the other way first).  The offline run and the reference node both plan
+    with this function, so they run the same lead-in.
+    """
+    start = (float(reference.x1[0]), float(reference.x2[0]), float(reference.x2_dot[0]))
+    if (abs(position - start[0]) <= position_tolerance
+            and abs(velocity - start[1]) <= velocity_tolerance):
+        return None
+    if not duration > 0.0:
+        raise TrajectoryError(
+            f"the state ({position:g} m, {velocity:g} m/s) is off the reference orbit "
+            f"({start[0]:g} m, {start[1]:g} m/s) and alignment.lead_in_duration = {duration!r} s: "
+            "a lead-in longer than 0 s is needed (READING_NOTES item 6)")
+    speed = np.abs(reference.x2)
+    slowest = np.flatnonzero(speed <= speed.min() + 1e-12 * max(1.0, float(speed.max())))
+    entry = int(slowest[np.argmin(np.abs(reference.x1[slowest] - position))])
+    target = (float(reference.x1[entry]), float(reference.x2[entry]),
+              float(reference.x2_dot[entry]))
+    approach = lead_in(position, velocity, target, duration, sample_rate)
+    x1 = np.concatenate([approach.x1, reference.x1[entry:]])
+    x2 = np.concatenate([approach.x2, reference.x2[entry:]])
+    acc = np.concatenate([approach.x2_dot, reference.x2_dot[entry:]])
+    return PeriodicReference(x1, x2, acc, len(x1) / sample_rate, start,
+                             description=f"lead-in {duration:g} s + orbit from k = {entry}")

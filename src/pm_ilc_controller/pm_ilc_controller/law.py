@@ -62,7 +62,7 @@ from .buffers import LearningBuffers
 
 __all__ = ["BlfIlcLaw", "LawSample", "check_preconditions", "suggest_bounds",
            "stabilizing_function", "stabilizing_function_derivative", "tangent_blf",
-           "desired_input"]
+           "desired_input", "desired_input_profile"]
 
 HALF_PI = 0.5 * math.pi
 
@@ -267,12 +267,17 @@ class BlfIlcLaw:
         return out
 
     def alignment_step(self, x1: Any, x2: Any, x1r: Any, x2r: Any, x2r_dot: Any) -> LawSample:
-        """The robust part alone (u_ilc = 0, theta_hat = 0, nothing learned).
+        """Law (4)-(6) from zero learned terms, storing nothing.
 
-        Used to track the lead-in onto the orbit before learning starts
-        (READING_NOTES item 6); the learning buffers are untouched.
+        ``u_ilc_{i-1} = 0`` and ``theta_hat_{i-1} = 0``, exactly as iteration 1
+        starts, so ``u = -p gamma2 / cos^2(phi2) + u_r``; the learning buffers
+        are untouched.  Used to track the lead-in onto the orbit before
+        learning starts (READING_NOTES item 6).  The robust part (4) alone is
+        not enough: at the barrier its kappa_2 term is only
+        ``k2 kb2 / g_min`` (about 6 kPa in the paper's case 1), while the
+        current-iteration term of (5) grows without bound there.
         """
-        return self._evaluate(x1, x2, x1r, x2r, x2r_dot, 0.0, 0.0, 0.0, 0.0, 0.0)
+        return self._evaluate(x1, x2, x1r, x2r, x2r_dot, 0.0, 0.0, 0.0, self._p, self._q)
 
     def _evaluate(self, x1: Any, x2: Any, x1r: Any, x2r: Any, x2r_dot: Any,
                   u_prev: Any, th1_prev: Any, th2_prev: Any, p: Any, q: Any) -> LawSample:
@@ -388,24 +393,41 @@ def check_settings(s: ControllerSettings) -> None:
         raise ScenarioError("controller settings refused: " + "; ".join(problems))
 
 
-def desired_input(plant: BenchmarkPlant | PhysicalPlant, reference: PeriodicReference) -> np.ndarray:
-    """u_r(t) of (9) (the input that holds the reference exactly), worst branch.
-
-    From (3): ``x2r' = theta^T f_r + g(x_r) u_r + d(x_r)``.  Returned as
-    ``max |u_r|`` over the inflation/deflation and pressure branches at every
-    sample, shape (N,), in kPa.
-    """
+def _desired_input_on_branch(plant: BenchmarkPlant | PhysicalPlant, reference: PeriodicReference,
+                             inflating: bool, high_pressure: bool) -> np.ndarray:
+    """u_r(t) of (9) on one branch: ``x2r' = theta^T f_r + g(x_r) u_r + d(x_r)`` solved for u_r."""
     t = reference.times
-    x1r, x2r, acc = reference.x1, reference.x2, reference.x2_dot
     zero = np.zeros_like(t)
-    worst = np.zeros_like(t)
+    unforced = plant.accelerations(t, reference.x1, reference.x2, zero,
+                                   np.full(t.shape, inflating), np.full(t.shape, high_pressure),
+                                   ARRAY)
+    return (reference.x2_dot - unforced) / plant.gain(reference.x1, reference.x2)
+
+
+def desired_input(plant: BenchmarkPlant | PhysicalPlant, reference: PeriodicReference) -> np.ndarray:
+    """``max |u_r(t)|`` over the inflation/deflation and pressure branches, shape (N,), kPa.
+
+    u_r is the input of (9) that holds the reference exactly; this worst case
+    is what the projection bound must cover (Section III-A).
+    """
+    return np.max([np.abs(_desired_input_on_branch(plant, reference, inflating, high))
+                   for inflating in (True, False) for high in (True, False)], axis=0)
+
+
+def desired_input_profile(plant: BenchmarkPlant | PhysicalPlant,
+                          reference: PeriodicReference) -> np.ndarray:
+    """Signed u_r(t) (the paper's u_d of Fig. 6) on the branches it selects itself.
+
+    The pressure branch is the one u_r puts P in; the inflation branch follows
+    the sign of u_r's own change from the previous sample (the plant's rule).
+    """
+    by_inflation = []
     for inflating in (True, False):
-        for high in (True, False):
-            a = plant.accelerations(t, x1r, x2r, zero, np.full(t.shape, inflating),
-                                    np.full(t.shape, high), ARRAY)
-            g = plant.gain(x1r, x2r)
-            worst = np.maximum(worst, np.abs((acc - a) / g))
-    return worst
+        high = _desired_input_on_branch(plant, reference, inflating, True)
+        low = _desired_input_on_branch(plant, reference, inflating, False)
+        by_inflation.append(np.where(plant.is_high_pressure(high, ARRAY), high, low))
+    rising = by_inflation[0] - np.roll(by_inflation[0], 1) > 0.0
+    return np.where(rising, by_inflation[0], by_inflation[1])
 
 
 def suggest_bounds(plant: BenchmarkPlant | PhysicalPlant, reference: PeriodicReference,

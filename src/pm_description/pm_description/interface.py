@@ -1,0 +1,164 @@
+"""The interface contract of the stack: one source of truth, imported by every
+node, the hardware driver and every tool.  Pure data, no rclpy
+(:mod:`pm_description.ros_shell` turns it into rclpy objects).
+
+Who publishes what (names are relative, so a namespace or remap moves them all)::
+
+    plant (pm_sim, or a valve/sensor driver)
+        pub  joint_states         sensor_msgs/JointState   1 kHz  x1 [m], x2 [m/s]
+        pub  pressure             sensor_msgs/FluidPressure 1 kHz  measured P [Pa]
+        pub  /clock               rosgraph_msgs/Clock      1 kHz  lockstep only
+        pub  sim_status           diagnostic_msgs/DiagnosticArray 1 Hz
+        sub  pressure_command     sensor_msgs/FluidPressure        commanded P [Pa]
+        sub  reference_trajectory (to learn when the trial ends)
+    pm_reference
+        pub  reference_trajectory trajectory_msgs/JointTrajectory  latched, once
+        pub  reference            trajectory_msgs/JointTrajectory  one point per state
+        sub  joint_states
+    pm_ilc_controller
+        pub  pressure_command, controller_state (1 kHz), iteration_summary (per iteration)
+        sub  joint_states, reference_trajectory
+
+Units (REP 103): SI.  Positions are the normalized contraction
+``x = x_s - x0`` (m, 0 at the equilibrium under P0), velocities m/s, pressures
+**absolute, in Pa** on every topic.  Only the pure law speaks kPa
+(``u = P - P0``); :func:`command_to_pressure` / :func:`pressure_to_command`
+convert.
+
+Timing: the plant stamps sample k with ``epoch + k dt`` exactly (integer
+nanoseconds), in both clock modes; a command answers a state by carrying that
+state's stamp.  ``reference_trajectory`` carries the lead-in (points with
+negative ``time_from_start``) and one period (``0 <= time_from_start < T``);
+its header stamp is ``t0``, the start of learning iteration 1, so sample
+stamp ``t`` is learning sample ``n = (t - t0) / dt``: iteration ``n // N + 1``,
+phase ``k = n % N``; ``n < 0`` is the alignment phase.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+from .rig import JOINT_NAME
+
+__all__ = [
+    "JOINT_NAME", "QosSpec", "TopicSpec", "STATE", "PRESSURE", "PRESSURE_COMMAND", "CLOCK",
+    "SIM_STATUS", "REFERENCE_TRAJECTORY", "REFERENCE", "CONTROLLER_STATE",
+    "ITERATION_SUMMARY", "TOPICS", "CONTROLLER_STATE_FIELDS", "NANOSECONDS_PER_SECOND",
+    "PA_PER_KPA", "command_to_pressure", "pressure_to_command", "sample_period_ns",
+    "PRESSURE_FRAME", "LOOP_TOPICS",
+]
+
+NANOSECONDS_PER_SECOND = 1_000_000_000
+PA_PER_KPA = 1000.0
+PRESSURE_FRAME = "pm_muscle_link"
+
+
+@dataclass(frozen=True)
+class QosSpec:
+    """A QoS profile as plain data (values are rclpy's policy names)."""
+
+    reliability: str = "reliable"      # reliable | best_effort
+    durability: str = "volatile"       # volatile | transient_local
+    history: str = "keep_last"
+    depth: int = 10
+
+
+@dataclass(frozen=True)
+class TopicSpec:
+    name: str
+    type_name: str          # rosidl form, e.g. "sensor_msgs/msg/JointState"
+    qos: QosSpec
+    publisher: str
+    rate: str
+    units: str
+    description: str
+
+
+_LOOP_QOS = QosSpec("reliable", "volatile", "keep_last", 10)
+_LATCHED_QOS = QosSpec("reliable", "transient_local", "keep_last", 1)
+
+STATE = TopicSpec(
+    "joint_states", "sensor_msgs/msg/JointState", _LOOP_QOS, "plant (pm_sim or driver)",
+    "sample rate (1 kHz)", "position m, velocity m/s",
+    f"one joint '{JOINT_NAME}': position = x1 = x_s - x0, velocity = x2; header.stamp = "
+    "epoch + k dt (the sample time)")
+PRESSURE = TopicSpec(
+    "pressure", "sensor_msgs/msg/FluidPressure", _LOOP_QOS, "plant (pm_sim or driver)",
+    "sample rate", "Pa (absolute)",
+    "measured (sim: held) muscle pressure at the sample time; same stamp as joint_states")
+PRESSURE_COMMAND = TopicSpec(
+    "pressure_command", "sensor_msgs/msg/FluidPressure", _LOOP_QOS, "pm_ilc_controller",
+    "one per state sample", "Pa (absolute)",
+    "commanded pressure P = P0 + u; header.stamp = the stamp of the state it answers")
+CLOCK = TopicSpec(
+    "/clock", "rosgraph_msgs/msg/Clock", QosSpec("reliable", "volatile", "keep_last", 1),
+    "pm_sim (lockstep only)", "sample rate", "s",
+    "simulated time; in lockstep the other nodes run with use_sim_time")
+SIM_STATUS = TopicSpec(
+    "sim_status", "diagnostic_msgs/msg/DiagnosticArray", _LOOP_QOS, "plant (pm_sim or driver)",
+    "1 Hz", "counts",
+    "clock mode, samples published, late and missing commands (realtime), etc.")
+REFERENCE_TRAJECTORY = TopicSpec(
+    "reference_trajectory", "trajectory_msgs/msg/JointTrajectory", _LATCHED_QOS,
+    "pm_reference", "once (latched)", "m, m/s, m/s^2, s",
+    "lead-in (time_from_start < 0) and one period (0 <= time_from_start < T) of "
+    "(x1r, x2r, x2r_dot) as positions/velocities/accelerations; header.stamp = t0, the "
+    "start of learning iteration 1")
+REFERENCE = TopicSpec(
+    "reference", "trajectory_msgs/msg/JointTrajectory", _LOOP_QOS, "pm_reference",
+    "one per state sample", "m, m/s, m/s^2, s",
+    "the reference sample for each state sample (one point, same stamp); time_from_start "
+    "= time since t0 (negative during the lead-in): iteration = floor(tfs / T) + 1")
+CONTROLLER_STATE = TopicSpec(
+    "controller_state", "sensor_msgs/msg/JointState", _LOOP_QOS, "pm_ilc_controller",
+    "one per state sample", "see CONTROLLER_STATE_FIELDS",
+    "labelled law internals: name[i] labels position[i] (a stamped, labelled vector)")
+ITERATION_SUMMARY = TopicSpec(
+    "iteration_summary", "diagnostic_msgs/msg/DiagnosticArray",
+    QosSpec("reliable", "transient_local", "keep_last", 10), "pm_ilc_controller",
+    "per iteration", "SI (see metrics.COLUMNS)",
+    "RMS and max errors, barrier and constraint margins of each finished iteration")
+
+TOPICS: tuple[TopicSpec, ...] = (STATE, PRESSURE, PRESSURE_COMMAND, CLOCK, SIM_STATUS,
+                                 REFERENCE_TRAJECTORY, REFERENCE, CONTROLLER_STATE,
+                                 ITERATION_SUMMARY)
+#: The per-sample topics of the loop (one message per state sample each).
+LOOP_TOPICS: tuple[TopicSpec, ...] = (STATE, PRESSURE, PRESSURE_COMMAND, REFERENCE,
+                                      CONTROLLER_STATE)
+
+#: ``controller_state`` labels, in order: (label, unit, meaning).
+CONTROLLER_STATE_FIELDS: tuple[tuple[str, str, str], ...] = (
+    ("iteration", "", "learning iteration (0 = alignment lead-in)"),
+    ("sample", "", "phase index k within the period (lead-in: index into the lead-in)"),
+    ("u_kpa", "kPa", "u = u_ilc + u_r = P - P0, (4)"),
+    ("u_ilc_kpa", "kPa", "learning part u_ilc, (5)"),
+    ("u_r_kpa", "kPa", "robust part u_r, (4)"),
+    ("e1_m", "m", "e1 = x1 - x1r"),
+    ("e2_m_per_s", "m/s", "e2 = x2 - x2r"),
+    ("gamma2_m_per_s", "m/s", "gamma2 = x2 - sigma"),
+    ("sigma_m_per_s", "m/s", "stabilizing function sigma"),
+    ("theta_hat_1_per_s2", "1/s^2", "theta_hat_1, estimate of -K, (6)"),
+    ("theta_hat_2_per_s", "1/s", "theta_hat_2, estimate of -B, (6)"),
+    ("margin_e1", "", "1 - |e1|/kb1 (> 0 inside the barrier)"),
+    ("margin_gamma2", "", "1 - |gamma2|/kb2 (> 0 inside the barrier)"),
+    ("barrier_reached", "", "1 if this sample is at or past a barrier"),
+)
+
+
+def sample_period_ns(sample_rate: float) -> int:
+    """dt in integer nanoseconds, refusing a rate that does not divide a second evenly."""
+    dt_ns = NANOSECONDS_PER_SECOND / sample_rate
+    if abs(dt_ns - round(dt_ns)) > 1e-6:
+        raise ValueError(f"sample_rate = {sample_rate} Hz gives dt = {dt_ns} ns; stamps need "
+                         "a whole number of nanoseconds per sample")
+    return int(round(dt_ns))
+
+
+def command_to_pressure(u_kpa: float, nominal_pressure_kpa: float) -> float:
+    """Absolute pressure in Pa for the law's u = P - P0 in kPa."""
+    return (nominal_pressure_kpa + u_kpa) * PA_PER_KPA
+
+
+def pressure_to_command(pressure_pa: float, nominal_pressure_kpa: float) -> float:
+    """u = P - P0 in kPa for an absolute pressure in Pa."""
+    return pressure_pa / PA_PER_KPA - nominal_pressure_kpa

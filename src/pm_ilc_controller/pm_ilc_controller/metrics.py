@@ -1,0 +1,136 @@
+"""Per-iteration summary of a trial: the table the offline run and the analysis print.
+
+Computed from per-sample signals alone (``x1, x2, e1, e2, gamma2, u``), so the
+same function serves the offline simulation and recorded bags.
+"""
+
+from __future__ import annotations
+
+import csv
+import io
+import math
+from dataclasses import dataclass
+from typing import Any, Iterable, Mapping, Sequence
+
+import numpy as np
+
+__all__ = ["Limits", "COLUMNS", "iteration_metrics", "trial_table", "format_table",
+           "write_csv"]
+
+
+@dataclass(frozen=True)
+class Limits:
+    """Barriers (kb1, kb2) and constraints (ks1, ks2) the margins are measured against."""
+
+    kb1: float
+    kb2: float
+    ks1: float
+    ks2: float
+
+
+#: (column, header in printed table, unit, description)
+COLUMNS: tuple[tuple[str, str, str, str], ...] = (
+    ("iteration", "iter", "", "learning iteration (1-based)"),
+    ("rms_e1", "rms e1", "m", "RMS of e1 = x1 - x1r over the period"),
+    ("max_e1", "max|e1|", "m", "max |e1|"),
+    ("rms_e2", "rms e2", "m/s", "RMS of e2 = x2 - x2r"),
+    ("max_e2", "max|e2|", "m/s", "max |e2|"),
+    ("rms_gamma2", "rms g2", "m/s", "RMS of gamma2 = x2 - sigma"),
+    ("max_gamma2", "max|g2|", "m/s", "max |gamma2|"),
+    ("max_x1", "max|x1|", "m", "max |x1|"),
+    ("max_x2", "max|x2|", "m/s", "max |x2|"),
+    ("max_u", "max|u|", "kPa", "max |u|, u = P - P0"),
+    ("margin_kb1", "kb1-|e1|", "m", "smallest barrier margin kb1 - |e1|"),
+    ("margin_kb2", "kb2-|g2|", "m/s", "smallest barrier margin kb2 - |gamma2|"),
+    ("margin_ks1", "ks1-|x1|", "m", "smallest constraint margin ks1 - |x1|"),
+    ("margin_ks2", "ks2-|x2|", "m/s", "smallest constraint margin ks2 - |x2|"),
+)
+
+
+def _rms(a: np.ndarray) -> np.ndarray:
+    return np.sqrt(np.mean(np.square(a), axis=0))
+
+
+def _max_abs(a: np.ndarray) -> np.ndarray:
+    return np.max(np.abs(a), axis=0)
+
+
+def iteration_metrics(signals: Mapping[str, Any], limits: Limits,
+                      iteration: int) -> dict[str, Any]:
+    """The table row of one iteration; each signal has shape (N,) or (N, S)."""
+    e1 = np.asarray(signals["e1"], dtype=float)
+    e2 = np.asarray(signals["e2"], dtype=float)
+    g2 = np.asarray(signals["gamma2"], dtype=float)
+    x1 = np.asarray(signals["x1"], dtype=float)
+    x2 = np.asarray(signals["x2"], dtype=float)
+    u = np.asarray(signals["u"], dtype=float)
+    row: dict[str, Any] = {
+        "iteration": iteration,
+        "rms_e1": _rms(e1), "max_e1": _max_abs(e1),
+        "rms_e2": _rms(e2), "max_e2": _max_abs(e2),
+        "rms_gamma2": _rms(g2), "max_gamma2": _max_abs(g2),
+        "max_x1": _max_abs(x1), "max_x2": _max_abs(x2), "max_u": _max_abs(u),
+    }
+    row["margin_kb1"] = limits.kb1 - row["max_e1"]
+    row["margin_kb2"] = limits.kb2 - row["max_gamma2"]
+    row["margin_ks1"] = limits.ks1 - row["max_x1"]
+    row["margin_ks2"] = limits.ks2 - row["max_x2"]
+    if e1.ndim == 1:
+        row = {k: (float(v) if k != "iteration" else int(v)) for k, v in row.items()}
+    return row
+
+
+def trial_table(signals: Mapping[str, np.ndarray], limits: Limits,
+                first_iteration: int = 1) -> list[dict[str, Any]]:
+    """Rows for every iteration; ``signals[name]`` has shape (iterations, N[, S])."""
+    count = int(np.asarray(signals["e1"]).shape[0])
+    return [iteration_metrics({k: np.asarray(v)[i] for k, v in signals.items()}, limits,
+                              first_iteration + i) for i in range(count)]
+
+
+def _fmt(value: Any) -> str:
+    if isinstance(value, (int, np.integer)):
+        return str(int(value))
+    v = float(value)
+    if math.isnan(v):
+        return "nan"
+    return f"{v:.3e}"
+
+
+def format_table(rows: Sequence[Mapping[str, Any]], title: str = "",
+                 columns: Iterable[str] | None = None) -> str:
+    """Fixed-width text table with units in the header."""
+    wanted = list(columns) if columns is not None else [c[0] for c in COLUMNS]
+    meta = {c[0]: c for c in COLUMNS}
+    headers = [meta[c][1] for c in wanted]
+    units = [f"[{meta[c][2]}]" if meta[c][2] else "" for c in wanted]
+    body = [[_fmt(r[c]) for c in wanted] for r in rows]
+    widths = [max(len(h), len(u), *(len(b[i]) for b in body)) if body else max(len(h), len(u))
+              for i, (h, u) in enumerate(zip(headers, units))]
+    lines = []
+    if title:
+        lines.append(title)
+    lines.append("  ".join(h.rjust(w) for h, w in zip(headers, widths)))
+    lines.append("  ".join(u.rjust(w) for u, w in zip(units, widths)))
+    lines.extend("  ".join(v.rjust(w) for v, w in zip(b, widths)) for b in body)
+    return "\n".join(lines)
+
+
+def write_csv(rows: Sequence[Mapping[str, Any]], path: Any = None,
+              extra: Mapping[str, Any] | None = None) -> str:
+    """CSV with a header of ``column_unit`` names; returns the text, writes it if ``path``."""
+    names = [c[0] for c in COLUMNS]
+    header = [f"{c[0]}_{c[2].replace('/', 'p')}" if c[2] else c[0] for c in COLUMNS]
+    extra = dict(extra or {})
+    buf = io.StringIO()
+    writer = csv.writer(buf, lineterminator="\n")
+    writer.writerow(list(extra) + header)
+    for r in rows:
+        writer.writerow(list(extra.values()) + [r[n] if n == "iteration" else repr(float(r[n]))
+                                                for n in names])
+    text = buf.getvalue()
+    if path is not None:
+        from pathlib import Path
+        Path(path).parent.mkdir(parents=True, exist_ok=True)
+        Path(path).write_text(text)
+    return text
