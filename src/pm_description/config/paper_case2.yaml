@@ -72,4 +72,4 @@ pm_ilc_controller:
       u_ilc_bound: 30.0        # kPa, >= sup|u_r(t)| = 10.8 kPa along the reference
       theta_bound: [10.0, 1.0] # >= sup|K(t)| = 5.80, sup|B(t)| = 0.792
     barrier:
-      clamp_ratio: 0.99
+      clamp_ratio: 0.97       # <= 0.977 keeps the sampled learning step from overshooting

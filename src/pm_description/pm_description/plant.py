@@ -91,12 +91,13 @@ class BenchmarkParameters:
         return self.stiffness_switch_pressure_kpa - self.nominal_pressure_kpa
 
     def sup_stiffness(self) -> float:
-        return max(self.stiffness_low_pressure_mean + abs(self.stiffness_low_pressure_amplitude),
-                   self.stiffness_high_pressure_mean + abs(self.stiffness_high_pressure_amplitude))
+        return max(abs(self.stiffness_low_pressure_mean) + abs(self.stiffness_low_pressure_amplitude),
+                   abs(self.stiffness_high_pressure_mean)
+                   + abs(self.stiffness_high_pressure_amplitude))
 
     def sup_damping(self) -> float:
-        return max(self.damping_inflation_mean + abs(self.damping_inflation_amplitude),
-                   self.damping_deflation_mean + abs(self.damping_deflation_amplitude))
+        return max(abs(self.damping_inflation_mean) + abs(self.damping_inflation_amplitude),
+                   abs(self.damping_deflation_mean) + abs(self.damping_deflation_amplitude))
 
 
 @dataclass(frozen=True)
@@ -226,8 +227,9 @@ class Plant(Protocol):
     def is_high_pressure(self, u: Any, ops: Ops) -> Any:
         """True where the held command puts P above the K switch pressure."""
 
-    def gain(self, x1: Any, x2: Any) -> Any:
-        """The input gain g(x) of (3) (for bounds and checks; not used to simulate)."""
+    def gain(self, x1: Any, x2: Any, inflating: bool = True) -> Any:
+        """The input gain g(x) of (3) on an inflation branch (for bounds and checks;
+        not used to simulate)."""
 
 
 def _friction_acceleration(friction: Friction, x2: Any, ops: Ops) -> Any:
@@ -255,9 +257,12 @@ class BenchmarkPlant:
         return damping, stiffness
 
     def is_high_pressure(self, u: Any, ops: Ops) -> Any:
-        return u > self.params.stiffness_switch_u
+        # Compared in absolute pressure: 338.536 + (-8.536) is exactly 330.0, while
+        # u > 330 - 338.536 (= -8.536000000000001) would misplace P = 330 kPa.
+        p = self.params
+        return p.nominal_pressure_kpa + u > p.stiffness_switch_pressure_kpa
 
-    def gain(self, x1: Any, x2: Any) -> Any:
+    def gain(self, x1: Any, x2: Any, inflating: bool = True) -> Any:
         p = self.params
         return p.a * x2 + p.b * x1 + p.c
 
@@ -287,8 +292,8 @@ class PhysicalPlant:
         p = self.params
         return p.nominal_pressure + u * PA_PER_KPA > p.stiffness_switch_pressure
 
-    def gain(self, x1: Any, x2: Any) -> Any:
-        n = self.params.normalized()
+    def gain(self, x1: Any, x2: Any, inflating: bool = True) -> Any:
+        n = self.params.normalized(inflating)
         return n.a * x2 + n.b * x1 + n.c
 
     def accelerations(self, t: Any, x1: Any, x2: Any, u: Any, inflating: Any,

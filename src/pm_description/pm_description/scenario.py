@@ -32,6 +32,7 @@ from __future__ import annotations
 
 import difflib
 import math
+import re
 import sys
 from dataclasses import dataclass, field, fields, replace
 from pathlib import Path
@@ -111,7 +112,7 @@ class ControllerSettings:
     theta_bound: tuple[float, float] = (10.0, 1.0)
     switching: str = "sign"
     boundary_layer_width: float = 0.0006
-    barrier_clamp_ratio: float = 0.99
+    barrier_clamp_ratio: float = 0.97
 
 
 _CONTROLLER_PARAMS: tuple[tuple[str, str, str, str], ...] = (
@@ -408,12 +409,30 @@ class Scenario:
         return yaml.safe_dump(doc, sort_keys=False, default_flow_style=False)
 
 
+class _RosParamsLoader(yaml.SafeLoader):
+    """PyYAML's safe loader, but reading floats as ROS 2's rcl_yaml_param_parser does.
+
+    YAML 1.1 (PyYAML) reads ``1e-6`` and ``1.0e3`` as strings; rcl reads them as
+    doubles (strtol, then strtod).  Ints stay ints, as in rcl.
+    """
+
+
+_RosParamsLoader.add_implicit_resolver(
+    "tag:yaml.org,2002:float",
+    re.compile(r"""^(?:[-+]?[0-9][0-9_]*\.[0-9_]*(?:[eE][-+]?[0-9]+)?
+                |[-+]?[0-9][0-9_]*[eE][-+]?[0-9]+
+                |[-+]?\.[0-9_]+(?:[eE][-+]?[0-9]+)?
+                |[-+]?\.(?:inf|Inf|INF)
+                |\.(?:nan|NaN|NAN))$""", re.X),
+    list("-+0123456789."))
+
+
 def parse_scenario(text: str, source_path: Path | None = None,
                    extra_sections: Iterable[str] = ()) -> Scenario:
     """Parse and type-check a scenario YAML; unknown names are refused."""
     where = f"{source_path}: " if source_path else ""
     try:
-        doc = yaml.safe_load(text)
+        doc = yaml.load(text, Loader=_RosParamsLoader)  # noqa: S506 - a SafeLoader subclass
     except yaml.YAMLError as exc:
         raise ScenarioError(f"{where}not valid YAML: {exc}") from None
     if not isinstance(doc, Mapping):

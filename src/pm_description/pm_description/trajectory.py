@@ -7,10 +7,11 @@ check Property 1 (spatially closed: ``x_r(0) = x_r(T)``).
 The lead-in (READING_NOTES item 6): the barrier of (8) needs
 ``|e1(0)| < kb1`` and ``|gamma2(0)| < kb2`` at the first learning sample, and a
 muscle at rest at ``x = 0`` violates that against ``0.015 sin(2 pi t)``
-(``x2r(0) = 0.03 pi``).  :func:`lead_in` builds a quintic from the rest state
-to ``(x1r(0), x2r(0), x2r_dot(0))``; tracking it with learning frozen brings
-the plant onto the orbit with ``e = 0`` at its start, so the barrier holds
-from the very first sample.
+(``x2r(0) = 0.03 pi``).  :func:`plan_lead_in` plans a path that starts at the
+measured state (so ``e = 0`` and ``gamma2 = 0`` at its first sample and the
+barrier holds from there on) and joins the orbit before learning iteration 1,
+which then starts at phase 0 with whatever small error tracking the lead-in
+left (about half the barrier in the paper's cases).
 """
 
 from __future__ import annotations
@@ -228,11 +229,12 @@ def plan_lead_in(reference: PeriodicReference, position: float, velocity: float,
     """The lead-in from a measured state onto the orbit, or None if the state is on it.
 
     "On the orbit" means within the tolerances of ``(x1r(0), x2r(0))``.
-    Otherwise the lead-in is a quintic of ``duration`` seconds to the orbit's
-    slowest sample ``k*`` (smallest ``|x2r|``, nearest in position on a tie;
-    for the sinusoid, its peak), followed by the orbit itself from ``k*`` to
-    the end of the period: learning iteration 1 then starts at phase 0 on the
-    orbit.  Entering at the slowest point keeps the quintic from overshooting
+    Otherwise the lead-in is a quintic of at least ``duration`` seconds to the
+    orbit's slowest sample ``k*`` (smallest ``|x2r|``, nearest in position on a
+    tie; for the sinusoid, its peak), followed by the orbit itself from ``k*``
+    to the end of the period: learning iteration 1 then starts at phase 0 on
+    the orbit.  The quintic is lengthened so that the whole lead-in is a whole
+    number of periods (1.25 s + 0.75 s for the paper's sinusoid and 1 s).  Entering at the slowest point keeps the quintic from overshooting
     (a quintic from rest straight to ``x2r(0) = 0.03 pi`` must swing 37 mm
     the other way first).  The offline run and the reference node both plan
     with this function, so they run the same lead-in.
@@ -251,9 +253,18 @@ def plan_lead_in(reference: PeriodicReference, position: float, velocity: float,
     entry = int(slowest[np.argmin(np.abs(reference.x1[slowest] - position))])
     target = (float(reference.x1[entry]), float(reference.x2[entry]),
               float(reference.x2_dot[entry]))
-    approach = lead_in(position, velocity, target, duration, sample_rate)
+    # Stretch the quintic so the whole lead-in spans whole periods: learning then
+    # starts at a time that is a multiple of T, and a plant whose parameters vary
+    # with the period (Fig. 2's B(t), K(t)) is in the paper's phase at t = 0 of
+    # every iteration.
+    n = reference.samples
+    tail = n - entry
+    approach_samples = samples_per_period(duration, sample_rate)
+    approach_samples += (-(approach_samples + tail)) % n
+    approach = lead_in(position, velocity, target, approach_samples / sample_rate, sample_rate)
     x1 = np.concatenate([approach.x1, reference.x1[entry:]])
     x2 = np.concatenate([approach.x2, reference.x2[entry:]])
     acc = np.concatenate([approach.x2_dot, reference.x2_dot[entry:]])
     return PeriodicReference(x1, x2, acc, len(x1) / sample_rate, start,
-                             description=f"lead-in {duration:g} s + orbit from k = {entry}")
+                             description=f"lead-in: {approach_samples / sample_rate:g} s quintic"
+                                         f" + orbit from k = {entry}")

@@ -137,7 +137,11 @@ class LearningBuffers:
         if not path.is_file():
             raise BufferFileError(f"learning-buffer file '{path}' does not exist")
         try:
-            with np.load(path, allow_pickle=False) as data:
+            loaded = np.load(path, allow_pickle=False)
+            if not isinstance(loaded, np.lib.npyio.NpzFile):
+                raise BufferFileError(f"'{path}' is a single .npy array, not a learning-buffer "
+                                      "(.npz) file")
+            with loaded as data:
                 names = set(data.files)
                 missing = {"u_ilc", "theta_hat", "scenario_yaml", "meta"} - names
                 if missing:
@@ -147,15 +151,20 @@ class LearningBuffers:
                 u = data["u_ilc"]
                 th = data["theta_hat"]
                 scenario_yaml = bytes(data["scenario_yaml"]).decode()
-        except (zipfile.BadZipFile, OSError, ValueError, EOFError) as exc:
+        except (zipfile.BadZipFile, OSError, ValueError, EOFError, NotImplementedError,
+                RuntimeError, KeyError, UnicodeDecodeError, TypeError) as exc:
             if isinstance(exc, BufferFileError):
                 raise
             raise BufferFileError(f"'{path}' is not a readable learning-buffer file: {exc}") \
                 from None
-        if meta.get("format_version") != FORMAT_VERSION:
-            raise BufferFileError(f"'{path}' has format_version {meta.get('format_version')!r};"
+        if not isinstance(meta, dict) or meta.get("format_version") != FORMAT_VERSION:
+            version = meta.get("format_version") if isinstance(meta, dict) else None
+            raise BufferFileError(f"'{path}' has format_version {version!r};"
                                   f" this version reads {FORMAT_VERSION}")
-        buffers = cls(u, th, int(meta["iteration"]), scenario_yaml)
+        iteration = meta.get("iteration")
+        if not isinstance(iteration, int):
+            raise BufferFileError(f"'{path}' has iteration {iteration!r} in its metadata: corrupt")
+        buffers = cls(u, th, iteration, scenario_yaml)
         if buffers._digest() != meta.get("sha256"):
             raise BufferFileError(f"'{path}' fails its SHA-256 check: the file is corrupt")
         if expected_samples is not None and buffers.samples != expected_samples:

@@ -35,7 +35,7 @@ Notation follows the paper; equation numbers are the paper's.
 Sampled at 1 kHz a sample can land on or past a barrier, where ``cos^2`` is 0
 and then grows again (READING_NOTES item 7).  Inside the barrier terms the
 ratios ``|e1|/kb1`` and ``|gamma2|/kb2`` are clamped to
-``barrier_clamp_ratio`` (0.99 by default): every ``1/cos^2`` stays finite and
+``barrier_clamp_ratio`` (0.97 by default): every ``1/cos^2`` stays finite and
 every term keeps the sign it has inside the barrier.  The sample is reported
 (``barrier_reached``, the margins go <= 0) and never yields NaN.  Acting on it
 -- a safe pressure, a latched fault -- is the caller's business.
@@ -102,7 +102,7 @@ class LawSample:
 
     __slots__ = ("u", "u_ilc", "u_r", "e1", "e2", "sigma", "sigma_dot", "gamma2",
                  "theta_hat_1", "theta_hat_2", "margin_e1", "margin_gamma2",
-                 "barrier_reached")
+                 "barrier_reached", "barrier_clamped")
 
     def __init__(self) -> None:
         self.u: Any = 0.0
@@ -120,6 +120,9 @@ class LawSample:
         self.margin_gamma2: Any = 1.0
         #: True where the sample is at or past a barrier (a margin <= 0).
         self.barrier_reached: Any = False
+        #: True where a ratio reached ``barrier_clamp_ratio``: the barrier terms
+        #: were evaluated at the clamp, not at the sample's own value.
+        self.barrier_clamped: Any = False
 
     def as_dict(self) -> dict[str, Any]:
         return {name: getattr(self, name) for name in self.__slots__}
@@ -254,6 +257,8 @@ class BlfIlcLaw:
     # -- the law ----------------------------------------------------------
     def step(self, k: int, x1: Any, x2: Any, x1r: Any, x2r: Any, x2r_dot: Any) -> LawSample:
         """Control (4) and learning (5)-(6) for sample ``k`` of the current iteration."""
+        if not self.in_iteration:
+            raise RuntimeError("step() outside an iteration: call start_iteration() first")
         if k != self._visited:
             raise IndexError(f"sample k = {k} stepped out of order: expected k = {self._visited} "
                              f"of {self.samples}")
@@ -265,6 +270,29 @@ class BlfIlcLaw:
         self._current_th2[k] = out.theta_hat_2
         self._visited = k + 1
         return out
+
+    def hold_until(self, k: int) -> int:
+        """Samples ``visited .. k-1`` of this iteration were never measured: keep
+        ``proj(u_ilc_{i-1})`` and ``proj(theta_hat_{i-1})`` for them (nothing is
+        learned there).  Returns how many samples were held."""
+        if not self.in_iteration:
+            raise RuntimeError("hold_until() outside an iteration")
+        if not self._visited <= k <= self.samples:
+            raise IndexError(f"hold_until({k}) with {self._visited} samples visited of "
+                             f"{self.samples}")
+        clip = self._ops.clip
+        held = k - self._visited
+        for j in range(self._visited, k):
+            self._current_u[j] = clip(self._prev_u[j], -self._u_bar, self._u_bar)
+            self._current_th1[j] = clip(self._prev_th1[j], -self._th_bar_1, self._th_bar_1)
+            self._current_th2[j] = clip(self._prev_th2[j], -self._th_bar_2, self._th_bar_2)
+        self._visited = k
+        return held
+
+    @property
+    def visited(self) -> int:
+        """Samples of the current iteration stepped or held so far."""
+        return self._visited
 
     def alignment_step(self, x1: Any, x2: Any, x1r: Any, x2r: Any, x2r_dot: Any) -> LawSample:
         """Law (4)-(6) from zero learned terms, storing nothing.
@@ -303,7 +331,8 @@ class BlfIlcLaw:
                                                      0.0))
         gamma2 = x2 - sigma
         r2_sq = (gamma2 / kb2) * (gamma2 / kb2)
-        r2c_sq = where(r2_sq < clamp_sq, r2_sq, clamp_sq)
+        inside2 = r2_sq < clamp_sq
+        r2c_sq = where(inside2, r2_sq, clamp_sq)
         c2 = cos(HALF_PI * r2c_sq)
         c2 = c2 * c2
         gain = gamma2 / c2  # gamma2 / cos^2(phi2), the learning direction of (5)-(6)
@@ -341,6 +370,8 @@ class BlfIlcLaw:
         out.margin_e1 = margin1
         out.margin_gamma2 = margin2
         out.barrier_reached = (margin1 <= 0.0) | (margin2 <= 0.0)
+        out.barrier_clamped = ~(inside1 & inside2) if self._ops is ARRAY else \
+            not (inside1 and inside2)
         return out
 
 
@@ -401,7 +432,7 @@ def _desired_input_on_branch(plant: BenchmarkPlant | PhysicalPlant, reference: P
     unforced = plant.accelerations(t, reference.x1, reference.x2, zero,
                                    np.full(t.shape, inflating), np.full(t.shape, high_pressure),
                                    ARRAY)
-    return (reference.x2_dot - unforced) / plant.gain(reference.x1, reference.x2)
+    return (reference.x2_dot - unforced) / plant.gain(reference.x1, reference.x2, inflating)
 
 
 def desired_input(plant: BenchmarkPlant | PhysicalPlant, reference: PeriodicReference) -> np.ndarray:
@@ -441,15 +472,19 @@ def suggest_bounds(plant: BenchmarkPlant | PhysicalPlant, reference: PeriodicRef
     ``theta_bar_j >= sup |theta_j|`` (Section III-A).
     """
     if isinstance(plant, BenchmarkPlant):
-        a, b, c = plant.params.a, plant.params.b, plant.params.c
+        branches = [(plant.params.a, plant.params.b, plant.params.c)]
         sup_k, sup_b = plant.params.sup_stiffness(), plant.params.sup_damping()
-    else:
+    else:  # a = -B1/M differs between inflation and deflation: take the worse branch
         n_in, n_de = plant.params.normalized(True), plant.params.normalized(False)
-        a, b, c = n_in.a, n_in.b, n_in.c
+        branches = [(n.a, n.b, n.c) for n in (n_in, n_de)]
         sup_k, sup_b = abs(n_in.K), max(abs(n_in.B), abs(n_de.B))
+    g_inf = min(c - abs(a) * velocity_limit - abs(b) * position_limit for a, b, c in branches)
+    g_sup = max(c + abs(a) * velocity_limit + abs(b) * position_limit for a, b, c in branches)
+    alpha = max(math.hypot(a, b) for a, b, _ in branches)
     return {
-        "g_min_at_most": c - abs(a) * velocity_limit - abs(b) * position_limit,
-        "alpha_at_least": math.hypot(a, b),
+        "g_min_at_most": g_inf,
+        "g_sup": g_sup,
+        "alpha_at_least": alpha,
         "beta_at_least": plant.friction.lipschitz_bound(),
         "u_ilc_bound_at_least": float(np.max(desired_input(plant, reference))),
         "theta_bound_stiffness_at_least": sup_k,
@@ -457,10 +492,26 @@ def suggest_bounds(plant: BenchmarkPlant | PhysicalPlant, reference: PeriodicRef
     }
 
 
+def max_stable_clamp_ratio(sample_period: float, gain: Any, p: Any) -> Any:
+    """Largest ``barrier.clamp_ratio`` for which the clamped learning step does not overshoot.
+
+    Where ``|gamma2|/kb2`` is clamped at ``rho``, the current-iteration term of (5)
+    is linear in gamma2 with slope ``p / cos^2(pi rho^2 / 2)``; one sample of it
+    changes gamma2 by about ``-dt g p / cos^2(...)`` times itself.  That stays
+    below 1 (no overshoot, let alone the divergence past 2) for
+    ``rho <= sqrt((2/pi) arccos(sqrt(dt g p)))``.
+    """
+    step = np.asarray(sample_period * gain * p, dtype=float)
+    with np.errstate(invalid="ignore"):
+        ratio = np.sqrt(np.arccos(np.sqrt(np.minimum(step, 1.0))) / HALF_PI)
+    return ratio
+
+
 def check_preconditions(settings: ControllerSettings, reference: PeriodicReference,
                         position_limit: float, velocity_limit: float,
                         plant: BenchmarkPlant | PhysicalPlant | None = None,
-                        initial_state: tuple[float, float] | None = None) -> None:
+                        initial_state: tuple[float, float] | None = None,
+                        sample_period: float | None = None) -> None:
     """Refuse a scenario that breaks Remark 2 or another precondition of Theorem 1.
 
     Checks, each reported with its numbers:
@@ -470,7 +521,10 @@ def check_preconditions(settings: ControllerSettings, reference: PeriodicReferen
     * with the plant known: ``g_min <= inf g``, ``alpha``, ``beta`` at least
       the Lipschitz bounds, ``u_bar >= sup|u_r|``, ``theta_bar >= sup|theta|``;
     * with the initial state known: ``|e1(0)| < kb1`` and ``|gamma2(0)| < kb2``
-      (the barrier's domain, (8) and (19)).
+      (the barrier's domain, (8) and (19));
+    * with the sample period known: ``barrier.clamp_ratio`` at most
+      :func:`max_stable_clamp_ratio` (the sampled law near the barrier,
+      READING_NOTES item 7), using ``sup g`` of the plant if known, else g_min.
 
     ``settings`` may hold arrays (a sweep); the first failing set is named.
     """
@@ -523,6 +577,22 @@ def check_preconditions(settings: ControllerSettings, reference: PeriodicReferen
                 shown = np.atleast_1d(arr)[i] if arr.size > 1 else float(arr)
                 problems.append(f"{name} = {shown:.6g}{_positions(~np.atleast_1d(good))} must "
                                 f"be {op} {limit:.6g}, {why}")
+    if sample_period is not None:
+        gain = (suggest_bounds(plant, reference, position_limit, velocity_limit)["g_sup"]
+                if plant is not None else settings.g_min)
+        limit = max_stable_clamp_ratio(sample_period, gain, settings.p)
+        clamp = np.asarray(settings.barrier_clamp_ratio, dtype=float)
+        bad = ~(clamp <= limit)
+        if np.any(bad):
+            i = int(np.flatnonzero(np.atleast_1d(bad))[0])
+            pick = (lambda v: np.atleast_1d(v)[i] if np.size(v) > 1 else float(v))
+            step = sample_period * pick(gain) * pick(settings.p) / np.cos(
+                HALF_PI * pick(clamp) ** 2) ** 2
+            problems.append(
+                f"barrier.clamp_ratio = {pick(clamp):.6g}{_positions(bad)} makes the clamped "
+                f"learning step dt g p / cos^2(pi rho^2 / 2) = {step:.3g}, which must be < 1 "
+                f"at dt = {sample_period:g} s (else the sampled law overshoots near the barrier, "
+                f"READING_NOTES item 7); use clamp_ratio <= {pick(limit):.4f} for these gains")
     if initial_state is not None:
         x1, x2 = initial_state
         e1 = x1 - float(reference.x1[0])

@@ -27,7 +27,8 @@ __all__ = ["TrialRecord", "simulate", "RECORDED_SIGNALS"]
 #: Signals recorded at every sample, each an array (iterations, N) [+ batch].
 RECORDED_SIGNALS = ("x1", "x2", "x1r", "x2r", "u", "u_ilc", "u_r", "e1", "e2", "gamma2",
                     "sigma", "theta_hat_1", "theta_hat_2", "margin_e1", "margin_gamma2",
-                    "barrier_reached")
+                    "barrier_reached", "barrier_clamped")
+_BOOLEAN_SIGNALS = ("barrier_reached", "barrier_clamped")
 
 
 @dataclass
@@ -93,7 +94,8 @@ def simulate(scenario: Scenario, iterations: int, settings: ControllerSettings |
     if check:
         check_preconditions(settings, reference, scenario.position_limit,
                             scenario.velocity_limit, plant,
-                            initial_state=None if lead is not None else (x1_0, x2_0))
+                            initial_state=None if lead is not None else (x1_0, x2_0),
+                            sample_period=reference.dt)
     n = reference.samples
     law = BlfIlcLaw(settings, n, batch_shape, initial_buffers=initial_buffers)
     if batch_shape:
@@ -130,13 +132,13 @@ def simulate(scenario: Scenario, iterations: int, settings: ControllerSettings |
     lead_store: dict[str, np.ndarray] = {}
     if lead is not None:
         m = lead.samples
-        lead_store = {name: np.zeros((1, m) + batch_shape, dtype=bool if name ==
-                                     "barrier_reached" else float) for name in RECORDED_SIGNALS}
+        lead_store = {name: np.zeros((1, m) + batch_shape, dtype=bool if name in
+                                     _BOOLEAN_SIGNALS else float) for name in RECORDED_SIGNALS}
         run_phase(lead.x1, lead.x2, lead.x2_dot, False, lead_store, 0)
         lead_store = {k: v[0] for k, v in lead_store.items()}
 
     signals = {name: np.zeros((iterations, n) + batch_shape,
-                              dtype=bool if name == "barrier_reached" else float)
+                              dtype=bool if name in _BOOLEAN_SIGNALS else float)
                for name in RECORDED_SIGNALS}
     for i in range(iterations):
         law.start_iteration()
