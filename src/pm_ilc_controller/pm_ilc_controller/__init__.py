@@ -1,0 +1,1 @@
+"""Robust BLF-ILC controller of a pneumatic muscle: pure law, buffers, offline run, ROS 2 node."""

@@ -1,0 +1,1 @@
+"""ROS 2 node that simulates the pneumatic-muscle plant of pm_description."""
