@@ -45,7 +45,7 @@ __all__ = [
     "SIM_STATUS", "REFERENCE_TRAJECTORY", "REFERENCE", "CONTROLLER_STATE",
     "ITERATION_SUMMARY", "TOPICS", "CONTROLLER_STATE_FIELDS", "NANOSECONDS_PER_SECOND",
     "PA_PER_KPA", "command_to_pressure", "pressure_to_command", "sample_period_ns",
-    "PRESSURE_FRAME", "LOOP_TOPICS",
+    "PRESSURE_FRAME", "LOOP_TOPICS", "LOOP_HISTORY_DEPTH", "LOOP_CONSUMER_QOS", "markdown",
 ]
 
 NANOSECONDS_PER_SECOND = 1_000_000_000
@@ -74,7 +74,16 @@ class TopicSpec:
     description: str
 
 
-_LOOP_QOS = QosSpec("reliable", "volatile", "keep_last", 10)
+# Reliable with a 1 s history: a reliable KEEP_LAST writer overwrites samples a
+# slow reader (the recorder, a loaded machine) has not acknowledged yet, so the
+# depth is what a reader may lag before anything is lost.
+LOOP_HISTORY_DEPTH = 1000
+_LOOP_QOS = QosSpec("reliable", "volatile", "keep_last", LOOP_HISTORY_DEPTH)
+#: What the loop's own consumers subscribe with (the controller's joint_states, the
+#: plant's pressure_command): only the newest sample, so a consumer that falls
+#: behind answers the present instead of working through a queue of stale
+#: samples.  In lockstep one sample is in flight, so nothing is dropped.
+LOOP_CONSUMER_QOS = QosSpec("reliable", "volatile", "keep_last", 1)
 _LATCHED_QOS = QosSpec("reliable", "transient_local", "keep_last", 1)
 
 STATE = TopicSpec(
@@ -93,9 +102,11 @@ PRESSURE_COMMAND = TopicSpec(
 CLOCK = TopicSpec(
     "/clock", "rosgraph_msgs/msg/Clock", QosSpec("reliable", "volatile", "keep_last", 1),
     "pm_sim (lockstep only)", "sample rate", "s",
-    "simulated time; in lockstep the other nodes run with use_sim_time")
+    "simulated time, for tools that run on sim time; the stack's own nodes run on the "
+    "sample stamps and need no use_sim_time")
 SIM_STATUS = TopicSpec(
-    "sim_status", "diagnostic_msgs/msg/DiagnosticArray", _LOOP_QOS, "plant (pm_sim or driver)",
+    "sim_status", "diagnostic_msgs/msg/DiagnosticArray", QosSpec(depth=10),
+    "plant (pm_sim or driver)",
     "1 Hz", "counts",
     "clock mode, samples published, late and missing commands (realtime), etc.")
 REFERENCE_TRAJECTORY = TopicSpec(
@@ -162,3 +173,74 @@ def command_to_pressure(u_kpa: float, nominal_pressure_kpa: float) -> float:
 def pressure_to_command(pressure_pa: float, nominal_pressure_kpa: float) -> float:
     """u = P - P0 in kPa for an absolute pressure in Pa."""
     return pressure_pa / PA_PER_KPA - nominal_pressure_kpa
+
+
+def _qos_text(q: QosSpec) -> str:
+    return f"{q.reliability}, {q.durability}, {q.history} {q.depth}"
+
+
+def markdown() -> str:
+    """The contract as a Markdown page (``docs/interface.md`` is this output)."""
+    lines = [
+        "# Interface contract",
+        "",
+        "Generated from `pm_description/interface.py` by "
+        "`python -m pm_description.interface > docs/interface.md`; a test keeps the two equal.",
+        "",
+        "This is the page for whoever replaces the simulator by a valve/sensor driver on a "
+        "real rig: the driver must publish and subscribe exactly what `pm_sim` does (the "
+        "*plant* rows below), in these units and at this rate, and nothing else in the stack "
+        "changes.",
+        "",
+        "| topic | type | publisher | rate | units | QoS (publisher) | meaning |",
+        "| --- | --- | --- | --- | --- | --- | --- |",
+    ]
+    for t in TOPICS:
+        lines.append(f"| `{t.name}` | `{t.type_name}` | {t.publisher} | {t.rate} | {t.units} | "
+                     f"{_qos_text(t.qos)} | {t.description} |")
+    lines += [
+        "",
+        f"The loop's consumers (the controller on `{STATE.name}`, a realtime plant on "
+        f"`{PRESSURE_COMMAND.name}`) subscribe with {_qos_text(LOOP_CONSUMER_QOS)}: only the "
+        "newest sample. Recorders and tools subscribe with the publisher's QoS.",
+        "",
+        "## What a plant (simulator or driver) must do",
+        "",
+        f"1. Publish `{STATE.name}` at the sample rate (1 kHz): one joint `{JOINT_NAME}`, "
+        "`position` = x1 = x_s - x0 in m (0 at the equilibrium under P0), `velocity` = x2 in "
+        "m/s, `header.stamp` = epoch + k dt exactly (integer nanoseconds, on the sample grid, "
+        "even when the sample is taken a little late).",
+        f"2. Publish `{PRESSURE.name}` with the same stamp: the measured absolute muscle "
+        "pressure in Pa (`frame_id` " + f"`{PRESSURE_FRAME}`).",
+        f"3. Subscribe `{PRESSURE_COMMAND.name}` and hold the newest command (zero-order hold) "
+        "until the next one; a command answers the state whose stamp it carries.",
+        f"4. Publish `{SIM_STATUS.name}` about once a second: late/missing command counts and "
+        "faults, as `diagnostic_msgs/KeyValue` pairs.",
+        "5. Start with the valve at P0 (u = 0) before the first command.",
+        "",
+        "## The controller's view",
+        "",
+        f"`{REFERENCE_TRAJECTORY.name}` (latched) carries the lead-in (points with negative "
+        "`time_from_start`) and one period; its `header.stamp` is t0, the start of learning "
+        "iteration 1. A state stamped t is learning sample n = (t - t0) / dt: iteration "
+        "n // N + 1, phase k = n % N; n < 0 is the alignment lead-in (iteration 0).",
+        "",
+        f"`{CONTROLLER_STATE.name}` labels every value it carries "
+        "(`name[i]` labels `position[i]`):",
+        "",
+        "| label | unit | meaning |",
+        "| --- | --- | --- |",
+    ]
+    for label, unit, meaning in CONTROLLER_STATE_FIELDS:
+        lines.append(f"| `{label}` | {unit} | {meaning} |")
+    lines += [
+        "",
+        "Units follow REP 103 (SI); every pressure on a topic is absolute, in Pa. Only the "
+        "law inside the controller works in kPa (u = P - P0), as the paper does.",
+        "",
+    ]
+    return "\n".join(lines)
+
+
+if __name__ == "__main__":
+    print(markdown(), end="")

@@ -36,7 +36,7 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass, field, replace
-from typing import Any, Protocol
+from typing import Any, Callable, Protocol
 
 import numpy as np
 
@@ -213,6 +213,29 @@ class SensorNoise:
     def enabled(self) -> bool:
         return self.position_std > 0.0 or self.velocity_std > 0.0
 
+    def source(self, batch_shape: tuple[int, ...] = ()) -> Callable[[], tuple[Any, Any]]:
+        """A function drawing one sample's (position, velocity) noise.
+
+        The offline run and the simulator node both draw through this, from a
+        generator seeded with ``seed`` and in the same order, so the same
+        scenario gives the same noise in both.  Disabled noise draws nothing.
+        """
+        if not self.enabled:
+            return lambda: (0.0, 0.0)
+        rng = np.random.default_rng(self.seed)
+        position_std, velocity_std = self.position_std, self.velocity_std
+        if batch_shape == ():
+            def draw() -> tuple[float, float]:
+                n = rng.standard_normal(2)
+                return float(n[0]) * position_std, float(n[1]) * velocity_std
+            return draw
+        shape = (2,) + tuple(batch_shape)
+
+        def draw_batch() -> tuple[Any, Any]:
+            n = rng.standard_normal(shape)
+            return n[0] * position_std, n[1] * velocity_std
+        return draw_batch
+
 
 class Plant(Protocol):
     """A plant in the normalized coordinates of (2)/(3): x1 (m), x2 (m/s), u (kPa)."""
@@ -379,6 +402,16 @@ class PlantSimulator:
         self.steps_taken += 1
         # Time from the step count, not by accumulation, so that sample k is
         # always at t0 + k dt exactly as the controller and reference see it.
+        self.t = self._t0 + self.steps_taken * self.dt
+
+    def hold(self) -> None:
+        """Advance one sample period with the state held where it is.
+
+        For a plant that waits, clamped, for the controller to take over (a
+        realtime simulator before the first command): time runs on, so sample k
+        stays at ``t0 + k dt``, but nothing moves.
+        """
+        self.steps_taken += 1
         self.t = self._t0 + self.steps_taken * self.dt
 
 

@@ -56,23 +56,6 @@ class TrialRecord:
         return self.reference.dt
 
 
-def _noise_source(scenario: Scenario, shape: tuple[int, ...]) -> Callable[[], tuple[Any, Any]]:
-    noise = scenario.noise()
-    if not noise.enabled:
-        return lambda: (0.0, 0.0)
-    rng = np.random.default_rng(noise.seed)
-    if shape == ():
-        def draw() -> tuple[float, float]:
-            n = rng.standard_normal(2)
-            return float(n[0]) * noise.position_std, float(n[1]) * noise.velocity_std
-        return draw
-
-    def draw_batch() -> tuple[np.ndarray, np.ndarray]:
-        n = rng.standard_normal((2,) + shape)
-        return n[0] * noise.position_std, n[1] * noise.velocity_std
-    return draw_batch
-
-
 def simulate(scenario: Scenario, iterations: int, settings: ControllerSettings | None = None,
              batch_shape: tuple[int, ...] = (),
              progress: Callable[[int, dict[str, np.ndarray]], None] | None = None,
@@ -102,7 +85,7 @@ def simulate(scenario: Scenario, iterations: int, settings: ControllerSettings |
         x1_0 = np.full(batch_shape, x1_0)
         x2_0 = np.full(batch_shape, x2_0)
     sim = PlantSimulator(plant, reference.dt, x1_0, x2_0, substeps=scenario.substeps)
-    noise = _noise_source(scenario, batch_shape)
+    noise = scenario.noise().source(batch_shape)
     started = time.perf_counter()
 
     def run_phase(x1r: np.ndarray, x2r: np.ndarray, x2r_dot: np.ndarray, learning: bool,

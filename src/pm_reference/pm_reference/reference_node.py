@@ -1,0 +1,220 @@
+"""pm_reference: the scenario's periodic reference and lead-in as a ROS 2 node.
+
+Topics (names, types, QoS and units are those of :mod:`pm_description.interface`):
+
+* sub ``joint_states`` (:data:`~pm_description.interface.STATE`): the plant's samples.
+* pub ``reference_trajectory`` (:data:`~pm_description.interface.REFERENCE_TRAJECTORY`,
+  latched, once): planned on the first state sample -- the lead-in onto the
+  orbit (``time_from_start < 0``) and one period (``0 <= time_from_start < T``),
+  ``header.stamp = t0``; encoding in :mod:`pm_reference.messages`.
+* pub ``reference`` (:data:`~pm_description.interface.REFERENCE`): for every
+  state sample (the first included) one point, same stamp, ``time_from_start =
+  t - t0`` (signed): learning sample ``n = (t - t0) / dt``; ``n >= 0`` gives the
+  period sample ``n % N``; ``n < 0`` the lead-in sample ``M + n`` (the lead-in's
+  first point before the lead-in; without a lead-in, the periodic extension).
+  A stamp off the ``t0 + n dt`` grid gets no reference and is counted.
+
+The lead-in is decided as the offline run decides it
+(:meth:`pm_description.scenario.Scenario.lead_in`, i.e.
+:func:`pm_description.trajectory.plan_lead_in` with the ``alignment.*``
+parameters and the same constraint check), from the first *measured* state:
+on the orbit (within the tolerances of ``(x1r(0), x2r(0))``) there is none and
+``t0 = t_first``; otherwise ``t0 = t_first + M dt`` for an M-sample lead-in.
+
+Parameters: the scenario's shared section (``declare_scenario(node,
+REFERENCE_NODE)``; ``ros2 param describe``).  A reference that is not closed
+(Property 1) or leaves the constraints is refused at start: the process exits
+with code 2 and a message naming the values.
+
+Start it alone::
+
+    python -m pm_reference.reference_node --ros-args \\
+        --params-file src/pm_description/config/paper_case1.yaml
+"""
+
+from __future__ import annotations
+
+import math
+import sys
+from array import array
+from typing import Any
+
+from rclpy.clock import Clock, ClockType
+from rclpy.exceptions import InvalidParameterTypeException, InvalidParameterValueException
+from rclpy.node import Node
+from trajectory_msgs.msg import JointTrajectoryPoint
+
+from pm_description.interface import (JOINT_NAME, NANOSECONDS_PER_SECOND, REFERENCE,
+                                      REFERENCE_TRAJECTORY, STATE, sample_period_ns)
+from pm_description.ros_shell import (declare_extra, declare_scenario, msg_type, qos_profile,
+                                      run_node, set_stamp)
+from pm_description.scenario import REFERENCE_NODE, ScenarioError
+from pm_description.trajectory import PeriodicReference, TrajectoryError
+
+from .messages import reference_dt_ns, trajectory_to_message
+
+__all__ = ["PmReferenceNode", "main"]
+
+
+class PmReferenceNode(Node):
+    """The reference node ``pm_reference`` (see the module docstring)."""
+
+    def __init__(self) -> None:
+        super().__init__(REFERENCE_NODE)
+        try:
+            scenario = declare_scenario(self, REFERENCE_NODE)
+        except (InvalidParameterTypeException, InvalidParameterValueException) as exc:
+            raise ScenarioError(f"{REFERENCE_NODE}: {exc}") from None
+        try:
+            reference = scenario.reference()
+            dt_ns = sample_period_ns(scenario.sample_rate)
+        except (TrajectoryError, ValueError) as exc:
+            raise ScenarioError(f"{REFERENCE_NODE}: {exc}") from None
+        if reference_dt_ns(reference) != dt_ns:
+            raise ScenarioError(f"{REFERENCE_NODE}: the reference's sample period "
+                                f"{reference_dt_ns(reference)} ns differs from dt = {dt_ns} ns")
+        self._scenario = scenario
+        self._reference = reference
+        self._dt_ns = dt_ns
+        self._n = reference.samples
+        self._ref = (reference.x1.tolist(), reference.x2.tolist(), reference.x2_dot.tolist())
+        self._lead: tuple[list[float], list[float], list[float]] | None = None
+        self._m = 0
+        self._t0_ns: int | None = None
+        self._off_grid = 0
+
+        traj_type = msg_type(REFERENCE_TRAJECTORY)
+        self._msg = traj_type()
+        self._msg.joint_names = [JOINT_NAME]
+        point = JointTrajectoryPoint()
+        point.positions = array("d", [0.0])
+        point.velocities = array("d", [0.0])
+        point.accelerations = array("d", [0.0])
+        self._msg.points = [point]
+        self._point = point
+        self._positions = point.positions
+        self._velocities = point.velocities
+        self._accelerations = point.accelerations
+        self._tfs = point.time_from_start
+        self._stamp = self._msg.header.stamp
+
+        self._trajectory_pub = self.create_publisher(traj_type, REFERENCE_TRAJECTORY.name,
+                                                     qos_profile(REFERENCE_TRAJECTORY))
+        self._reference_pub = self.create_publisher(msg_type(REFERENCE), REFERENCE.name,
+                                                    qos_profile(REFERENCE))
+        self._publish_reference = self._reference_pub.publish
+        self._min_subscribers = int(declare_extra(
+            self, "start.min_reference_subscribers", 0,
+            "matched reference subscribers (the recorder) before planning from the newest "
+            "state and publishing reference_trajectory"))
+        self._pending: Any = None
+        self._gate_timer = self.create_timer(0.01, self._release_pending,
+                                             clock=Clock(clock_type=ClockType.STEADY_TIME))
+        self.create_subscription(msg_type(STATE), STATE.name, self._on_state, qos_profile(STATE))
+        self.get_logger().info(
+            f"reference {reference.description}: N = {self._n} samples, T = "
+            f"{reference.period:g} s, dt = {dt_ns} ns; waiting for the first {STATE.name}")
+
+    # --- the first state: plan the lead-in ---------------------------------------------
+
+    def _plan(self, msg: Any, t_first: int) -> None:
+        """Plan the lead-in from the first state and publish ``reference_trajectory``."""
+        names = list(msg.name)
+        if JOINT_NAME not in names:
+            raise ScenarioError(f"{REFERENCE_NODE}: first {STATE.name} has joints {names!r}, "
+                                f"not {JOINT_NAME!r}")
+        i = names.index(JOINT_NAME)
+        if len(msg.position) <= i or len(msg.velocity) <= i:
+            raise ScenarioError(f"{REFERENCE_NODE}: first {STATE.name} has {len(msg.position)} "
+                                f"positions and {len(msg.velocity)} velocities for joints "
+                                f"{names!r}")
+        x1, x2 = float(msg.position[i]), float(msg.velocity[i])
+        if not (math.isfinite(x1) and math.isfinite(x2)):
+            raise ScenarioError(f"{REFERENCE_NODE}: first state ({x1!r} m, {x2!r} m/s) at "
+                                f"{t_first} ns is not finite")
+        # Scenario.lead_in is the offline run's decision (plan_lead_in with the
+        # alignment.* parameters + the constraint check), here from the measured state.
+        measured = self._scenario.with_values(initial_state__mode="explicit",
+                                              initial_state__position=x1,
+                                              initial_state__velocity=x2)
+        lead: PeriodicReference | None = measured.lead_in(self._reference)
+        self._m = 0 if lead is None else lead.samples
+        if lead is not None:
+            self._lead = (lead.x1.tolist(), lead.x2.tolist(), lead.x2_dot.tolist())
+        t0 = t_first + self._m * self._dt_ns
+        self._t0_ns = t0
+        self._trajectory_pub.publish(trajectory_to_message(lead, self._reference, t0))
+        where = ("on the orbit: no lead-in" if lead is None else
+                 f"off the orbit: lead-in of {self._m} samples ({lead.description})")
+        self.get_logger().info(
+            f"first state at {t_first} ns: ({x1:.9g} m, {x2:.9g} m/s), {where}; "
+            f"t0 = {t0} ns; published {REFERENCE_TRAJECTORY.name}")
+
+    # --- every state -------------------------------------------------------------------
+
+    def _release_pending(self) -> None:
+        """Start gate: plan from the newest held state once ``reference`` is matched."""
+        if self._pending is None or self._t0_ns is not None:
+            return
+        if self._reference_pub.get_subscription_count() < self._min_subscribers:
+            return
+        self._gate_timer.cancel()
+        pending, self._pending = self._pending, None
+        self._on_state(pending)
+
+    def _on_state(self, msg: Any) -> None:
+        """Publish the reference point for this state's stamp."""
+        stamp = msg.header.stamp
+        t = stamp.sec * NANOSECONDS_PER_SECOND + stamp.nanosec
+        if self._t0_ns is None:
+            if self._reference_pub.get_subscription_count() < self._min_subscribers:
+                self._pending = msg  # the gate timer plans from it once matched
+                return
+            self._gate_timer.cancel()
+            self._plan(msg, t)
+        since = t - self._t0_ns
+        n, rem = divmod(since, self._dt_ns)
+        if rem:
+            self._off_grid += 1
+            if self._off_grid == 1:
+                self.get_logger().warn(
+                    f"{STATE.name} stamp {t} ns is not on the grid t0 + n dt (t0 = "
+                    f"{self._t0_ns} ns, dt = {self._dt_ns} ns): no reference for it (counted "
+                    "silently from now on)")
+            return
+        if n >= 0:
+            i = n % self._n
+            x1, x2, acc = self._ref
+        elif self._lead is not None:
+            i = self._m + n
+            if i < 0:
+                i = 0
+            x1, x2, acc = self._lead
+        else:
+            i = n % self._n
+            x1, x2, acc = self._ref
+        self._positions[0] = x1[i]
+        self._velocities[0] = x2[i]
+        self._accelerations[0] = acc[i]
+        set_stamp(self._tfs, since)
+        self._stamp.sec = stamp.sec
+        self._stamp.nanosec = stamp.nanosec
+        self._publish_reference(self._msg)
+
+    def close(self) -> None:
+        """Report off-grid stamps, if any (called by run_node before destroy_node)."""
+        if self._off_grid:
+            try:
+                self.get_logger().warn(f"{self._off_grid} {STATE.name} samples were off the "
+                                       "t0 + n dt grid and got no reference")
+            except Exception:  # noqa: BLE001 - logging after shutdown is best effort
+                pass
+
+
+def main(args: list[str] | None = None) -> None:
+    """``python -m pm_reference.reference_node --ros-args ...``"""
+    sys.exit(run_node(PmReferenceNode, args))
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,495 @@
+"""pm_sim: the pneumatic-muscle plant of a scenario as a ROS 2 node.
+
+Topics (names, types, QoS and units are those of :mod:`pm_description.interface`):
+
+* pub ``joint_states`` (:data:`~pm_description.interface.STATE`): sample k, stamp
+  ``epoch + k dt``; position = measured x1 [m], velocity = measured x2 [m/s]
+  (plant state plus the scenario's sensor noise), ``name = [JOINT_NAME]``.
+* pub ``pressure`` (:data:`~pm_description.interface.PRESSURE`): the held absolute
+  pressure [Pa] ``P0 + u`` over the interval that ended at sample k (P0 before
+  the first command); ``frame_id = PRESSURE_FRAME``; same stamp.
+* pub ``/clock`` (:data:`~pm_description.interface.CLOCK`, lockstep only): ``t_k``,
+  published before the sample's pressure and state.
+* pub ``sim_status`` (:data:`~pm_description.interface.SIM_STATUS`): 1 Hz wall
+  timer, once at the trial end and once on close.
+* sub ``pressure_command`` (:data:`~pm_description.interface.PRESSURE_COMMAND`):
+  absolute pressure [Pa]; ``header.stamp`` = the stamp of the state it answers.
+* sub ``reference_trajectory`` (latched): its ``t0`` and period give the trial end.
+
+Parameters: the scenario's shared and ``pm_sim`` sections (``ros2 param describe``)
+and
+
+* ``clock_mode`` ('lockstep' | 'realtime', default 'lockstep');
+* ``start.min_subscribers`` (int, default 1): subscribers on ``joint_states``
+  to wait for before sample 0;
+* ``trial.iterations`` (int, default 0 = run forever): stop publishing once a
+  state stamp would reach ``t_end = t0 + iterations T`` (t0, T from
+  ``reference_trajectory``; no end until it is known);
+* ``lockstep.stall_warning`` (double s, default 5.0): warn once per stall when
+  the awaited command has not come for this many wall seconds.
+
+Timing.  The plant steps exactly as the offline run
+(:func:`pm_ilc_controller.simulation.simulate`): ``PlantSimulator`` with
+``dt = reference.dt``, plant time ``t_k = k dt`` from 0, one noise draw per
+published sample from the same seeded generator.  Stamps are
+``epoch + k dt_ns`` with ``epoch = 0`` in lockstep and the wall time at start
+(rounded up to the dt grid) in realtime.
+
+* lockstep: sample 0 goes out once enough subscribers are matched; then each
+  ``pressure_command`` stamped exactly ``t_k`` steps the plant one sample and
+  sample k+1 is published from that callback (event-driven, deterministic, as
+  fast as the loop goes).  A command with any other stamp is counted in
+  ``stale_commands`` and ignored.
+* realtime: a thread ticks at the sample rate on absolute monotonic deadlines.
+  At tick k the latest command received is held (zero-order hold; P0 before
+  any), the plant steps and sample k is published.  ``late_commands`` counts
+  samples whose answer was not in by the next tick (a deadline miss, whether
+  or not the answer came later; it is counted once), ``missing_commands`` the
+  subset never answered by the time a newer sample was answered or the trial
+  ended.  A command older than the newest one received, or not on the grid,
+  is stale.
+
+Start it alone::
+
+    python -m pm_sim_node.sim_node --ros-args \\
+        --params-file src/pm_description/config/paper_case1.yaml -p clock_mode:=realtime
+"""
+
+from __future__ import annotations
+
+import sys
+import threading
+import time
+from array import array
+from collections import deque
+from typing import Any, Callable
+
+import rclpy
+from rclpy.clock import Clock, ClockType
+from rclpy.exceptions import InvalidParameterTypeException, InvalidParameterValueException
+from rclpy.node import Node
+
+from builtin_interfaces.msg import Time
+from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus, KeyValue
+from pm_description.interface import (CLOCK, JOINT_NAME, NANOSECONDS_PER_SECOND, PA_PER_KPA,
+                                      PRESSURE, PRESSURE_COMMAND, PRESSURE_FRAME,
+                                      REFERENCE_TRAJECTORY, SIM_STATUS, STATE,
+                                      command_to_pressure, pressure_to_command,
+                                      LOOP_CONSUMER_QOS, sample_period_ns)
+from pm_description.plant import PlantSimulator
+from pm_description.ros_shell import (declare_extra, declare_scenario, msg_type, qos_profile,
+                                      run_node, set_stamp, stamp_ns)
+from pm_description.scenario import SIM_NODE, ScenarioError
+from pm_description.trajectory import TrajectoryError
+from pm_reference.messages import message_to_trajectory
+
+__all__ = ["PmSimNode", "main", "CLOCK_MODES"]
+
+CLOCK_MODES = ("lockstep", "realtime")
+_START_POLL_S = 0.02       # wall period of the start-up subscriber poll
+_STATUS_PERIOD_S = 1.0     # sim_status period (wall)
+_SPIN_WINDOW_NS = 200_000  # realtime: sleep until this long before a deadline, then spin
+
+
+class PmSimNode(Node):
+    """The plant simulator node ``pm_sim`` (see the module docstring)."""
+
+    def __init__(self) -> None:
+        super().__init__(SIM_NODE)
+        try:
+            scenario = declare_scenario(self, SIM_NODE)
+            mode = declare_extra(self, "clock_mode", "lockstep",
+                                 "lockstep: step on each command, publish /clock; realtime: "
+                                 "1 kHz wall-clock loop with zero-order hold (one of: "
+                                 + ", ".join(CLOCK_MODES) + ")")
+            min_subscribers = declare_extra(
+                self, "start.min_subscribers", 1,
+                "subscribers on joint_states to wait for before publishing sample 0")
+            min_pressure_subscribers = declare_extra(
+                self, "start.min_pressure_subscribers", 0,
+                "subscribers on pressure (the recorder) to wait for before sample 0")
+            min_command_publishers = declare_extra(
+                self, "start.min_command_publishers", 0,
+                "publishers on pressure_command (the controller) matched before sample 0, so "
+                "that the first answer cannot be lost and the plant is not left waiting")
+            iterations = declare_extra(
+                self, "trial.iterations", 0,
+                "learning iterations to run (0 = forever): no state is published at or after "
+                "t_end = t0 + iterations * T of reference_trajectory")
+            stall_warning = declare_extra(
+                self, "lockstep.stall_warning", 5.0,
+                "wall seconds without the awaited command before a warning (once per stall) [s]")
+        except (InvalidParameterTypeException, InvalidParameterValueException) as exc:
+            raise ScenarioError(f"{SIM_NODE}: {exc}") from None
+        if mode not in CLOCK_MODES:
+            raise ScenarioError(f"{SIM_NODE}: clock_mode = {mode!r} must be one of "
+                                + ", ".join(CLOCK_MODES))
+        if min_subscribers < 0:
+            raise ScenarioError(f"{SIM_NODE}: start.min_subscribers = {min_subscribers} "
+                                "must be >= 0")
+        if iterations < 0:
+            raise ScenarioError(f"{SIM_NODE}: trial.iterations = {iterations} must be >= 0 "
+                                "(0 = run forever)")
+        if not stall_warning > 0.0:
+            raise ScenarioError(f"{SIM_NODE}: lockstep.stall_warning = {stall_warning!r} s "
+                                "must be > 0")
+        try:
+            reference = scenario.reference()
+            dt_ns = sample_period_ns(scenario.sample_rate)
+        except (TrajectoryError, ValueError) as exc:
+            raise ScenarioError(f"{SIM_NODE}: {exc}") from None
+        plant = scenario.plant()
+        x1_0, x2_0 = scenario.initial_state(reference)
+        noise = scenario.noise()
+
+        self._realtime = mode == "realtime"
+        self._mode = mode
+        self._min_subscribers = int(min_subscribers)
+        self._min_pressure_subscribers = int(min_pressure_subscribers)
+        self._min_command_publishers = int(min_command_publishers)
+        self._iterations = int(iterations)
+        self._dt_ns = dt_ns
+        self._p0_kpa = scenario.nominal_pressure / PA_PER_KPA
+        self._p0_pa = scenario.nominal_pressure
+        # The offline run's plant: dt = reference.dt, t_k = k dt from 0.
+        self._sim = PlantSimulator(plant, reference.dt, x1_0, x2_0, substeps=scenario.substeps)
+        self._noise: Callable[[], tuple[float, float]] = noise.source()
+
+        # Sample bookkeeping.  k = index of the last published sample (-1: none yet).
+        self._epoch_ns = 0
+        self._k = -1
+        self._await_ns: int | None = None      # lockstep: stamp a command must carry
+        self._t_end_ns: int | None = None
+        self._held_pa = self._p0_pa
+        self._started = False
+        self._complete = False
+        self._commands_received = 0
+        self._stale_commands = 0
+        self._late_commands = 0
+        self._samples_before_first_command = 0
+        self._missing_commands = 0
+        self._tick_overruns = 0
+        # realtime: written by the command callback only (one tuple assignment) ...
+        self._latest: tuple[float, int] = (0.0, -1)     # (u kPa, answered sample index)
+        self._arrivals: deque[int] = deque()            # accepted answer indices, in order
+        # ... and by the loop thread only.
+        self._last_answered = -1
+        self._stop = threading.Event()
+        self._thread: threading.Thread | None = None
+        self._status_lock = threading.Lock()
+
+        # Preallocated messages, updated in place per sample.
+        js_type = msg_type(STATE)
+        self._state_msg = js_type()
+        self._state_msg.name = [JOINT_NAME]
+        self._state_msg.position = array("d", [0.0])
+        self._state_msg.velocity = array("d", [0.0])
+        self._position = self._state_msg.position
+        self._velocity = self._state_msg.velocity
+        self._pressure_msg = msg_type(PRESSURE)()
+        self._pressure_msg.header.frame_id = PRESSURE_FRAME
+        self._pressure_msg.fluid_pressure = self._p0_pa
+        self._pressure_msg.variance = 0.0
+        self._clock_msg = msg_type(CLOCK)()
+        self._stamps = [self._state_msg.header.stamp, self._pressure_msg.header.stamp]
+        if not self._realtime:
+            self._stamps.append(self._clock_msg.clock)
+
+        self._state_pub = self.create_publisher(js_type, STATE.name, qos_profile(STATE))
+        self._pressure_pub = self.create_publisher(msg_type(PRESSURE), PRESSURE.name,
+                                                   qos_profile(PRESSURE))
+        self._clock_pub = (None if self._realtime else
+                           self.create_publisher(msg_type(CLOCK), CLOCK.name, qos_profile(CLOCK)))
+        self._status_pub = self.create_publisher(DiagnosticArray, SIM_STATUS.name,
+                                                 qos_profile(SIM_STATUS))
+        self._publish_state = self._state_pub.publish
+        self._publish_pressure = self._pressure_pub.publish
+        self._publish_clock = None if self._clock_pub is None else self._clock_pub.publish
+
+        self._command_sub = self.create_subscription(
+            msg_type(PRESSURE_COMMAND), PRESSURE_COMMAND.name,
+            self._on_command_realtime if self._realtime else self._on_command_lockstep,
+            # realtime: the newest command only (zero-order hold); lockstep: one valid
+            # command is in flight, and a deeper queue lets stale ones be counted.
+            qos_profile(LOOP_CONSUMER_QOS if self._realtime else PRESSURE_COMMAND))
+        self.create_subscription(msg_type(REFERENCE_TRAJECTORY), REFERENCE_TRAJECTORY.name,
+                                 self._on_reference_trajectory, qos_profile(REFERENCE_TRAJECTORY))
+
+        wall = Clock(clock_type=ClockType.STEADY_TIME)
+        self._wall = wall
+        self._start_timer = self.create_timer(_START_POLL_S, self._try_start, clock=wall)
+        self._status_timer = self.create_timer(_STATUS_PERIOD_S, self._publish_status, clock=wall)
+        self._stall_s = float(stall_warning)
+        self._stall_k = -2
+        self._stall_since = time.monotonic()
+        self._stall_warned = False
+        if not self._realtime:
+            self._stall_timer = self.create_timer(max(0.01, self._stall_s / 5.0),
+                                                  self._check_stall, clock=wall)
+
+        self.get_logger().info(
+            f"clock_mode {mode}; plant '{plant.name}' (substeps {scenario.substeps}); "
+            f"x(0) = ({x1_0:.9g} m, {x2_0:.9g} m/s) [{scenario.get('initial_state.mode')}]; "
+            f"dt = {dt_ns} ns; noise std ({noise.position_std:g} m, {noise.velocity_std:g} m/s, "
+            f"seed {noise.seed}); waiting for {self._min_subscribers} subscriber(s) on "
+            f"{STATE.name}; trial.iterations = {self._iterations or 'forever'}")
+
+    # --- start-up --------------------------------------------------------------------
+
+    def _try_start(self) -> None:
+        """Poll (20 ms wall) until ``start.min_subscribers`` are matched, then sample 0."""
+        if (self._state_pub.get_subscription_count() < self._min_subscribers
+                or self._pressure_pub.get_subscription_count() < self._min_pressure_subscribers
+                or self._command_sub.get_publisher_count() < self._min_command_publishers):
+            return
+        self._start_timer.cancel()
+        self._started = True
+        if self._realtime:
+            # CPython's default GIL switch interval (5 ms) is kept: measured with
+            # bench-style tick loops, 100 us made ticks far later (p99 68 ms vs 1.1 ms).
+            ros_now = self.get_clock().now().nanoseconds
+            mono_now = time.monotonic_ns()
+            dt = self._dt_ns
+            epoch = -(-ros_now // dt) * dt + dt   # next grid point, at least one dt ahead
+            self._epoch_ns = epoch
+            self._thread = threading.Thread(target=self._realtime_loop,
+                                            args=(mono_now + (epoch - ros_now),),
+                                            name="pm_sim_realtime", daemon=True)
+            self._thread.start()
+        else:
+            self._publish_sample(0)
+
+    # --- one sample ------------------------------------------------------------------
+
+    def _publish_sample(self, k: int) -> None:
+        """Publish sample k: /clock (lockstep), pressure, then the measured state."""
+        t = self._epoch_ns + k * self._dt_ns
+        sec, nanosec = divmod(t, NANOSECONDS_PER_SECOND)
+        for stamp in self._stamps:
+            stamp.sec = sec
+            stamp.nanosec = nanosec
+        if self._publish_clock is not None:
+            self._publish_clock(self._clock_msg)
+        n1, n2 = self._noise()
+        sim = self._sim
+        self._position[0] = sim.x1 + n1
+        self._velocity[0] = sim.x2 + n2
+        self._pressure_msg.fluid_pressure = self._held_pa
+        self._k = k            # before the state goes out: its answer may come at once
+        self._await_ns = t
+        self._publish_pressure(self._pressure_msg)
+        self._publish_state(self._state_msg)
+
+    def _at_end(self, k: int) -> bool:
+        """True when sample k's stamp reaches the trial end."""
+        t_end = self._t_end_ns
+        return t_end is not None and self._epoch_ns + k * self._dt_ns >= t_end
+
+    # --- lockstep --------------------------------------------------------------------
+
+    def _on_command_lockstep(self, msg: Any) -> None:
+        """A command for the awaited stamp steps the plant and publishes the next sample."""
+        self._commands_received += 1
+        if stamp_ns(msg.header.stamp) != self._await_ns:
+            self._stale_commands += 1
+            return
+        u = pressure_to_command(msg.fluid_pressure, self._p0_kpa)
+        self._held_pa = command_to_pressure(u, self._p0_kpa)
+        self._sim.step(u)
+        k = self._k + 1
+        if self._at_end(k):
+            self._finish(k)
+            return
+        self._publish_sample(k)
+
+    def _check_stall(self) -> None:
+        """Warn once per stall when the awaited command does not come (wall timer)."""
+        now = time.monotonic()
+        if self._k != self._stall_k:
+            self._stall_k = self._k
+            self._stall_since = now
+            self._stall_warned = False
+            return
+        if self._complete or self._stall_warned or now - self._stall_since < self._stall_s:
+            return
+        self._stall_warned = True
+        if not self._started:
+            self.get_logger().warn(
+                f"still waiting for {self._min_subscribers} subscriber(s) on {STATE.name} "
+                f"after {now - self._stall_since:.1f} s (have "
+                f"{self._state_pub.get_subscription_count()})")
+        else:
+            self.get_logger().warn(
+                f"no {PRESSURE_COMMAND.name} for sample {self._k} (stamp {self._await_ns} ns) "
+                f"for {now - self._stall_since:.1f} s; {self._stale_commands} stale so far")
+
+    # --- realtime --------------------------------------------------------------------
+
+    def _on_command_realtime(self, msg: Any) -> None:
+        """Store the newest command as ``(u, sample index)``; older or off-grid: stale."""
+        self._commands_received += 1
+        j, rem = divmod(stamp_ns(msg.header.stamp) - self._epoch_ns, self._dt_ns)
+        if rem or not self._latest[1] < j <= self._k:
+            self._stale_commands += 1
+            return
+        self._latest = (pressure_to_command(msg.fluid_pressure, self._p0_kpa), j)
+        self._arrivals.append(j)
+
+    def _account_arrivals(self) -> None:
+        """Loop thread: gaps in the answered samples are missing commands."""
+        arrivals = self._arrivals
+        last = self._last_answered
+        while arrivals:
+            j = arrivals.popleft()
+            if j > last + 1:
+                self._missing_commands += j - last - 1
+            last = j
+        self._last_answered = last
+
+    def _realtime_loop(self, start_ns: int) -> None:
+        """Tick at ``start + k dt`` (monotonic): hold the latest command, step, publish k."""
+        try:
+            self._run_realtime(start_ns)
+        except Exception as exc:  # noqa: BLE001 - a shut-down context ends the loop quietly
+            if rclpy.ok(context=self.context) and not self._stop.is_set():
+                self.get_logger().error(f"realtime loop stopped: {exc!r}")
+
+    def _run_realtime(self, start_ns: int) -> None:
+        dt = self._dt_ns
+        stop = self._stop
+        monotonic_ns = time.monotonic_ns
+        sleep = time.sleep
+        sim_step = self._sim.step
+        sim_hold = self._sim.hold
+        p0_kpa = self._p0_kpa
+        window = _SPIN_WINDOW_NS
+        k = 0
+        while not stop.is_set():
+            deadline = start_ns + k * dt
+            remaining = deadline - monotonic_ns()
+            if remaining > window:
+                sleep((remaining - window) * 1e-9)
+            while monotonic_ns() < deadline:
+                sleep(0)          # releases the GIL while spinning
+            if monotonic_ns() - deadline > dt:
+                self._tick_overruns += 1
+            if k > 0:
+                u, j = self._latest
+                if j != k - 1:
+                    self._late_commands += 1
+                if self._arrivals:
+                    self._account_arrivals()
+                if j >= 0:
+                    self._held_pa = command_to_pressure(u, p0_kpa)
+                    sim_step(u)
+                else:
+                    # Until the controller takes over, the plant waits where it started
+                    # (as a rig waits at its initial state): time runs, nothing moves.
+                    sim_hold()
+                    self._samples_before_first_command += 1
+                if self._at_end(k):
+                    self._finish(k)
+                    return
+            self._publish_sample(k)
+            k += 1
+
+    def _count_trailing_missing(self) -> None:
+        """Samples published but never answered when the run ends are missing."""
+        if self._realtime and self._started:
+            self._account_arrivals()
+            unanswered = self._k - self._last_answered
+            if unanswered > 0:
+                self._missing_commands += unanswered
+                self._last_answered = self._k
+
+    # --- end, status, close ----------------------------------------------------------
+
+    def _finish(self, k: int) -> None:
+        """The trial end: sample k would be at t_end; publish nothing more."""
+        self._complete = True
+        self._await_ns = None
+        self._count_trailing_missing()
+        self.get_logger().info(
+            f"trial complete after {k} samples (last stamp {self._epoch_ns + (k - 1) * self._dt_ns}"
+            f" ns, t_end {self._t_end_ns} ns); late {self._late_commands}, missing "
+            f"{self._missing_commands}, stale {self._stale_commands}")
+        self._publish_status()
+
+    def _on_reference_trajectory(self, msg: Any) -> None:
+        """Learn t0 and T from the latched trajectory: the trial ends at t0 + iterations T."""
+        try:
+            _lead, reference, t0_ns, dt_ns = message_to_trajectory(msg)
+        except TrajectoryError as exc:
+            self.get_logger().error(f"ignoring {REFERENCE_TRAJECTORY.name}: {exc}")
+            return
+        if dt_ns != self._dt_ns:
+            self.get_logger().error(
+                f"ignoring {REFERENCE_TRAJECTORY.name}: its sample period {dt_ns} ns differs "
+                f"from this plant's {self._dt_ns} ns")
+            return
+        if self._iterations > 0:
+            self._t_end_ns = t0_ns + self._iterations * reference.samples * dt_ns
+            self.get_logger().info(
+                f"{REFERENCE_TRAJECTORY.name}: t0 = {t0_ns} ns, N = {reference.samples}; the "
+                f"trial ends at t_end = {self._t_end_ns} ns ({self._iterations} iterations)")
+
+    def _status_message(self) -> DiagnosticArray:
+        late, missing = self._late_commands, self._missing_commands
+        published = self._k + 1
+        status = DiagnosticStatus()
+        status.name = SIM_NODE
+        status.hardware_id = SIM_NODE
+        status.level = DiagnosticStatus.WARN if late or missing else DiagnosticStatus.OK
+        if self._complete:
+            status.message = "trial complete"
+        elif not self._started:
+            status.message = (f"waiting for {self._min_subscribers} subscriber(s) on "
+                              f"{STATE.name}")
+        else:
+            status.message = "running"
+        values = (("clock_mode", self._mode), ("samples_published", published),
+                  ("commands_received", self._commands_received),
+                  ("stale_commands", self._stale_commands), ("late_commands", late),
+                  ("missing_commands", missing), ("sim_time", repr(self._sim.t)),
+                  ("trial_complete", "true" if self._complete else "false"),
+                  ("tick_overruns", self._tick_overruns),
+                  ("samples_before_first_command", self._samples_before_first_command))
+        status.values = [KeyValue(key=key, value=str(value)) for key, value in values]
+        array_msg = DiagnosticArray()
+        array_msg.header.stamp = self._wall_stamp()
+        array_msg.status = [status]
+        return array_msg
+
+    def _wall_stamp(self) -> Any:
+        stamp = Time()
+        set_stamp(stamp, self.get_clock().now().nanoseconds if self._realtime
+                  else self._epoch_ns + max(self._k, 0) * self._dt_ns)
+        return stamp
+
+    def _publish_status(self) -> None:
+        """Publish ``sim_status`` (timer thread or loop thread; serialized)."""
+        with self._status_lock:
+            self._status_pub.publish(self._status_message())
+
+    def close(self) -> None:
+        """Stop the realtime loop (join) and publish a final ``sim_status``."""
+        self._stop.set()
+        if self._thread is not None:
+            self._thread.join(timeout=2.0)
+            self._thread = None
+        if not self._complete:
+            self._count_trailing_missing()
+        if rclpy.ok(context=self.context):
+            try:
+                self._publish_status()
+            except Exception:  # noqa: BLE001 - shutting down; the status is best effort
+                pass
+
+
+def main(args: list[str] | None = None) -> None:
+    """``python -m pm_sim_node.sim_node --ros-args ...``"""
+    sys.exit(run_node(PmSimNode, args))
+
+
+if __name__ == "__main__":
+    main()
