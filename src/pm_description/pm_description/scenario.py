@@ -44,7 +44,7 @@ from .plant import (BenchmarkParameters, BenchmarkPlant, Friction, PhysicalParam
                     PhysicalPlant, SensorNoise)
 from .trajectory import PeriodicReference, TrajectoryError, from_file, plan_lead_in, sinusoid
 
-__all__ = ["ScenarioError", "ParamSpec", "SCHEMA", "SHARED", "SIM_NODE", "REFERENCE_NODE",
+__all__ = ["ScenarioError", "ParamSpec", "SCHEMA", "parse_overrides", "SHARED", "SIM_NODE", "REFERENCE_NODE",
            "CONTROLLER_NODE", "ControllerSettings", "Scenario", "load_scenario",
            "parse_scenario", "specs_for", "paper_scenario_path", "PAPER_CASES"]
 
@@ -464,6 +464,22 @@ def parse_scenario(text: str, source_path: Path | None = None,
                                     f"{section!r}{hint}")
             values[(section, name)] = _check_value(spec, value, f"{where}{section}: ")
     return Scenario(values, source_text=text, source_path=source_path)
+
+
+def parse_overrides(items: Iterable[str]) -> dict[str, Any]:
+    """``NAME=VALUE`` command-line overrides, as :meth:`Scenario.with_values` keywords.
+
+    Values are read as the scenario file reads them (``100.0`` a double,
+    ``rest`` a string); the parameter and its type are checked by
+    :meth:`Scenario.with_values`.
+    """
+    out: dict[str, Any] = {}
+    for item in items:
+        if "=" not in item:
+            raise ScenarioError(f"--set {item!r} must be NAME=VALUE, e.g. --set gains.p=50.0")
+        name, text = item.split("=", 1)
+        out[name.strip().replace(".", "__")] = yaml.load(text, Loader=_RosParamsLoader)  # noqa: S506
+    return out
 
 
 def load_scenario(path: str | Path) -> Scenario:

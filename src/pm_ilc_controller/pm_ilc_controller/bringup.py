@@ -32,10 +32,9 @@ from datetime import datetime
 from pathlib import Path
 from typing import Any, Sequence
 
-import yaml
 
 from pm_description.scenario import PAPER_CASES, Scenario, ScenarioError, load_scenario, \
-    paper_scenario_path
+    paper_scenario_path, parse_overrides
 from pm_description.trajectory import TrajectoryError
 
 from .law import check_preconditions
@@ -132,16 +131,6 @@ class TrialProcesses:
         return codes
 
 
-def _parse_overrides(items: Sequence[str]) -> dict[str, Any]:
-    out: dict[str, Any] = {}
-    for item in items:
-        if "=" not in item:
-            raise ScenarioError(f"--set {item!r} must be NAME=VALUE, e.g. --set gains.p=50.0")
-        name, text = item.split("=", 1)
-        out[name.strip().replace(".", "__")] = yaml.safe_load(text)
-    return out
-
-
 class _SummaryListener:
     """A small rclpy node in the bring-up that follows ``iteration_summary``."""
 
@@ -224,6 +213,7 @@ def run_trial(scenario: Scenario, scenario_path: Path, iterations: int, clock_mo
     failed: NodeProcess | None = None
     shown = 0
     finished_at: float | None = None
+    arrivals: dict[int, float] = {}
     try:
         processes.start(env)
         print(f"[pm_bringup] trial '{trial}': {iterations} iterations of {scenario.name}, "
@@ -234,6 +224,7 @@ def run_trial(scenario: Scenario, scenario_path: Path, iterations: int, clock_mo
             new = sorted(i for i in rows if i > shown)
             for i in new:
                 r = rows[i]
+                arrivals[i] = time.monotonic()
                 print(f"[pm_bringup] iteration {i:3d}  rms e1 {r['rms_e1']:.3e} m  "
                       f"max|gamma2| {r['max_gamma2']:.3e} m/s  "
                       f"({time.monotonic() - started:.1f} s)", file=log, flush=True)
@@ -258,6 +249,15 @@ def run_trial(scenario: Scenario, scenario_path: Path, iterations: int, clock_mo
     rows = [listener.rows[i] for i in sorted(listener.rows)]
     if rows:
         write_csv(rows, folder / "summary.csv")
+    done = sorted(arrivals)
+    if len(done) >= 2:
+        # Between the first and the last iteration end: start-up excluded.
+        span = arrivals[done[-1]] - arrivals[done[0]]
+        samples = (len(done) - 1) * scenario.reference().samples
+        print(f"[pm_bringup] loop throughput: {samples} samples in {span:.2f} s = "
+              f"{samples / span:.0f} samples/s ({clock_mode}, "
+              f"{'recording' if record else 'not recording'}, iterations "
+              f"{done[1]}-{done[-1]})", file=log)
     status = listener.sim_status
     if status:
         print(f"[pm_bringup] plant: {status.get('samples_published', '?')} samples, late "
@@ -304,7 +304,7 @@ def main(argv: Sequence[str] | None = None) -> int:
         if args.iterations < 1:
             raise ScenarioError(f"--iterations {args.iterations} must be >= 1")
         path = args.scenario if args.scenario is not None else paper_scenario_path(args.case)
-        overrides = _parse_overrides(args.set)
+        overrides = parse_overrides(args.set)
         if args.clock_mode == "realtime" and "initial_state__mode" not in overrides:
             # A realtime trial starts from rest, as a rig does, and runs the lead-in: the
             # paper's on-orbit start needs the plant moving at exactly t0, which only

@@ -173,6 +173,8 @@ class IlcControllerNode(Node):
         self._lead_samples = lead.samples if lead is not None else 0
         n = reference.samples
         self._trace = {name: np.zeros(n) for name in ("x1", "x2", "e1", "e2", "gamma2", "u")}
+        self._trace_arrays = tuple(self._trace[name] for name in
+                                   ("x1", "x2", "e1", "e2", "gamma2", "u"))
         self._barrier_samples = 0
         self.get_logger().info(
             f"reference: {n} samples per period, lead-in {self._lead_samples} samples, "
@@ -241,13 +243,13 @@ class IlcControllerNode(Node):
                 self.missing_samples += law.hold_until(k)
             rx1, rx2, racc = self._ref
             out = law.step(k, x1, x2, rx1[k], rx2[k], racc[k])
-            trace = self._trace
-            trace["x1"][k] = x1
-            trace["x2"][k] = x2
-            trace["e1"][k] = out.e1
-            trace["e2"][k] = out.e2
-            trace["gamma2"][k] = out.gamma2
-            trace["u"][k] = out.u
+            tx1, tx2, te1, te2, tg2, tu = self._trace_arrays
+            tx1[k] = x1
+            tx2[k] = x2
+            te1[k] = out.e1
+            te2[k] = out.e2
+            tg2[k] = out.gamma2
+            tu[k] = out.u
             if out.barrier_reached:
                 self._barrier_samples += 1
             values[0] = float(i + 1 + self.iteration_offset)

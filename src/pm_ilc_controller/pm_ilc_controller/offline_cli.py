@@ -22,10 +22,9 @@ from pathlib import Path
 from typing import Any, Sequence
 
 import numpy as np
-import yaml
 
 from pm_description.scenario import PAPER_CASES, Scenario, ScenarioError, load_scenario, \
-    paper_scenario_path
+    paper_scenario_path, parse_overrides
 from pm_description.trajectory import TrajectoryError
 
 from . import figures
@@ -35,16 +34,6 @@ from .metrics import Limits, format_table, iteration_metrics, write_csv
 from .simulation import TrialRecord, simulate
 
 __all__ = ["main", "run_scenario"]
-
-
-def _parse_overrides(items: Sequence[str]) -> dict[str, Any]:
-    overrides: dict[str, Any] = {}
-    for item in items:
-        if "=" not in item:
-            raise ScenarioError(f"--set {item!r} must be NAME=VALUE, e.g. --set gains.p=50.0")
-        name, text = item.split("=", 1)
-        overrides[name.strip().replace(".", "__")] = yaml.safe_load(text)
-    return overrides
 
 
 def _limits(scenario: Scenario) -> Limits:
@@ -132,7 +121,7 @@ def main(argv: Sequence[str] | None = None) -> int:
         paths = list(args.scenario) + [paper_scenario_path(c) for c in args.case]
         if not paths:
             paths = [paper_scenario_path(c) for c in PAPER_CASES]
-        overrides = _parse_overrides(args.set)
+        overrides = parse_overrides(args.set)
         scenarios = [load_scenario(p).with_values(**overrides) for p in paths]
         names = [s.name for s in scenarios]
         if len(set(names)) != len(names):
