@@ -112,8 +112,9 @@ def test_alignment_no_reset_between_iterations(run):
                              t0=(i * n + n - 1) * dt, substeps=sc.substeps)
         u_last, u_prev = s["u"][i, -1], s["u"][i, -2]
         assert u_last != u_prev  # so the inflation branch is decided by these two
-        sim.previous_command = u_prev
-        sim.step(u_last)
+        valve = sc.valve().command_through_valve  # what the plant receives for u
+        sim.previous_command = valve(u_prev)
+        sim.step(valve(u_last))
         assert sim.x1 == s["x1"][i + 1, 0], i
         assert sim.x2 == s["x2"][i + 1, 0], i
 
@@ -135,8 +136,9 @@ def test_within_iteration_continuity(run):
             continue
         sim = PlantSimulator(plant, rec.dt, s["x1"][i, k], s["x2"][i, k],
                              t0=(i * n + k) * rec.dt, substeps=sc.substeps)
-        sim.previous_command = u_prev
-        sim.step(s["u"][i, k])
+        valve = sc.valve().command_through_valve
+        sim.previous_command = valve(u_prev)
+        sim.step(valve(s["u"][i, k]))
         assert sim.x1 == s["x1"][i, k + 1] and sim.x2 == s["x2"][i, k + 1], k
     assert held < 10
 
@@ -183,9 +185,10 @@ def test_rest_start_lead_in_is_continuous_with_iteration_1(rest_run):
     m = lead["x1"].shape[0]
     sim = PlantSimulator(sc.plant(), rec.dt, lead["x1"][-1], lead["x2"][-1],
                          t0=(m - 1) * rec.dt, substeps=sc.substeps)
-    sim.previous_command = lead["u"][-2]
+    valve = sc.valve().command_through_valve
+    sim.previous_command = valve(lead["u"][-2])
     assert lead["u"][-1] != lead["u"][-2]
-    sim.step(lead["u"][-1])
+    sim.step(valve(lead["u"][-1]))
     assert sim.x1 == rec.signals["x1"][0, 0] and sim.x2 == rec.signals["x2"][0, 0]
 
 

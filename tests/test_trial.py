@@ -67,22 +67,22 @@ def t0_of(topics: dict[str, list]) -> int:
 
 
 def check_against_offline(topics: dict[str, list], offline, dt_ns: int, p0_kpa: float,
-                          lead_samples: int) -> None:
+                          lead_samples: int, iterations: int = ITERATIONS) -> None:
     states = by_stamp(topics["/" + api.STATE.name])
     commands = by_stamp(topics["/" + api.PRESSURE_COMMAND.name])
     references = by_stamp(topics["/" + api.REFERENCE.name])
     t0 = t0_of(topics)
     n = offline.samples
-    learning = [t0 + j * dt_ns for j in range(ITERATIONS * n)]
+    learning = [t0 + j * dt_ns for j in range(iterations * n)]
     lead = [t0 - (lead_samples - m) * dt_ns for m in range(lead_samples)]
     # Exactly the learning samples plus the lead-in: nothing lost, nothing extra.
     for name, table in (("state", states), ("command", commands), ("reference", references)):
         assert sorted(table) == lead + learning, (
             f"{name}: {len(table)} samples, expected {len(lead)} lead-in + {len(learning)}")
-    x1 = np.array([states[t].position[0] for t in learning]).reshape(ITERATIONS, n)
-    x2 = np.array([states[t].velocity[0] for t in learning]).reshape(ITERATIONS, n)
+    x1 = np.array([states[t].position[0] for t in learning]).reshape(iterations, n)
+    x2 = np.array([states[t].velocity[0] for t in learning]).reshape(iterations, n)
     u = np.array([commands[t].fluid_pressure / 1000.0 - p0_kpa
-                  for t in learning]).reshape(ITERATIONS, n)
+                  for t in learning]).reshape(iterations, n)
     s = offline.signals
     assert np.max(np.abs(x1 - s["x1"])) < 1e-9
     assert np.max(np.abs(x2 - s["x2"])) < 1e-9
@@ -97,12 +97,12 @@ def check_against_offline(topics: dict[str, list], offline, dt_ns: int, p0_kpa: 
         lu = np.array([commands[t].fluid_pressure / 1000.0 - p0_kpa for t in lead])
         assert np.max(np.abs(lx1 - offline.lead_in["x1"])) < 1e-9
         assert np.max(np.abs(lu - offline.lead_in["u"])) < 1e-9
-    # controller_state labels iterations: 0 in the lead-in, 1..5 after.
+    # controller_state labels iterations: 0 in the lead-in, 1..N after.
     law = by_stamp(topics["/" + api.CONTROLLER_STATE.name])
     labels = [f[0] for f in api.CONTROLLER_STATE_FIELDS]
     it = labels.index("iteration")
-    iterations = [int(law[t].position[it]) for t in lead + learning]
-    assert iterations == [0] * len(lead) + [i + 1 for i in range(ITERATIONS) for _ in range(n)]
+    labelled = [int(law[t].position[it]) for t in lead + learning]
+    assert labelled == [0] * len(lead) + [i + 1 for i in range(iterations) for _ in range(n)]
     assert list(law[learning[0]].name) == labels
 
 

@@ -31,6 +31,9 @@ setup(
             'pm_ilc_controller = pm_ilc_controller.controller_node:main',
             'pm_recorder = pm_ilc_controller.recorder_node:main',
             'pm_bringup = pm_ilc_controller.bringup:main',
+            'pm_ilc_analyze = pm_ilc_controller.analyze_cli:main',
+            'pm_ilc_compare = pm_ilc_controller.compare_cli:main',
+            'pm_replay = pm_ilc_controller.replay_node:main',
         ],
     },
 )

@@ -3,6 +3,9 @@
     scenario_name: paper_case1
     sample_rate: 1000.0
     nominal_pressure: 338536.0
+    valve:
+      min_pressure: 0.0
+      max_pressure: 800000.0
     constraints:
       position_limit: 0.02
       velocity_limit: 0.15
@@ -84,3 +87,10 @@ pm_ilc_controller:
       - 1.0
     barrier:
       clamp_ratio: 0.97
+    controller:
+      law: blf_ilc
+    p_ilc:
+      gain: 14.0
+    pd:
+      kp: 10000.0
+      kd: 1200.0

@@ -7,6 +7,9 @@
     scenario_name: paper_case1
     sample_rate: 1000.0
     nominal_pressure: 338536.0   # P0 (Pa); u = P - P0 is in kPa inside the law
+    valve:                     # absolute pressure the valve can apply; commands are clipped
+      min_pressure: 0.0
+      max_pressure: 800000.0   # Pa (8 bar supply)
     constraints:
       position_limit: 0.02     # k_s1 (m): |x1| < 0.02
       velocity_limit: 0.15     # k_s2 (m/s): |x2| < 0.15
@@ -53,6 +56,8 @@ pm_sim:
 
 pm_ilc_controller:
   ros__parameters:
+    controller:
+      law: blf_ilc             # the paper's BLF-ILC; p_ilc | pd: the baselines (README "Baselines and comparison")
     gains:
       p: 100.0
       q: 100.0
@@ -73,3 +78,11 @@ pm_ilc_controller:
       theta_bound: [10.0, 1.0] # >= sup|K(t)| = 5.80, sup|B(t)| = 0.792
     barrier:
       clamp_ratio: 0.97       # <= 0.977 keeps the sampled learning step from overshooting
+    # The baselines' gains (used only with controller.law = p_ilc / pd; derived in
+    # pm_ilc_controller/baselines.py). They report sigma, gamma2 and the margins with
+    # k1, kb1, kb2 above, and P-type ILC projects onto projection.u_ilc_bound.
+    p_ilc:
+      gain: 14.0               # L (kPa s/m) = B/c at B = 0.7 1/s; converges for 0 < L < 2 B/g = 24.8
+    pd:
+      kp: 10000.0              # kPa/m: (k1 k2 - K)/c, the closed-loop poles -k1, -k2 of the BLF law's linear part
+      kd: 1200.0               # kPa s/m: (k1 + k2 - B)/c

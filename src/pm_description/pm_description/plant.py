@@ -53,6 +53,7 @@ __all__ = [
     "BenchmarkPlant",
     "PhysicalPlant",
     "PlantSimulator",
+    "Valve",
 ]
 
 STANDARD_GRAVITY = 9.80665  # m/s^2
@@ -413,6 +414,47 @@ class PlantSimulator:
         """
         self.steps_taken += 1
         self.t = self._t0 + self.steps_taken * self.dt
+
+
+@dataclass(frozen=True)
+class Valve:
+    """The proportional pressure valve between a command and the muscle.
+
+    Commands cross the interface as absolute pressure in Pa (``(P0 + u) * 1000``);
+    the valve applies it within its range ``[min_pressure, max_pressure]``
+    (a regulator can neither exceed its supply nor go below vacuum) and the
+    plant sees ``u = P / 1000 - P0`` in kPa.  The simulator node applies every
+    received command through :meth:`applied_command`, and the offline run
+    passes its ``u`` through :meth:`command_through_valve`, so both apply
+    bit-for-bit the same input (the paper's case 2 amplifies a last-bit
+    difference to kPa within an iteration).
+    """
+
+    nominal_pressure: float  # P0, Pa
+    min_pressure: float = 0.0  # Pa (absolute)
+    max_pressure: float = 800000.0  # Pa (absolute)
+
+    def __post_init__(self) -> None:
+        if not 0.0 <= self.min_pressure < self.nominal_pressure < self.max_pressure:
+            raise ValueError(
+                f"valve range [{self.min_pressure}, {self.max_pressure}] Pa must hold "
+                f"P0 = {self.nominal_pressure} Pa strictly inside, with min >= 0")
+
+    def applied_command(self, pressure_pa: float) -> float:
+        """u in kPa that the plant receives for a commanded absolute pressure in Pa."""
+        if pressure_pa < self.min_pressure:
+            pressure_pa = self.min_pressure
+        elif pressure_pa > self.max_pressure:
+            pressure_pa = self.max_pressure
+        return pressure_pa / PA_PER_KPA - self.nominal_pressure / PA_PER_KPA
+
+    def command_through_valve(self, u_kpa: Any) -> Any:
+        """What the plant receives for a law output ``u`` sent over the interface."""
+        p0_kpa = self.nominal_pressure / PA_PER_KPA
+        pressure = np.clip((np.asarray(u_kpa, dtype=float) + p0_kpa) * PA_PER_KPA,
+                           self.min_pressure, self.max_pressure)
+        applied = pressure / PA_PER_KPA - p0_kpa
+        return float(applied) if np.ndim(applied) == 0 else applied
 
 
 def with_friction(plant: Any, friction: Friction) -> Any:

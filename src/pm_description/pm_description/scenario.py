@@ -41,12 +41,12 @@ from typing import Any, Iterable, Mapping
 import yaml
 
 from .plant import (BenchmarkParameters, BenchmarkPlant, Friction, PhysicalParameters,
-                    PhysicalPlant, SensorNoise)
+                    PhysicalPlant, SensorNoise, Valve)
 from .trajectory import PeriodicReference, TrajectoryError, from_file, plan_lead_in, sinusoid
 
 __all__ = ["ScenarioError", "ParamSpec", "SCHEMA", "parse_overrides", "SHARED", "SIM_NODE", "REFERENCE_NODE",
            "CONTROLLER_NODE", "ControllerSettings", "Scenario", "load_scenario",
-           "parse_scenario", "specs_for", "paper_scenario_path", "PAPER_CASES"]
+           "parse_scenario", "specs_for", "paper_scenario_path", "PAPER_CASES", "LAWS"]
 
 SHARED = "/**"
 SIM_NODE = "pm_sim"
@@ -55,6 +55,11 @@ CONTROLLER_NODE = "pm_ilc_controller"
 SECTIONS = (SHARED, SIM_NODE, REFERENCE_NODE, CONTROLLER_NODE)
 
 PAPER_CASES = ("paper_case1", "paper_case2")
+
+#: The control laws the controller runs (``controller.law``): the paper's BLF-ILC
+#: (the default) and two baselines to compare against it
+#: (:mod:`pm_ilc_controller.baselines`).
+LAWS = ("blf_ilc", "p_ilc", "pd")
 
 
 class ScenarioError(ValueError):
@@ -97,6 +102,14 @@ class ControllerSettings:
     given numerically in the paper (READING_NOTES item 3); the shipped values
     are derived from the benchmark model, see ``README.md`` ("Bounds the paper
     leaves open") and :func:`pm_ilc_controller.law.suggest_bounds`.
+
+    ``law`` selects the controller (:data:`LAWS`; the paper's ``blf_ilc`` by
+    default).  The baselines' own gains are ``p_ilc_gain`` (P-type ILC) and
+    ``pd_kp``, ``pd_kd`` (PD feedback); their defaults are derived from the
+    benchmark model in :mod:`pm_ilc_controller.baselines`.  The baselines
+    also use ``u_ilc_bound`` (P-type projection) and ``k1``, ``kb1``, ``kb2``,
+    ``barrier_clamp_ratio`` to *report* sigma, gamma2 and the barrier margins
+    exactly as the BLF law computes them (not to enforce anything).
     """
 
     p: float = 100.0
@@ -113,6 +126,10 @@ class ControllerSettings:
     switching: str = "sign"
     boundary_layer_width: float = 0.0006
     barrier_clamp_ratio: float = 0.97
+    law: str = "blf_ilc"
+    p_ilc_gain: float = 14.0
+    pd_kp: float = 1.0e4
+    pd_kd: float = 1.2e3
 
 
 _CONTROLLER_PARAMS: tuple[tuple[str, str, str, str], ...] = (
@@ -136,7 +153,18 @@ _CONTROLLER_PARAMS: tuple[tuple[str, str, str, str], ...] = (
     ("barrier.clamp_ratio", "barrier_clamp_ratio", "",
      "|e1|/kb1 and |gamma2|/kb2 are clamped to this ratio inside the barrier terms "
      "so a sample at or past a barrier never divides by ~0 (READING_NOTES item 7)"),
+    ("controller.law", "law", "",
+     "control law: blf_ilc (the paper's BLF-ILC (4)-(6), default), p_ilc (baseline: P-type "
+     "Arimoto ILC, no feedback) or pd (baseline: fixed-gain PD feedback, no learning)"),
+    ("p_ilc.gain", "p_ilc_gain", "kPa s/m",
+     "learning gain L of the P-type ILC u_i(k) = proj(u_{i-1}(k)) - L e2_{i-1}(k+1); "
+     "converges at every frequency for 0 < L < 2 B/g (benchmark: 24.8), fastest at L = B/g"),
+    ("pd.kp", "pd_kp", "kPa/m", "proportional gain of the PD baseline u = -(kp e1 + kd e2)"),
+    ("pd.kd", "pd_kd", "kPa s/m", "derivative gain of the PD baseline u = -(kp e1 + kd e2)"),
 )
+
+#: String parameters of the controller with a fixed set of values.
+_CONTROLLER_CHOICES = {"switching": ("sign", "boundary_layer"), "law": LAWS}
 
 _BENCHMARK_UNITS = {"variation_frequency": "Hz", "nominal_pressure_kpa": "kPa",
                     "stiffness_switch_pressure_kpa": "kPa"}
@@ -154,6 +182,11 @@ def _build_schema() -> tuple[ParamSpec, ...]:
         ParamSpec(SHARED, "sample_rate", 1000.0, "Hz", "control and simulation sample rate"),
         ParamSpec(SHARED, "nominal_pressure", 338536.0, "Pa",
                   "P0: the operating pressure; u = P - P0 (Section V: 338.536 kPa)"),
+        ParamSpec(SHARED, "valve.min_pressure", 0.0, "Pa",
+                  "lowest absolute pressure the valve can apply (commands below are clipped)"),
+        ParamSpec(SHARED, "valve.max_pressure", 800000.0, "Pa",
+                  "highest absolute pressure the valve can apply (its supply; commands above "
+                  "are clipped)"),
         ParamSpec(SHARED, "constraints.position_limit", 0.02, "m", "k_s1: |x1| < k_s1"),
         ParamSpec(SHARED, "constraints.velocity_limit", 0.15, "m/s", "k_s2: |x2| < k_s2"),
         ParamSpec(SHARED, "trajectory.kind", "sinusoid", "", "reference kind",
@@ -205,7 +238,7 @@ def _build_schema() -> tuple[ParamSpec, ...]:
         value = getattr(defaults, attr)
         if isinstance(value, tuple):
             value = [float(v) for v in value]
-        choices = ("sign", "boundary_layer") if attr == "switching" else ()
+        choices = _CONTROLLER_CHOICES.get(attr, ())
         specs.append(ParamSpec(CONTROLLER_NODE, name, value, unit, desc, choices=choices))
     return tuple(specs)
 
@@ -290,6 +323,14 @@ class Scenario:
         if not p0 > 0.0:
             raise ScenarioError(f"nominal_pressure = {p0!r} Pa must be > 0")
         return p0
+
+    def valve(self) -> Valve:
+        """The valve model: command range and the Pa encoding of the interface."""
+        try:
+            return Valve(self.nominal_pressure, float(self.get("valve.min_pressure")),
+                         float(self.get("valve.max_pressure")))
+        except ValueError as exc:
+            raise ScenarioError(f"valve.min_pressure / valve.max_pressure: {exc}") from None
 
     @property
     def position_limit(self) -> float:

@@ -1,8 +1,11 @@
 """``pm_ilc_controller`` node: the BLF-ILC law (4)-(6) on the plant's state stream.
 
 A thin ROS shell around :class:`pm_ilc_controller.law.BlfIlcLaw`, the same
-object the offline run uses.  See :mod:`pm_description.interface` for the
-topics; in short:
+object the offline run uses -- or around a baseline law
+(:mod:`pm_ilc_controller.baselines`) when ``controller.law`` is ``p_ilc`` or
+``pd``: the same topics, labels and buffers whichever law runs
+(:func:`~pm_ilc_controller.baselines.make_law`; the node logs which at start).
+See :mod:`pm_description.interface` for the topics; in short:
 
 * subscribes ``joint_states`` (x1, x2, stamped on the sample grid) and the
   latched ``reference_trajectory`` (lead-in + one period, header stamp t0);
@@ -15,9 +18,9 @@ topics; in short:
   can continue where it stopped (``buffers.resume``).
 
 Alignment (READING_NOTES item 6): samples before t0 are the lead-in onto the
-orbit planned by ``pm_reference``; they run :meth:`BlfIlcLaw.alignment_step`
-(the law from zero learned terms, nothing stored) and are labelled
-iteration 0.  Learning iteration 1 starts at t0 exactly on phase 0.
+orbit planned by ``pm_reference``; they run the law's ``alignment_step``
+(:meth:`BlfIlcLaw.alignment_step`: the law from zero learned terms, nothing
+stored) and are labelled iteration 0.  Learning iteration 1 starts at t0 exactly on phase 0.
 
 Start gate: until the reference is known and ``pressure_command`` /
 ``controller_state`` have ``start.min_command_subscribers`` /
@@ -53,8 +56,9 @@ from pm_description.ros_shell import declare_extra, declare_scenario, msg_type, 
 from pm_description.scenario import CONTROLLER_NODE, ScenarioError
 from pm_reference.messages import message_to_trajectory
 
+from .baselines import describe_law, make_law
 from .buffers import BufferFileError, LearningBuffers
-from .law import BlfIlcLaw, check_preconditions
+from .law import IterativeLaw, check_preconditions
 from .metrics import COLUMNS, Limits, iteration_metrics
 
 __all__ = ["IlcControllerNode", "main", "LATEST_BUFFERS"]
@@ -108,7 +112,7 @@ class IlcControllerNode(Node):
         # The setter stores a copy: update the array the message holds, in place.
         self._law_values = self._law_msg.position
 
-        self.law: BlfIlcLaw | None = None
+        self.law: IterativeLaw | None = None
         self._pending: Any = None
         self._gate_open = False
         self._gate_timer = self.create_timer(0.01, self._release_pending,
@@ -124,10 +128,9 @@ class IlcControllerNode(Node):
                                  self._on_reference, qos_profile(api.REFERENCE_TRAJECTORY))
         self.create_subscription(msg_type(api.STATE), api.STATE.name, self._on_state,
                                  qos_profile(api.LOOP_CONSUMER_QOS))
-        self.get_logger().info(
-            f"BLF-ILC law: p={self.settings.p:g} q={self.settings.q:g} k1={self.settings.k1:g} "
-            f"k2={self.settings.k2:g} kb1={self.settings.kb1:g} m kb2={self.settings.kb2:g} m/s, "
-            f"switching={self.settings.switching}; waiting for {api.REFERENCE_TRAJECTORY.name}")
+        self.get_logger().info(f"controller.law = {self.settings.law}: "
+                               f"{describe_law(self.settings)}; "
+                               f"waiting for {api.REFERENCE_TRAJECTORY.name}")
 
     # -- start-up -----------------------------------------------------------
     def _load_resume_buffers(self) -> LearningBuffers | None:
@@ -163,7 +166,7 @@ class IlcControllerNode(Node):
             initial = initial.with_scenario(self._scenario_yaml)
         else:
             initial = LearningBuffers.zeros(reference.samples, scenario_yaml=self._scenario_yaml)
-        self.law = BlfIlcLaw(self.settings, reference.samples, initial_buffers=initial)
+        self.law = make_law(self.settings, reference.samples, initial_buffers=initial)
         self.iteration_offset = initial.iteration
         self.t0_ns = t0_ns
         self.samples = reference.samples
@@ -279,7 +282,7 @@ class IlcControllerNode(Node):
         self._command_pub.publish(command)
 
     # -- iteration boundaries ---------------------------------------------------
-    def _close_iteration(self, law: BlfIlcLaw, t_ns: int) -> None:
+    def _close_iteration(self, law: IterativeLaw, t_ns: int) -> None:
         if law.visited < self.samples:
             self.missing_samples += law.hold_until(self.samples)
         buffers = law.finish_iteration()

@@ -8,7 +8,7 @@ from __future__ import annotations
 
 import os
 from pathlib import Path
-from typing import Mapping, Sequence
+from typing import Any, Mapping, Sequence
 
 import numpy as np
 
@@ -92,16 +92,26 @@ def control_profile(t: np.ndarray, u: np.ndarray, u_ilc: np.ndarray, u_r: np.nda
 
 
 def convergence(series: Mapping[str, Mapping[str, Sequence[float]]], path: Path,
-                title: str = "learning convergence") -> Path:
-    """RMS and max |e1| per iteration (log axis), one line pair per trial/controller."""
+                title: str = "learning convergence",
+                columns: Sequence[str] = ("rms_e1", "max_e1"),
+                styles: Mapping[str, Mapping[str, Any]] | None = None) -> Path:
+    """RMS and max |e1| per iteration (log axis), one line pair per trial/controller.
+
+    ``columns`` picks which of ``rms_e1`` / ``max_e1`` are drawn (both by
+    default); ``styles`` maps a series label to matplotlib line properties
+    (``color``, ``linestyle``, ``marker``, ...) that replace the defaults
+    (colour ``C<j>``, RMS ``o-``, max ``s--``).
+    """
+    names = {"rms_e1": ("RMS $e_1$", "o", "-"), "max_e1": ("max $|e_1|$", "s", "--")}
     fig, ax = plt.subplots(figsize=(8, 4.5))
     for j, (label, cols) in enumerate(series.items()):
-        color = f"C{j}"
         it = np.asarray(cols["iteration"])
-        ax.semilogy(it, np.asarray(cols["rms_e1"]) * 1e3, "o-", color=color, ms=3,
-                    label=f"{label}: RMS $e_1$")
-        ax.semilogy(it, np.asarray(cols["max_e1"]) * 1e3, "s--", color=color, ms=3,
-                    label=f"{label}: max $|e_1|$")
+        for column in columns:
+            what, marker, line = names[column]
+            style: dict[str, Any] = {"color": f"C{j}", "marker": marker, "linestyle": line,
+                                     "ms": 3}
+            style.update((styles or {}).get(label, {}))
+            ax.semilogy(it, np.asarray(cols[column]) * 1e3, label=f"{label}: {what}", **style)
     ax.set_xlabel("iteration")
     ax.set_ylabel("$e_1$ [mm]")
     ax.set_title(title)

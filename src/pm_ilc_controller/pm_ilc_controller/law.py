@@ -60,7 +60,7 @@ from pm_description.trajectory import PeriodicReference
 
 from .buffers import LearningBuffers
 
-__all__ = ["BlfIlcLaw", "LawSample", "check_preconditions", "suggest_bounds",
+__all__ = ["BlfIlcLaw", "IterativeLaw", "LawSample", "check_preconditions", "suggest_bounds",
            "stabilizing_function", "stabilizing_function_derivative", "tangent_blf",
            "desired_input", "desired_input_profile"]
 
@@ -128,23 +128,85 @@ class LawSample:
         return {name: getattr(self, name) for name in self.__slots__}
 
 
-class BlfIlcLaw:
-    """Control law (4) with learning laws (5)-(6) over iterations of N samples.
+def require_finite(ops: Ops, x1: Any, x2: Any, x1r: Any, x2r: Any, x2r_dot: Any) -> None:
+    """Refuse a non-finite state or reference sample: it never enters a law or its buffers."""
+    if not ops.all_finite(x1, x2, x1r, x2r, x2r_dot):
+        raise ValueError(f"non-finite input to the law: x1 = {x1!r}, x2 = {x2!r}, "
+                         f"x1r = {x1r!r}, x2r = {x2r!r}, x2r_dot = {x2r_dot!r}")
 
-    Usage, per iteration (alignment condition: no reset between iterations)::
+
+def barrier_terms(ops: Ops, e1: Any, e2: Any, x2: Any, x2r: Any, x2r_dot: Any, k1: Any,
+                  kb1: Any, kb2: Any, clamp_sq: Any) -> tuple[Any, Any, Any, Any, Any, Any, Any]:
+    """sigma, sigma', gamma2 and the clamped barrier factors of one sample.
+
+    Returns ``(sigma, sigma_dot, gamma2, cos^2(phi1), cos^2(phi2), inside1, inside2)``
+    with ``phi1 = pi e1^2 / (2 kb1^2)`` and ``phi2 = pi gamma2^2 / (2 kb2^2)``,
+    the ratios ``|e1|/kb1``, ``|gamma2|/kb2`` clamped to ``sqrt(clamp_sq)``
+    (module docstring), and ``inside*`` False where a ratio was clamped.  The
+    BLF law uses all of it; the baselines use it to *report* sigma and gamma2
+    exactly as the BLF law computes them.
+    """
+    cos, where = ops.cos, ops.where
+    # Barrier on e1: phi1 = pi e1^2 / (2 kb1^2), clamped (module docstring).
+    r1_sq = (e1 / kb1) * (e1 / kb1)
+    inside1 = r1_sq < clamp_sq
+    r1c_sq = where(inside1, r1_sq, clamp_sq)
+    phi1 = HALF_PI * r1c_sq
+    c1 = cos(phi1)
+    c1 = c1 * c1
+    sigma = x2r - c1 * k1 * e1
+    # Where clamped, cos^2(phi1) is held constant, so its derivative term is 0.
+    sigma_dot = x2r_dot - k1 * e2 * (c1 - where(inside1, math.pi * r1c_sq * ops.sin(2.0 * phi1),
+                                                 0.0))
+    gamma2 = x2 - sigma
+    r2_sq = (gamma2 / kb2) * (gamma2 / kb2)
+    inside2 = r2_sq < clamp_sq
+    r2c_sq = where(inside2, r2_sq, clamp_sq)
+    c2 = cos(HALF_PI * r2c_sq)
+    c2 = c2 * c2
+    return sigma, sigma_dot, gamma2, c1, c2, inside1, inside2
+
+
+def report_barriers(out: LawSample, ops: Ops, e1: Any, gamma2: Any, kb1: Any, kb2: Any,
+                    inside1: Any, inside2: Any) -> None:
+    """Set the margins ``1 - |e1|/kb1``, ``1 - |gamma2|/kb2`` and the barrier flags of ``out``."""
+    absolute = ops.abs
+    margin1 = 1.0 - absolute(e1) / kb1
+    margin2 = 1.0 - absolute(gamma2) / kb2
+    out.margin_e1 = margin1
+    out.margin_gamma2 = margin2
+    out.barrier_reached = (margin1 <= 0.0) | (margin2 <= 0.0)
+    out.barrier_clamped = ~(inside1 & inside2) if ops is ARRAY else not (inside1 and inside2)
+
+
+class IterativeLaw:
+    """Iteration and learning-buffer bookkeeping shared by every control law.
+
+    A law runs over iterations of N samples under the alignment condition (no
+    reset between iterations)::
 
         law.start_iteration()
         for k in range(N):
             out = law.step(k, x1, x2, x1r[k], x2r[k], x2r_dot[k])
             ...apply out.u...
-        buffers = law.finish_iteration()   # u_ilc_i[k], theta_hat_i[k], saved if wanted
+        buffers = law.finish_iteration()   # the learning buffers, saved if wanted
 
-    An iteration that is started but not finished is discarded: the next
-    :meth:`start_iteration` learns again from the last *finished* iteration.
+    The learning buffers (:class:`LearningBuffers`: ``u_ilc[k]``,
+    ``theta_hat[k]``) of the last *finished* iteration are what the next one
+    learns from.  An iteration that is started but not finished is discarded:
+    the next :meth:`start_iteration` learns again from the last finished one.
+    Samples that were never measured are filled by :meth:`hold_until`.
 
     ``settings`` fields may be floats, or arrays of shape ``batch_shape`` for a
     sweep over parameter sets; then the states and references passed to
     :meth:`step` broadcast against ``batch_shape``.
+
+    A law subclass supplies ``_check`` (refuse settings), ``_load_settings``,
+    ``_step`` (compute sample k and write the current buffers),
+    ``_hold`` (fill the buffers for an unmeasured sample) and
+    :meth:`alignment_step`; optionally ``_begin``/``_complete`` (run at the
+    start and the end of an iteration).  The bookkeeping -- order of samples,
+    iteration count, buffer layout for one system or a batch -- lives here only.
     """
 
     def __init__(self, settings: ControllerSettings, samples_per_iteration: int,
@@ -155,7 +217,7 @@ class BlfIlcLaw:
                              "whole number >= 2")
         if len(batch_shape) > 1:
             raise ValueError(f"batch_shape = {batch_shape} must be () or (S,)")
-        check_settings(settings)
+        self._check(settings)
         self.settings = settings
         self.samples = int(samples_per_iteration)
         self.batch_shape = tuple(batch_shape)
@@ -167,36 +229,46 @@ class BlfIlcLaw:
         self._current_u: Any = None
         self._current_th1: Any = None
         self._current_th2: Any = None
+        self._visited = 0
         self.sample = LawSample()
         self.in_iteration = False
 
-    # -- settings ---------------------------------------------------------
+    # -- hooks of a law -----------------------------------------------------
+    @staticmethod
+    def _check(settings: ControllerSettings) -> None:
+        raise NotImplementedError
+
     def _load_settings(self, s: ControllerSettings) -> None:
-        conv = float if self.batch_shape == () else (
-            lambda v: np.broadcast_to(np.asarray(v, dtype=float), self.batch_shape).copy())
-        self._p = conv(s.p)
-        self._q = conv(s.q)
-        self._k1 = conv(s.k1)
-        self._k2 = conv(s.k2)
-        self._kb1 = conv(s.kb1)
-        self._kb2 = conv(s.kb2)
-        self._g_min = conv(s.g_min)
-        self._alpha = conv(s.alpha)
-        self._beta = conv(s.beta)
-        self._u_bar = conv(s.u_ilc_bound)
-        self._th_bar_1 = conv(s.theta_bound[0])
-        self._th_bar_2 = conv(s.theta_bound[1])
-        self._clamp = conv(s.barrier_clamp_ratio)
-        self._clamp_sq = self._clamp * self._clamp
-        self._layer = s.switching == "boundary_layer"
-        self._delta = conv(s.boundary_layer_width)
+        raise NotImplementedError
+
+    def _step(self, k: int, x1: Any, x2: Any, x1r: Any, x2r: Any, x2r_dot: Any) -> LawSample:
+        raise NotImplementedError
+
+    def _hold(self, j: int) -> None:
+        raise NotImplementedError
+
+    def _begin(self) -> None:
+        """Called by :meth:`start_iteration` once the current buffers are zeroed."""
+
+    def _complete(self) -> None:
+        """Called by :meth:`finish_iteration` before the current buffers are packed."""
+
+    def alignment_step(self, x1: Any, x2: Any, x1r: Any, x2r: Any, x2r_dot: Any) -> LawSample:
+        raise NotImplementedError
+
+    # -- settings ---------------------------------------------------------
+    def _conv(self, value: Any) -> Any:
+        """A setting as a float (one system) or an array of ``batch_shape`` (a batch)."""
+        if self.batch_shape == ():
+            return float(value)
+        return np.broadcast_to(np.asarray(value, dtype=float), self.batch_shape).copy()
 
     def update_settings(self, settings: ControllerSettings) -> None:
         """Take new gains or bounds; allowed only between iterations (never mid-period)."""
         if self.in_iteration:
             raise RuntimeError("settings can change only between iterations "
                                "(call finish_iteration() first)")
-        check_settings(settings)
+        self._check(settings)
         self.settings = settings
         self._load_settings(settings)
 
@@ -233,14 +305,16 @@ class BlfIlcLaw:
             self._current_th2 = np.zeros(shape)
         self.in_iteration = True
         self._visited = 0
+        self._begin()
 
     def finish_iteration(self) -> LearningBuffers:
-        """Close the iteration: its u_ilc and theta_hat become the learning buffers."""
+        """Close the iteration: its buffers become the ones the next iteration learns from."""
         if not self.in_iteration:
             raise RuntimeError("finish_iteration() without start_iteration()")
         if self._visited != self.samples:
             raise RuntimeError(f"iteration has {self._visited} of {self.samples} samples; "
                                "every sample k = 0..N-1 must be stepped exactly once, in order")
+        self._complete()
         u = np.asarray(self._current_u, dtype=float)
         th = np.stack([np.asarray(self._current_th1, dtype=float),
                        np.asarray(self._current_th2, dtype=float)], axis=-1)
@@ -254,38 +328,30 @@ class BlfIlcLaw:
         self._set_finished(buffers)
         return buffers
 
-    # -- the law ----------------------------------------------------------
+    # -- samples ------------------------------------------------------------
     def step(self, k: int, x1: Any, x2: Any, x1r: Any, x2r: Any, x2r_dot: Any) -> LawSample:
-        """Control (4) and learning (5)-(6) for sample ``k`` of the current iteration."""
+        """The law for sample ``k`` of the current iteration (see the law's class)."""
         if not self.in_iteration:
             raise RuntimeError("step() outside an iteration: call start_iteration() first")
         if k != self._visited:
             raise IndexError(f"sample k = {k} stepped out of order: expected k = {self._visited} "
                              f"of {self.samples}")
-        out = self._evaluate(x1, x2, x1r, x2r, x2r_dot,
-                             self._prev_u[k], self._prev_th1[k], self._prev_th2[k],
-                             self._p, self._q)
-        self._current_u[k] = out.u_ilc
-        self._current_th1[k] = out.theta_hat_1
-        self._current_th2[k] = out.theta_hat_2
+        out = self._step(k, x1, x2, x1r, x2r, x2r_dot)
         self._visited = k + 1
         return out
 
     def hold_until(self, k: int) -> int:
-        """Samples ``visited .. k-1`` of this iteration were never measured: keep
-        ``proj(u_ilc_{i-1})`` and ``proj(theta_hat_{i-1})`` for them (nothing is
-        learned there).  Returns how many samples were held."""
+        """Samples ``visited .. k-1`` of this iteration were never measured: nothing is
+        learned there (the law's ``_hold`` keeps the previous iteration's values).
+        Returns how many samples were held."""
         if not self.in_iteration:
             raise RuntimeError("hold_until() outside an iteration")
         if not self._visited <= k <= self.samples:
             raise IndexError(f"hold_until({k}) with {self._visited} samples visited of "
                              f"{self.samples}")
-        clip = self._ops.clip
         held = k - self._visited
         for j in range(self._visited, k):
-            self._current_u[j] = clip(self._prev_u[j], -self._u_bar, self._u_bar)
-            self._current_th1[j] = clip(self._prev_th1[j], -self._th_bar_1, self._th_bar_1)
-            self._current_th2[j] = clip(self._prev_th2[j], -self._th_bar_2, self._th_bar_2)
+            self._hold(j)
         self._visited = k
         return held
 
@@ -293,6 +359,77 @@ class BlfIlcLaw:
     def visited(self) -> int:
         """Samples of the current iteration stepped or held so far."""
         return self._visited
+
+
+class BlfIlcLaw(IterativeLaw):
+    """Control law (4) with learning laws (5)-(6) over iterations of N samples.
+
+    Usage, per iteration (alignment condition: no reset between iterations)::
+
+        law.start_iteration()
+        for k in range(N):
+            out = law.step(k, x1, x2, x1r[k], x2r[k], x2r_dot[k])
+            ...apply out.u...
+        buffers = law.finish_iteration()   # u_ilc_i[k], theta_hat_i[k], saved if wanted
+
+    An iteration that is started but not finished is discarded: the next
+    :meth:`start_iteration` learns again from the last *finished* iteration.
+
+    ``settings`` fields may be floats, or arrays of shape ``batch_shape`` for a
+    sweep over parameter sets; then the states and references passed to
+    :meth:`step` broadcast against ``batch_shape``.
+
+    :meth:`step` computes control (4) and learning (5)-(6) for sample ``k`` of
+    the current iteration; the bookkeeping is :class:`IterativeLaw`'s.
+    """
+
+    name = "blf_ilc"
+
+    @staticmethod
+    def _check(settings: ControllerSettings) -> None:
+        check_settings(settings)
+
+    # -- settings ---------------------------------------------------------
+    def _load_settings(self, s: ControllerSettings) -> None:
+        conv = self._conv
+        self._p = conv(s.p)
+        self._q = conv(s.q)
+        self._k1 = conv(s.k1)
+        self._k2 = conv(s.k2)
+        self._kb1 = conv(s.kb1)
+        self._kb2 = conv(s.kb2)
+        self._g_min = conv(s.g_min)
+        self._alpha = conv(s.alpha)
+        self._beta = conv(s.beta)
+        self._u_bar = conv(s.u_ilc_bound)
+        self._th_bar_1 = conv(s.theta_bound[0])
+        self._th_bar_2 = conv(s.theta_bound[1])
+        self._clamp = conv(s.barrier_clamp_ratio)
+        self._clamp_sq = self._clamp * self._clamp
+        self._layer = s.switching == "boundary_layer"
+        self._delta = conv(s.boundary_layer_width)
+
+    # -- the law ----------------------------------------------------------
+    def _step(self, k: int, x1: Any, x2: Any, x1r: Any, x2r: Any, x2r_dot: Any) -> LawSample:
+        out = self._evaluate(x1, x2, x1r, x2r, x2r_dot,
+                             self._prev_u[k], self._prev_th1[k], self._prev_th2[k],
+                             self._p, self._q)
+        self._current_u[k] = out.u_ilc
+        self._current_th1[k] = out.theta_hat_1
+        self._current_th2[k] = out.theta_hat_2
+        return out
+
+    def hold_until(self, k: int) -> int:
+        """Samples ``visited .. k-1`` of this iteration were never measured: keep
+        ``proj(u_ilc_{i-1})`` and ``proj(theta_hat_{i-1})`` for them (nothing is
+        learned there).  Returns how many samples were held."""
+        return super().hold_until(k)
+
+    def _hold(self, j: int) -> None:
+        clip = self._ops.clip
+        self._current_u[j] = clip(self._prev_u[j], -self._u_bar, self._u_bar)
+        self._current_th1[j] = clip(self._prev_th1[j], -self._th_bar_1, self._th_bar_1)
+        self._current_th2[j] = clip(self._prev_th2[j], -self._th_bar_2, self._th_bar_2)
 
     def alignment_step(self, x1: Any, x2: Any, x1r: Any, x2r: Any, x2r_dot: Any) -> LawSample:
         """Law (4)-(6) from zero learned terms, storing nothing.
@@ -310,31 +447,12 @@ class BlfIlcLaw:
     def _evaluate(self, x1: Any, x2: Any, x1r: Any, x2r: Any, x2r_dot: Any,
                   u_prev: Any, th1_prev: Any, th2_prev: Any, p: Any, q: Any) -> LawSample:
         ops = self._ops
-        if not ops.all_finite(x1, x2, x1r, x2r, x2r_dot):
-            raise ValueError(f"non-finite input to the law: x1 = {x1!r}, x2 = {x2!r}, "
-                             f"x1r = {x1r!r}, x2r = {x2r!r}, x2r_dot = {x2r_dot!r}")
-        cos, sin, where, absolute = ops.cos, ops.sin, ops.where, ops.abs
-        k1, kb1, kb2, clamp_sq = self._k1, self._kb1, self._kb2, self._clamp_sq
-
+        require_finite(ops, x1, x2, x1r, x2r, x2r_dot)
+        absolute = ops.abs
         e1 = x1 - x1r
         e2 = x2 - x2r
-        # Barrier on e1: phi1 = pi e1^2 / (2 kb1^2), clamped (module docstring).
-        r1_sq = (e1 / kb1) * (e1 / kb1)
-        inside1 = r1_sq < clamp_sq
-        r1c_sq = where(inside1, r1_sq, clamp_sq)
-        phi1 = HALF_PI * r1c_sq
-        c1 = cos(phi1)
-        c1 = c1 * c1
-        sigma = x2r - c1 * k1 * e1
-        # Where clamped, cos^2(phi1) is held constant, so its derivative term is 0.
-        sigma_dot = x2r_dot - k1 * e2 * (c1 - where(inside1, math.pi * r1c_sq * sin(2.0 * phi1),
-                                                     0.0))
-        gamma2 = x2 - sigma
-        r2_sq = (gamma2 / kb2) * (gamma2 / kb2)
-        inside2 = r2_sq < clamp_sq
-        r2c_sq = where(inside2, r2_sq, clamp_sq)
-        c2 = cos(HALF_PI * r2c_sq)
-        c2 = c2 * c2
+        sigma, sigma_dot, gamma2, c1, c2, inside1, inside2 = barrier_terms(
+            ops, e1, e2, x2, x2r, x2r_dot, self._k1, self._kb1, self._kb2, self._clamp_sq)
         gain = gamma2 / c2  # gamma2 / cos^2(phi2), the learning direction of (5)-(6)
 
         # Learning laws (5) and (6), with projection.
@@ -365,14 +483,9 @@ class BlfIlcLaw:
         out.gamma2 = gamma2
         out.theta_hat_1 = th1
         out.theta_hat_2 = th2
-        margin1 = 1.0 - absolute(e1) / kb1
-        margin2 = 1.0 - absolute(gamma2) / kb2
-        out.margin_e1 = margin1
-        out.margin_gamma2 = margin2
-        out.barrier_reached = (margin1 <= 0.0) | (margin2 <= 0.0)
-        out.barrier_clamped = ~(inside1 & inside2) if self._ops is ARRAY else \
-            not (inside1 and inside2)
+        report_barriers(out, ops, e1, gamma2, self._kb1, self._kb2, inside1, inside2)
         return out
+
 
 
 # -- preconditions ----------------------------------------------------------
@@ -391,26 +504,45 @@ def _fmt(v: Any) -> str:
     return np.array2string(arr, precision=6)
 
 
+def require(problems: list[str], name: str, value: Any, ok: Any, rule: str) -> None:
+    """Append ``"<name> = <value> must be <rule>"`` to ``problems`` where ``ok`` fails
+    or ``value`` is not finite (the first failing parameter set of a sweep is named)."""
+    bad = ~np.asarray(ok)
+    if np.any(bad) or not np.all(np.isfinite(np.asarray(value, dtype=float))):
+        first = np.flatnonzero(np.atleast_1d(bad | ~np.isfinite(np.asarray(value, float))))
+        idx = int(first[0]) if first.size else 0
+        flat = np.atleast_1d(np.asarray(value, dtype=float)).reshape(-1)
+        shown = flat[idx] if flat.size > 1 else flat[0]
+        where = f" (parameter set {idx})" if flat.size > 1 else ""
+        problems.append(f"{name} = {shown:.6g}{where} must be {rule}")
+
+
+def require_positive(problems: list[str], *named: tuple[str, Any]) -> None:
+    """:func:`require` ``> 0`` for each ``(parameter name, value)``."""
+    for name, value in named:
+        require(problems, name, value, np.asarray(value, dtype=float) > 0.0, "> 0")
+
+
+def check_report_settings(s: ControllerSettings, problems: list[str]) -> None:
+    """The settings every law needs to compute sigma, gamma2 and the barrier margins:
+    ``k1``, ``kb1``, ``kb2`` positive and ``barrier.clamp_ratio`` in (0, 1)."""
+    require_positive(problems, ("gains.k1", s.k1), ("bounds.kb1", s.kb1), ("bounds.kb2", s.kb2))
+    clamp = np.asarray(s.barrier_clamp_ratio, dtype=float)
+    require(problems, "barrier.clamp_ratio", clamp, (clamp > 0.0) & (clamp < 1.0), "in (0, 1)")
+
+
 def check_settings(s: ControllerSettings) -> None:
     """Refuse gains and bounds that no scenario can make valid (signs, ranges, modes)."""
     problems: list[str] = []
 
     def need(name: str, value: Any, ok: Any, rule: str) -> None:
-        bad = ~np.asarray(ok)
-        if np.any(bad) or not np.all(np.isfinite(np.asarray(value, dtype=float))):
-            first = np.flatnonzero(np.atleast_1d(bad | ~np.isfinite(np.asarray(value, float))))
-            idx = int(first[0]) if first.size else 0
-            flat = np.atleast_1d(np.asarray(value, dtype=float)).reshape(-1)
-            shown = flat[idx] if flat.size > 1 else flat[0]
-            where = f" (parameter set {idx})" if flat.size > 1 else ""
-            problems.append(f"{name} = {shown:.6g}{where} must be {rule}")
+        require(problems, name, value, ok, rule)
 
-    for name, value in (("gains.p", s.p), ("gains.q", s.q), ("gains.k1", s.k1),
-                        ("gains.k2", s.k2), ("bounds.kb1", s.kb1), ("bounds.kb2", s.kb2),
-                        ("robust.g_min", s.g_min), ("projection.u_ilc_bound", s.u_ilc_bound),
-                        ("projection.theta_bound[0]", s.theta_bound[0]),
-                        ("projection.theta_bound[1]", s.theta_bound[1])):
-        need(name, value, np.asarray(value, dtype=float) > 0.0, "> 0")
+    require_positive(problems, ("gains.p", s.p), ("gains.q", s.q), ("gains.k1", s.k1),
+                     ("gains.k2", s.k2), ("bounds.kb1", s.kb1), ("bounds.kb2", s.kb2),
+                     ("robust.g_min", s.g_min), ("projection.u_ilc_bound", s.u_ilc_bound),
+                     ("projection.theta_bound[0]", s.theta_bound[0]),
+                     ("projection.theta_bound[1]", s.theta_bound[1]))
     for name, value in (("robust.alpha", s.alpha), ("robust.beta", s.beta)):
         need(name, value, np.asarray(value, dtype=float) >= 0.0, ">= 0")
     clamp = np.asarray(s.barrier_clamp_ratio, dtype=float)
@@ -527,7 +659,15 @@ def check_preconditions(settings: ControllerSettings, reference: PeriodicReferen
       READING_NOTES item 7), using ``sup g`` of the plant if known, else g_min.
 
     ``settings`` may hold arrays (a sweep); the first failing set is named.
+
+    All of this is about the BLF law.  For a baseline (``settings.law`` other
+    than ``blf_ilc``) only what applies to it is checked, by
+    :func:`pm_ilc_controller.baselines.check_baseline_preconditions`.
     """
+    if settings.law != BlfIlcLaw.name:
+        from .baselines import check_baseline_preconditions  # the baselines build on this module
+        check_baseline_preconditions(settings, reference, position_limit, velocity_limit, plant)
+        return
     check_settings(settings)
     problems: list[str] = []
     kb1 = np.asarray(settings.kb1, dtype=float)

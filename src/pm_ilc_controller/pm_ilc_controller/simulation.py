@@ -2,9 +2,11 @@
 
 Sampled at the scenario's rate (1 kHz) with zero-order hold, under the
 alignment condition: iteration i starts where iteration i-1 ended (no reset).
-If the plant does not start on the reference orbit, a lead-in (robust part
-only, nothing learned) brings it there first; those samples are kept apart
-from the learning iterations.
+If the plant does not start on the reference orbit, a lead-in (the law's
+``alignment_step``: nothing learned) brings it there first; those samples are
+kept apart from the learning iterations.  The law is the one the scenario's
+``controller.law`` names (:func:`pm_ilc_controller.baselines.make_law`): the
+paper's BLF-ILC by default, or a baseline.
 """
 
 from __future__ import annotations
@@ -19,8 +21,9 @@ from pm_description.plant import PlantSimulator
 from pm_description.scenario import ControllerSettings, Scenario
 from pm_description.trajectory import PeriodicReference
 
+from .baselines import make_law
 from .buffers import LearningBuffers
-from .law import BlfIlcLaw, check_preconditions
+from .law import check_preconditions
 
 __all__ = ["TrialRecord", "simulate", "RECORDED_SIGNALS"]
 
@@ -80,12 +83,15 @@ def simulate(scenario: Scenario, iterations: int, settings: ControllerSettings |
                             initial_state=None if lead is not None else (x1_0, x2_0),
                             sample_period=reference.dt)
     n = reference.samples
-    law = BlfIlcLaw(settings, n, batch_shape, initial_buffers=initial_buffers)
+    law = make_law(settings, n, batch_shape, initial_buffers=initial_buffers)
     if batch_shape:
         x1_0 = np.full(batch_shape, x1_0)
         x2_0 = np.full(batch_shape, x2_0)
     sim = PlantSimulator(plant, reference.dt, x1_0, x2_0, substeps=scenario.substeps)
     noise = scenario.noise().source(batch_shape)
+    # The plant receives what crossed the interface: (P0 + u) * 1000 Pa, within the valve's
+    # range, back in kPa -- bit for bit what the simulator node applies.
+    through_valve = scenario.valve().command_through_valve
     started = time.perf_counter()
 
     def run_phase(x1r: np.ndarray, x2r: np.ndarray, x2r_dot: np.ndarray, learning: bool,
@@ -110,7 +116,7 @@ def simulate(scenario: Scenario, iterations: int, settings: ControllerSettings |
             sx2r[row, k] = x2r_l[k]
             for arr, name in cols:
                 arr[row, k] = getattr(out, name)
-            sim.step(out.u)
+            sim.step(through_valve(out.u))
 
     lead_store: dict[str, np.ndarray] = {}
     if lead is not None:

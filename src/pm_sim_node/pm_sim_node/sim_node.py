@@ -151,6 +151,7 @@ class PmSimNode(Node):
         self._dt_ns = dt_ns
         self._p0_kpa = scenario.nominal_pressure / PA_PER_KPA
         self._p0_pa = scenario.nominal_pressure
+        self._valve = scenario.valve().applied_command  # range clip + Pa -> kPa
         # The offline run's plant: dt = reference.dt, t_k = k dt from 0.
         self._sim = PlantSimulator(plant, reference.dt, x1_0, x2_0, substeps=scenario.substeps)
         self._noise: Callable[[], tuple[float, float]] = noise.source()
@@ -293,7 +294,7 @@ class PmSimNode(Node):
         if stamp_ns(msg.header.stamp) != self._await_ns:
             self._stale_commands += 1
             return
-        u = pressure_to_command(msg.fluid_pressure, self._p0_kpa)
+        u = self._valve(msg.fluid_pressure)
         self._held_pa = command_to_pressure(u, self._p0_kpa)
         self._sim.step(u)
         k = self._k + 1
@@ -332,7 +333,7 @@ class PmSimNode(Node):
         if rem or not self._latest[1] < j <= self._k:
             self._stale_commands += 1
             return
-        self._latest = (pressure_to_command(msg.fluid_pressure, self._p0_kpa), j)
+        self._latest = (self._valve(msg.fluid_pressure), j)
         self._arrivals.append(j)
 
     def _account_arrivals(self) -> None:

@@ -1,0 +1,376 @@
+"""Baseline controllers to compare the BLF-ILC law against, and the law factory.
+
+Two classic controllers on the same plant, the same topics and the same
+interface as :class:`pm_ilc_controller.law.BlfIlcLaw` (both are
+:class:`~pm_ilc_controller.law.IterativeLaw`, so iteration and buffer
+bookkeeping are shared, and both are written once against
+:mod:`pm_description.numerics`, so they also run a batch of parameter sets).
+The scenario parameter ``controller.law`` chooses (:func:`make_law`):
+``blf_ilc`` (the paper's law, the default), ``p_ilc`` or ``pd``.
+
+Errors as everywhere in the stack: ``e1 = x1 - x1r``, ``e2 = x2 - x2r``; ``u``
+in kPa (``u = P - P0``).
+
+**Reported, not enforced.**  Both baselines fill every :class:`LawSample`
+field: ``sigma``, ``sigma'`` and ``gamma2 = x2 - sigma`` are computed exactly
+as the BLF law computes them (:func:`pm_ilc_controller.law.barrier_terms`,
+with the scenario's ``k1``, ``kb1``, ``kb2`` and clamp ratio), and so are the
+margins ``1 - |e1|/kb1``, ``1 - |gamma2|/kb2`` and ``barrier_reached``, so that
+``max |gamma2|/kb2`` and barrier counts compare across controllers.  Neither
+baseline uses them: nothing keeps a baseline inside the barriers or the
+constraints.  ``theta_hat`` is 0.
+
+P-type ILC (``p_ilc``)
+======================
+
+Arimoto's learning control (S. Arimoto, S. Kawamura, F. Miyazaki, "Bettering
+operation of robots by learning", J. Robotic Systems 1(2), 1984 -- the paper's
+ref. [20]; P-type on a pneumatic muscle: the paper's ref. [22]), pure
+feed-forward, with the velocity as the learned output: u to x2 has relative
+degree one, so the error is taken one sample ahead::
+
+    u_i(k) = proj(u_{i-1}(k)) - L e2_{i-1}(k+1),      k = 0 .. N-1,   u_0 = 0
+
+(``-`` because ``e2 = x2 - x2r``: too fast a muscle lowers the pressure), with
+the projection ``proj`` of decision 3 (element-wise clip to ``+-u_bar``,
+``projection.u_ilc_bound``) applied to the stored value when it is read.
+There is no feedback within an iteration: ``u = u_ilc``, ``u_r = 0``.  Under
+the alignment condition sample ``N`` of iteration ``i-1`` *is* sample 0 of
+iteration ``i``, so ``e2_{i-1}(N)`` is the first error measured in iteration
+``i`` -- before ``u_i(N-1)`` is applied, so the law stays causal.
+
+*Buffers.*  The law computes ``u_{i+1}(k-1)`` as soon as ``e2_i(k)`` is
+measured and stores it in the learning buffers (``theta_hat`` stays 0): the
+buffers after iteration ``i`` hold the input iteration ``i+1`` applies, except
+that its last sample ``N-1`` still lacks the term ``-L e2_i(N)``, which is
+added when sample 0 of iteration ``i+1`` is measured.  A resumed trial
+therefore continues exactly.  A sample never measured (:meth:`hold_until`)
+keeps ``proj(u_i)`` for the sample before it: nothing is learned from an error
+nobody saw.
+
+*The gain.*  The classic condition for the lifted, relative-degree-one map
+from u to x2 is ``|1 - L g dt| < 1``, i.e. ``0 < L < 2/(g dt)`` (40 000 kPa s/m
+at 1 kHz, ``g ~ c = 0.05 m/(s^2 kPa)``).  It guarantees convergence under an
+identical initial condition (a reset every iteration); under the alignment
+condition it is necessary but far from sufficient (``L = 1/(c dt)``, which
+meets it with ``1 - L g dt ~ 0``, overflows the plant within four
+iterations).  Without a reset the loop is a repetitive controller,
+``u(n) = u(n - N) - L e2(n - N + 1)``, which converges if
+``|1 - L G(jw)| < 1`` at every frequency (small gain), where, near the orbit
+with K and B frozen, ``G(s) = g s / (s^2 + B s + K)`` takes the input error
+``du = u - u_d`` to e2 (the one-sample lead and the zero-order hold together
+advance its phase by ``w dt / 2``, 0.18 degrees at the fundamental, which only
+helps).  With ``D = K - w^2 + j B w``, ``Re G = g B w^2 / |D|^2`` and
+``|G|^2 = g^2 w^2 / |D|^2``, so the factor by which one iteration multiplies
+the component of ``du`` at ``w`` is::
+
+    rho(w)^2 = |1 - L G(jw)|^2 = 1 - (g^2 w^2 / |D|^2) L (2 B / g - L)
+
+It is below 1 at every ``w > 0``, for every frozen (K, B, g), iff
+``0 < L < 2 B / g`` (:func:`p_ilc_gain_limit`: ``2 B_min / g_sup =
+2 x 0.621 / 0.0501 = 24.8`` kPa s/m on the benchmark); above it every
+frequency grows, fastest near the resonance.  The fastest convergence is at
+``L = B / g``, where ``rho(w) = |K - w^2| / |D|``.  The shipped
+``L = 14 kPa s/m`` is ``B / c`` for B = 0.7 1/s, the middle of Fig. 2's
+damping.  The rate is set by the plant, not the tuning: the velocity lags
+the input by nearly 90 degrees above the muscle's resonance
+(``sqrt(K) ~ 2.2 rad/s``; the reference runs at 6.3 rad/s), so even the best
+L removes only ``1 - rho`` of the fundamental per iteration,
+``rho(2 pi) = 0.989 .. 0.994`` over Fig. 2's K and B at L = 14 (about 15 %
+in 20 iterations; higher harmonics are slower still, and a constant input
+offset, ``w = 0``, is not seen by the velocity error at all).  Besides,
+iteration 1 runs open loop (``u_1 = 0``) from the paper's initial state: the
+muscle swings at its natural frequency (about 3 s per cycle, so the RMS error
+beats over about three iterations) and that part, not periodic, decays only
+with the plant's own damping, ``exp(-B t / 2)``.  The precondition check
+refuses ``L >= 2 B_min / g_sup`` when the plant is known.
+
+PD feedback (``pd``)
+====================
+
+A fixed-gain feedback, no learning (``u_ilc = 0``; the learning buffers are
+carried over unchanged)::
+
+    u = u_r = -(kp e1 + kd e2)
+
+Near the orbit the tracking error obeys
+``e1'' + (B + g kd) e1' + (K + g kp) e1 = -g u_d`` (frozen K, B, g).  The
+shipped gains give this the closed-loop poles of the BLF law's own linear
+feedback, ``-k1`` and ``-k2`` (``gamma2 ~ e2 + k1 e1`` driven by
+``-k2 gamma2 / g_min``), i.e. ``s^2 + (k1 + k2) s + k1 k2``:
+``kp = (k1 k2 - K) / c = (500 - 4.6) / 0.05 ~ 1.0e4 kPa/m`` and
+``kd = (k1 + k2 - B) / c = (60 - 0.7) / 0.05 ~ 1.2e3 kPa s/m``: the same
+feedback stiffness, without the learning and without the barrier.  The
+periodic error it leaves is ``E1 = -X1r D(jw) / (K + g kp - w^2 + j (B + g kd) w)``
+at each harmonic: ``|e1| ~ 0.015 x 35 / 600 = 0.9 mm`` at the fundamental, the
+same in every iteration.  Any positive gains are stable for the frozen model
+(both coefficients of the characteristic polynomial are positive).
+"""
+
+from __future__ import annotations
+
+from typing import Any
+
+import numpy as np
+
+from pm_description.plant import BenchmarkPlant, PhysicalPlant
+from pm_description.scenario import LAWS, ControllerSettings, ScenarioError
+from pm_description.trajectory import PeriodicReference
+
+from .buffers import LearningBuffers
+from .law import (BlfIlcLaw, IterativeLaw, LawSample, barrier_terms, check_report_settings,
+                  report_barriers, require, require_finite, require_positive, suggest_bounds)
+
+__all__ = ["PTypeIlcLaw", "PdFeedbackLaw", "LAW_CLASSES", "make_law", "describe_law",
+           "check_baseline_preconditions", "p_ilc_gain_limit", "damping_lower_bound"]
+
+
+class _BaselineLaw(IterativeLaw):
+    """What both baselines share: reporting sigma, gamma2 and the margins as the BLF law."""
+
+    def _load_report_settings(self, s: ControllerSettings) -> None:
+        conv = self._conv
+        self._k1 = conv(s.k1)
+        self._kb1 = conv(s.kb1)
+        self._kb2 = conv(s.kb2)
+        clamp = conv(s.barrier_clamp_ratio)
+        self._clamp_sq = clamp * clamp
+        self._zero: Any = 0.0 if self.batch_shape == () else np.zeros(self.batch_shape)
+
+    def _report(self, x1: Any, x2: Any, x1r: Any, x2r: Any, x2r_dot: Any) -> LawSample:
+        """Fill errors, sigma, gamma2, margins and ``theta_hat = 0``; the caller sets u."""
+        ops = self._ops
+        require_finite(ops, x1, x2, x1r, x2r, x2r_dot)
+        e1 = x1 - x1r
+        e2 = x2 - x2r
+        sigma, sigma_dot, gamma2, _c1, _c2, inside1, inside2 = barrier_terms(
+            ops, e1, e2, x2, x2r, x2r_dot, self._k1, self._kb1, self._kb2, self._clamp_sq)
+        out = self.sample
+        out.e1 = e1
+        out.e2 = e2
+        out.sigma = sigma
+        out.sigma_dot = sigma_dot
+        out.gamma2 = gamma2
+        out.theta_hat_1 = self._zero
+        out.theta_hat_2 = self._zero
+        report_barriers(out, ops, e1, gamma2, self._kb1, self._kb2, inside1, inside2)
+        return out
+
+
+class PTypeIlcLaw(_BaselineLaw):
+    """P-type (Arimoto) ILC ``u_i(k) = proj(u_{i-1}(k)) - L e2_{i-1}(k+1)``, no feedback.
+
+    See the module docstring for the form, the buffers (after iteration i they
+    hold the input of iteration i+1) and the choice of ``L`` (``p_ilc.gain``).
+    Same interface as :class:`BlfIlcLaw`.
+    """
+
+    name = "p_ilc"
+
+    @staticmethod
+    def _check(settings: ControllerSettings) -> None:
+        problems = _p_ilc_problems(settings)
+        if problems:
+            raise ScenarioError("controller settings refused: " + "; ".join(problems))
+
+    def _load_settings(self, s: ControllerSettings) -> None:
+        self._load_report_settings(s)
+        self._gain = self._conv(s.p_ilc_gain)
+        self._u_bar = self._conv(s.u_ilc_bound)
+        self._tail: Any = self._zero
+
+    def _begin(self) -> None:
+        # -L e2_{i-1}(N), the last sample's term, known once sample 0 is measured.
+        self._tail = self._zero
+
+    def _step(self, k: int, x1: Any, x2: Any, x1r: Any, x2r: Any, x2r_dot: Any) -> LawSample:
+        out = self._report(x1, x2, x1r, x2r, x2r_dot)
+        learned = -self._gain * out.e2  # -L e2_i(k): the lead error of sample k-1
+        if k == 0:
+            if self.finished.iteration > 0:
+                self._tail = learned  # e2_i(0) = e2_{i-1}(N) under alignment
+        else:
+            # u_{i+1}(k-1) = proj(u_i(k-1)) - L e2_i(k); u_i(k-1) = prev[k-1] as k-1 < N-1
+            self._current_u[k - 1] = self._ops.clip(self._prev_u[k - 1], -self._u_bar,
+                                                    self._u_bar) + learned
+        u_ilc = self._prev_u[k] if k < self.samples - 1 else self._prev_u[k] + self._tail
+        out.u_ilc = u_ilc
+        out.u_r = self._zero
+        out.u = u_ilc
+        return out
+
+    def _hold(self, j: int) -> None:
+        # Sample j unmeasured: the sample before it keeps proj(u_i) (nothing learned); an
+        # unmeasured sample 0 leaves the last sample's term at 0.
+        if j > 0:
+            self._current_u[j - 1] = self._ops.clip(self._prev_u[j - 1], -self._u_bar,
+                                                    self._u_bar)
+
+    def _complete(self) -> None:
+        # Provisional u_{i+1}(N-1) = proj(u_i(N-1)); -L e2_i(N) is added at sample 0 of i+1.
+        last = self.samples - 1
+        self._current_u[last] = self._ops.clip(self._prev_u[last] + self._tail, -self._u_bar,
+                                               self._u_bar)
+
+    def alignment_step(self, x1: Any, x2: Any, x1r: Any, x2r: Any, x2r_dot: Any) -> LawSample:
+        """The law from zero learned terms, storing nothing: ``u = 0``.
+
+        Pure P-type ILC has no feedback, so during a lead-in the plant gets P0
+        and stays where it is; learning iteration 1 starts from there.
+        """
+        out = self._report(x1, x2, x1r, x2r, x2r_dot)
+        out.u_ilc = self._zero
+        out.u_r = self._zero
+        out.u = self._zero
+        return out
+
+
+class PdFeedbackLaw(_BaselineLaw):
+    """Fixed-gain PD feedback ``u = u_r = -(kp e1 + kd e2)``, no learning.
+
+    ``u_ilc = 0``; the learning buffers pass through every iteration unchanged
+    (only the iteration count advances).  See the module docstring for the
+    gains (``pd.kp``, ``pd.kd``).  Same interface as :class:`BlfIlcLaw`.
+    """
+
+    name = "pd"
+
+    @staticmethod
+    def _check(settings: ControllerSettings) -> None:
+        problems = _pd_problems(settings)
+        if problems:
+            raise ScenarioError("controller settings refused: " + "; ".join(problems))
+
+    def _load_settings(self, s: ControllerSettings) -> None:
+        self._load_report_settings(s)
+        self._kp = self._conv(s.pd_kp)
+        self._kd = self._conv(s.pd_kd)
+
+    def _feedback(self, x1: Any, x2: Any, x1r: Any, x2r: Any, x2r_dot: Any) -> LawSample:
+        out = self._report(x1, x2, x1r, x2r, x2r_dot)
+        u_r = -(self._kp * out.e1 + self._kd * out.e2)
+        out.u_ilc = self._zero
+        out.u_r = u_r
+        out.u = u_r
+        return out
+
+    def _step(self, k: int, x1: Any, x2: Any, x1r: Any, x2r: Any, x2r_dot: Any) -> LawSample:
+        self._hold(k)
+        return self._feedback(x1, x2, x1r, x2r, x2r_dot)
+
+    def _hold(self, j: int) -> None:
+        self._current_u[j] = self._prev_u[j]
+        self._current_th1[j] = self._prev_th1[j]
+        self._current_th2[j] = self._prev_th2[j]
+
+    def alignment_step(self, x1: Any, x2: Any, x1r: Any, x2r: Any, x2r_dot: Any) -> LawSample:
+        """The same feedback, storing nothing (a PD tracks the lead-in as any reference)."""
+        return self._feedback(x1, x2, x1r, x2r, x2r_dot)
+
+
+#: ``controller.law`` value -> law class.
+LAW_CLASSES: dict[str, type[IterativeLaw]] = {
+    BlfIlcLaw.name: BlfIlcLaw, PTypeIlcLaw.name: PTypeIlcLaw, PdFeedbackLaw.name: PdFeedbackLaw}
+assert tuple(LAW_CLASSES) == LAWS, "scenario.LAWS and LAW_CLASSES must list the same laws"
+
+
+def _unknown_law(law: Any) -> ScenarioError:
+    return ScenarioError(f"controller.law = {law!r} must be one of {', '.join(LAWS)}")
+
+
+def make_law(settings: ControllerSettings, samples: int, batch_shape: tuple[int, ...] = (),
+             initial_buffers: LearningBuffers | None = None) -> IterativeLaw:
+    """The law ``settings.law`` names (``blf_ilc``, ``p_ilc`` or ``pd``), ready to run."""
+    cls = LAW_CLASSES.get(settings.law)
+    if cls is None:
+        raise _unknown_law(settings.law)
+    return cls(settings, samples, batch_shape, initial_buffers=initial_buffers)
+
+
+def describe_law(settings: ControllerSettings) -> str:
+    """One line naming the law and its gains (the controller node logs it at start)."""
+    s = settings
+    report = f"sigma/gamma2 reported with k1={s.k1:g} kb1={s.kb1:g} m kb2={s.kb2:g} m/s"
+    if s.law == BlfIlcLaw.name:
+        return (f"BLF-ILC law: p={s.p:g} q={s.q:g} k1={s.k1:g} k2={s.k2:g} kb1={s.kb1:g} m "
+                f"kb2={s.kb2:g} m/s, switching={s.switching}")
+    if s.law == PTypeIlcLaw.name:
+        return (f"P-type ILC law (baseline, no feedback): u_i(k) = proj(u_(i-1)(k)) - L "
+                f"e2_(i-1)(k+1), L={s.p_ilc_gain:g} kPa s/m, u_bar={s.u_ilc_bound:g} kPa; "
+                f"{report}")
+    if s.law == PdFeedbackLaw.name:
+        return (f"PD feedback law (baseline, no learning): u = -(kp e1 + kd e2), "
+                f"kp={s.pd_kp:g} kPa/m, kd={s.pd_kd:g} kPa s/m; {report}")
+    raise _unknown_law(s.law)
+
+
+# -- preconditions ----------------------------------------------------------
+
+def _p_ilc_problems(s: ControllerSettings) -> list[str]:
+    problems: list[str] = []
+    require_positive(problems, ("p_ilc.gain", s.p_ilc_gain),
+                     ("projection.u_ilc_bound", s.u_ilc_bound))
+    check_report_settings(s, problems)
+    return problems
+
+
+def _pd_problems(s: ControllerSettings) -> list[str]:
+    problems: list[str] = []
+    require_positive(problems, ("pd.kp", s.pd_kp), ("pd.kd", s.pd_kd))
+    check_report_settings(s, problems)
+    return problems
+
+
+def damping_lower_bound(plant: BenchmarkPlant | PhysicalPlant) -> float:
+    """Smallest damping B (1/s) of the plant over its inflation/deflation branches."""
+    if isinstance(plant, BenchmarkPlant):
+        p = plant.params
+        return min(p.damping_inflation_mean - abs(p.damping_inflation_amplitude),
+                   p.damping_deflation_mean - abs(p.damping_deflation_amplitude))
+    return min(plant.params.normalized(True).B, plant.params.normalized(False).B)
+
+
+def p_ilc_gain_limit(plant: BenchmarkPlant | PhysicalPlant, reference: PeriodicReference,
+                     position_limit: float, velocity_limit: float) -> float:
+    """``2 B_min / g_sup``: below it every frequency of the learned input contracts
+    (``rho(w) < 1``, module docstring) for every branch of B and every g in the
+    constraint box."""
+    g_sup = suggest_bounds(plant, reference, position_limit, velocity_limit)["g_sup"]
+    return 2.0 * damping_lower_bound(plant) / g_sup
+
+
+def check_baseline_preconditions(settings: ControllerSettings, reference: PeriodicReference,
+                                 position_limit: float, velocity_limit: float,
+                                 plant: BenchmarkPlant | PhysicalPlant | None = None) -> None:
+    """What applies to a baseline (called by :func:`pm_ilc_controller.law.check_preconditions`).
+
+    Both: their gains positive; ``k1``, ``kb1``, ``kb2`` positive and the clamp
+    ratio in (0, 1) (they report sigma, gamma2 and the margins).  P-type ILC,
+    with the plant known: ``u_bar >= sup|u_r|`` (the projection must leave the
+    desired input reachable) and ``L < 2 B_min / g_sup`` (:func:`p_ilc_gain_limit`).
+    Remark 2 and the barrier's domain at the first sample are the BLF law's
+    and are not checked.
+    """
+    s = settings
+    if s.law == PTypeIlcLaw.name:
+        problems = _p_ilc_problems(s)
+        if plant is not None and not problems:
+            sup_u = suggest_bounds(plant, reference, position_limit,
+                                   velocity_limit)["u_ilc_bound_at_least"]
+            require(problems, "projection.u_ilc_bound", s.u_ilc_bound,
+                    np.asarray(s.u_ilc_bound, dtype=float) >= sup_u,
+                    f">= {sup_u:.6g}, sup|u_r(t)|, the desired input along the reference "
+                    "(the projection must leave it reachable)")
+            limit = p_ilc_gain_limit(plant, reference, position_limit, velocity_limit)
+            require(problems, "p_ilc.gain", s.p_ilc_gain,
+                    np.asarray(s.p_ilc_gain, dtype=float) < limit,
+                    f"< 2 B_min / g_sup = 2 x {damping_lower_bound(plant):.6g} / "
+                    f"{2.0 * damping_lower_bound(plant) / limit:.6g} = {limit:.6g} kPa s/m, "
+                    "below which every frequency of the learned input converges "
+                    "(pm_ilc_controller.baselines)")
+    elif s.law == PdFeedbackLaw.name:
+        problems = _pd_problems(s)
+    else:
+        raise _unknown_law(s.law)
+    if problems:
+        raise ScenarioError("scenario refused: " + "; ".join(problems))
