@@ -756,6 +756,9 @@ def test_sigint_inside_a_write_closes_the_bag_after_that_write(tmp_path):
         handled_inside.append(writer._close_requested)
         real_add_message(*args, **kwargs)
 
+    # Python's own SIGINT handler as the one to pass the signal on to (a process started
+    # as a background job inherits SIGINT ignored, and then nothing would raise).
+    inherited = signal.signal(signal.SIGINT, signal.default_int_handler)
     previous = signal.getsignal(signal.SIGINT)
     writer.install_signal_handlers([signal.SIGINT])
     try:
@@ -765,7 +768,7 @@ def test_sigint_inside_a_write_closes_the_bag_after_that_write(tmp_path):
         assert handled_inside == [True]  # deferred while inside the write
         assert signal.getsignal(signal.SIGINT) is previous  # restored, then passed on
     finally:
-        signal.signal(signal.SIGINT, previous)
+        signal.signal(signal.SIGINT, inherited)
     assert writer.closed
     assert load_metadata_yaml(folder)["message_count"] == 2
     with Reader(folder) as reader:

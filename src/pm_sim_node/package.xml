@@ -9,7 +9,6 @@
 
   <exec_depend>pm_description</exec_depend>
   <exec_depend>pm_reference</exec_depend>
-  <exec_depend>pm_ilc_controller</exec_depend>
   <exec_depend>rclpy</exec_depend>
   <exec_depend>builtin_interfaces</exec_depend>
   <exec_depend>diagnostic_msgs</exec_depend>
