@@ -448,13 +448,15 @@ class Valve:
             pressure_pa = self.max_pressure
         return pressure_pa / PA_PER_KPA - self.nominal_pressure / PA_PER_KPA
 
-    def command_through_valve(self, u_kpa: Any) -> Any:
-        """What the plant receives for a law output ``u`` sent over the interface."""
+    def command_through_valve(self, u_kpa: Any, ops: Ops = SCALAR) -> Any:
+        """What the plant receives for a law output ``u`` sent over the interface.
+
+        The same arithmetic as the controller's ``(P0 + u) * 1000`` followed by
+        :meth:`applied_command`; ``ops`` is the backend (floats or arrays).
+        """
         p0_kpa = self.nominal_pressure / PA_PER_KPA
-        pressure = np.clip((np.asarray(u_kpa, dtype=float) + p0_kpa) * PA_PER_KPA,
-                           self.min_pressure, self.max_pressure)
-        applied = pressure / PA_PER_KPA - p0_kpa
-        return float(applied) if np.ndim(applied) == 0 else applied
+        pressure = ops.clip((p0_kpa + u_kpa) * PA_PER_KPA, self.min_pressure, self.max_pressure)
+        return pressure / PA_PER_KPA - self.nominal_pressure / PA_PER_KPA
 
 
 def with_friction(plant: Any, friction: Friction) -> Any:

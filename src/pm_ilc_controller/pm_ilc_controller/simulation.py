@@ -17,6 +17,7 @@ from typing import Any, Callable
 
 import numpy as np
 
+from pm_description.numerics import ARRAY, SCALAR
 from pm_description.plant import PlantSimulator
 from pm_description.scenario import ControllerSettings, Scenario
 from pm_description.trajectory import PeriodicReference
@@ -91,7 +92,11 @@ def simulate(scenario: Scenario, iterations: int, settings: ControllerSettings |
     noise = scenario.noise().source(batch_shape)
     # The plant receives what crossed the interface: (P0 + u) * 1000 Pa, within the valve's
     # range, back in kPa -- bit for bit what the simulator node applies.
-    through_valve = scenario.valve().command_through_valve
+    valve = scenario.valve()
+    valve_ops = SCALAR if batch_shape == () else ARRAY
+
+    def through_valve(u: Any) -> Any:
+        return valve.command_through_valve(u, valve_ops)
     started = time.perf_counter()
 
     def run_phase(x1r: np.ndarray, x2r: np.ndarray, x2r_dot: np.ndarray, learning: bool,
