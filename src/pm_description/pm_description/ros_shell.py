@@ -102,9 +102,11 @@ def default_executor() -> Any:
     """The executor named by ``$PM_ILC_EXECUTOR``: ``events`` (default) or ``single``.
 
     rclpy 7.1's ``rclpy.experimental.EventsExecutor`` dispatches callbacks from
-    C++ without rebuilding a wait set per callback, several times cheaper per
-    message than ``SingleThreadedExecutor`` (see bench/); ``single`` is the
-    standard one, for comparison or if the experimental one misbehaves.
+    C++ without rebuilding a wait set per callback: a lockstep trial ran about
+    3x faster with it than with ``SingleThreadedExecutor`` (compare
+    ``PM_ILC_EXECUTOR=single pm_bringup --no-record ...`` against the default);
+    ``single`` is the standard one, for comparison or if the experimental one
+    misbehaves.
     """
     choice = os.environ.get(EXECUTOR_ENV, "events")
     if choice == "single":
