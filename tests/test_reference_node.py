@@ -8,13 +8,8 @@ node publishes.  Run inside a loopback-only network namespace:
 from __future__ import annotations
 
 import math
-import os
-import signal
-import subprocess
-import sys
 import time
 from array import array
-from pathlib import Path
 from typing import Callable
 
 import numpy as np
@@ -22,7 +17,6 @@ import pytest
 
 rclpy = pytest.importorskip("rclpy")
 
-from rclpy.context import Context  # noqa: E402
 from rclpy.experimental import EventsExecutor  # noqa: E402
 from rclpy.node import Node  # noqa: E402
 
@@ -31,47 +25,14 @@ from pm_description.ros_shell import msg_type, qos_profile, set_stamp, stamp_ns 
 from pm_description.scenario import load_scenario  # noqa: E402
 from pm_reference.messages import message_to_trajectory  # noqa: E402
 
+from node_processes import DT_NS, PARAMS, Process, own_context  # noqa: E402
+
 pytestmark = pytest.mark.ros
 
-ROOT = Path(__file__).resolve().parents[1]
-PARAMS = ROOT / "src" / "pm_description" / "config" / "paper_case1.yaml"
-PYTHONPATH = os.pathsep.join(str(ROOT / "src" / p) for p in
-                             ("pm_description", "pm_ilc_controller", "pm_sim_node", "pm_reference"))
-DT_NS = 1_000_000
 T_FIRST = 5 * 1_000_000_000 + 7 * DT_NS     # an arbitrary first stamp on the grid
 
 
-# --- process and graph helpers (as in test_sim_node.py) ------------------------------------
-
-class Process:
-    """A node process with its output in files; stopped by PID (SIGINT, 5 s, SIGKILL)."""
-
-    def __init__(self, args: list[str], log_dir: Path) -> None:
-        env = dict(os.environ)
-        env["PYTHONPATH"] = os.pathsep.join(filter(None, [PYTHONPATH, env.get("PYTHONPATH")]))
-        env["PYTHONUNBUFFERED"] = "1"
-        self.out_path, self.err_path = log_dir / "reference.out", log_dir / "reference.err"
-        self._out, self._err = self.out_path.open("w"), self.err_path.open("w")
-        self.proc = subprocess.Popen([sys.executable, "-m", "pm_reference.reference_node",
-                                      "--ros-args", "--params-file", str(PARAMS), *args],
-                                     env=env, stdout=self._out, stderr=self._err)
-
-    def output(self) -> str:
-        self._out.flush()
-        self._err.flush()
-        return self.out_path.read_text() + self.err_path.read_text()
-
-    def stop(self) -> None:
-        if self.proc.poll() is None:
-            self.proc.send_signal(signal.SIGINT)
-            try:
-                self.proc.wait(5.0)
-            except subprocess.TimeoutExpired:
-                self.proc.kill()
-                self.proc.wait(5.0)
-        self._out.close()
-        self._err.close()
-
+# --- graph helpers (processes: tests/node_processes.py) ------------------------------------
 
 @pytest.fixture
 def launch(tmp_path):
@@ -81,7 +42,8 @@ def launch(tmp_path):
         args: list[str] = []
         for o in overrides:
             args += ["-p", o]
-        p = Process(args, tmp_path)
+        p = Process("pm_reference.reference_node",
+                    ["--ros-args", "--params-file", str(PARAMS), *args], tmp_path)
         procs.append(p)
         return p
 
@@ -90,12 +52,7 @@ def launch(tmp_path):
         p.stop()
 
 
-@pytest.fixture(scope="module")
-def context():
-    ctx = Context()
-    rclpy.init(context=ctx)
-    yield ctx
-    rclpy.try_shutdown(context=ctx)
+context = pytest.fixture(scope="module")(own_context)
 
 
 class Plant:

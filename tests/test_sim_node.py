@@ -8,12 +8,7 @@ namespace: ``/work/shared/rosns .venv/bin/python -m pytest tests/test_sim_node.p
 from __future__ import annotations
 
 import math
-import os
-import signal
-import subprocess
-import sys
 import time
-from pathlib import Path
 from typing import Callable
 
 import numpy as np
@@ -21,7 +16,6 @@ import pytest
 
 rclpy = pytest.importorskip("rclpy")
 
-from rclpy.context import Context  # noqa: E402
 from rclpy.experimental import EventsExecutor  # noqa: E402
 from rclpy.node import Node  # noqa: E402
 
@@ -34,46 +28,13 @@ from pm_description.scenario import load_scenario  # noqa: E402
 from pm_description.trajectory import sinusoid  # noqa: E402
 from pm_reference.messages import trajectory_to_message  # noqa: E402
 
+from node_processes import DT_NS, PARAMS, Process, own_context  # noqa: E402
+
 pytestmark = pytest.mark.ros
 
-ROOT = Path(__file__).resolve().parents[1]
-PARAMS = ROOT / "src" / "pm_description" / "config" / "paper_case1.yaml"
-PYTHONPATH = os.pathsep.join(str(ROOT / "src" / p) for p in
-                             ("pm_description", "pm_ilc_controller", "pm_sim_node", "pm_reference"))
-DT_NS = 1_000_000
 
 
 # --- process and graph helpers ------------------------------------------------------------
-
-class Process:
-    """A node process with its output in files; stopped by PID (SIGINT, 5 s, SIGKILL)."""
-
-    def __init__(self, module: str, args: list[str], log_dir: Path) -> None:
-        env = dict(os.environ)
-        env["PYTHONPATH"] = os.pathsep.join(filter(None, [PYTHONPATH, env.get("PYTHONPATH")]))
-        env["PYTHONUNBUFFERED"] = "1"
-        name = module.rsplit(".", 1)[-1]
-        self.out_path, self.err_path = log_dir / f"{name}.out", log_dir / f"{name}.err"
-        self._out, self._err = self.out_path.open("w"), self.err_path.open("w")
-        self.proc = subprocess.Popen([sys.executable, "-m", module, *args], env=env,
-                                     stdout=self._out, stderr=self._err)
-
-    def output(self) -> str:
-        self._out.flush()
-        self._err.flush()
-        return self.out_path.read_text() + self.err_path.read_text()
-
-    def stop(self) -> None:
-        if self.proc.poll() is None:
-            self.proc.send_signal(signal.SIGINT)
-            try:
-                self.proc.wait(5.0)
-            except subprocess.TimeoutExpired:
-                self.proc.kill()
-                self.proc.wait(5.0)
-        self._out.close()
-        self._err.close()
-
 
 @pytest.fixture
 def launch(tmp_path):
@@ -96,12 +57,7 @@ def sim_args(*overrides: str) -> list[str]:
     return args
 
 
-@pytest.fixture(scope="module")
-def context():
-    ctx = Context()
-    rclpy.init(context=ctx)
-    yield ctx
-    rclpy.try_shutdown(context=ctx)
+context = pytest.fixture(scope="module")(own_context)
 
 
 @pytest.fixture

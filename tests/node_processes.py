@@ -1,0 +1,57 @@
+"""Helpers for tests that start real node processes (imported by the node tests)."""
+
+from __future__ import annotations
+
+import os
+import signal
+import subprocess
+import sys
+from pathlib import Path
+
+ROOT = Path(__file__).resolve().parents[1]
+PARAMS = ROOT / "src" / "pm_description" / "config" / "paper_case1.yaml"
+PYTHONPATH = os.pathsep.join(str(ROOT / "src" / p) for p in
+                             ("pm_description", "pm_ilc_controller", "pm_sim_node", "pm_reference"))
+DT_NS = 1_000_000
+
+
+class Process:
+    """A node process (``python -m module args``) with its output in files; stopped by PID
+    (SIGINT, 5 s, then SIGKILL)."""
+
+    def __init__(self, module: str, args: list[str], log_dir: Path) -> None:
+        env = dict(os.environ)
+        env["PYTHONPATH"] = os.pathsep.join(filter(None, [PYTHONPATH, env.get("PYTHONPATH")]))
+        env["PYTHONUNBUFFERED"] = "1"
+        name = module.rsplit(".", 1)[-1]
+        self.out_path, self.err_path = log_dir / f"{name}.out", log_dir / f"{name}.err"
+        self._out, self._err = self.out_path.open("w"), self.err_path.open("w")
+        self.proc = subprocess.Popen([sys.executable, "-m", module, *args], env=env,
+                                     stdout=self._out, stderr=self._err)
+
+    def output(self) -> str:
+        self._out.flush()
+        self._err.flush()
+        return self.out_path.read_text() + self.err_path.read_text()
+
+    def stop(self) -> None:
+        if self.proc.poll() is None:
+            self.proc.send_signal(signal.SIGINT)
+            try:
+                self.proc.wait(5.0)
+            except subprocess.TimeoutExpired:
+                self.proc.kill()
+                self.proc.wait(5.0)
+        self._out.close()
+        self._err.close()
+
+
+def own_context():
+    """A module-scoped rclpy context for the test process (a generator for a fixture)."""
+    import rclpy
+    from rclpy.context import Context
+
+    ctx = Context()
+    rclpy.init(context=ctx)
+    yield ctx
+    rclpy.try_shutdown(context=ctx)
