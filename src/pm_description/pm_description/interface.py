@@ -17,7 +17,16 @@ Who publishes what (names are relative, so a namespace or remap moves them all):
         sub  joint_states
     pm_ilc_controller
         pub  pressure_command, controller_state (1 kHz), iteration_summary (per iteration)
-        sub  joint_states, reference_trajectory
+        pub  controller_status    diagnostic_msgs/DiagnosticArray  on change + 1 Hz
+        srv  reset_fault          std_srvs/Trigger   clears a latched fault
+        sub  joint_states, reference_trajectory, sim_status (plant faults)
+
+Faults: a plant (simulator or driver) reports a fault it cannot fix itself (a
+board fault, a dead sensor link) as a ``sim_status`` status of level ERROR, at
+once, not only at its 1 Hz beat; the controller latches it like its own faults
+(commands the safe pressure, says why on ``controller_status``) until
+``reset_fault``.  A plant that loses its sensor stops publishing
+``joint_states``; the controller's watchdog then commands the safe pressure.
 
 Units (REP 103): SI.  Positions are the normalized contraction
 ``x = x_s - x0`` (m, 0 at the equilibrium under P0), velocities m/s, pressures
@@ -43,7 +52,8 @@ from .rig import JOINT_NAME
 __all__ = [
     "JOINT_NAME", "QosSpec", "TopicSpec", "STATE", "PRESSURE", "PRESSURE_COMMAND", "CLOCK",
     "SIM_STATUS", "REFERENCE_TRAJECTORY", "REFERENCE", "CONTROLLER_STATE",
-    "ITERATION_SUMMARY", "TOPICS", "CONTROLLER_STATE_FIELDS", "NANOSECONDS_PER_SECOND",
+    "ITERATION_SUMMARY", "CONTROLLER_STATUS", "ServiceSpec", "RESET_FAULT", "SERVICES",
+    "CONTROLLER_MODES", "PLANT_FAULT_LEVEL", "TOPICS", "CONTROLLER_STATE_FIELDS", "NANOSECONDS_PER_SECOND",
     "PA_PER_KPA", "command_to_pressure", "pressure_to_command", "sample_period_ns",
     "PRESSURE_FRAME", "LOOP_TOPICS", "LOOP_HISTORY_DEPTH", "LOOP_CONSUMER_QOS", "markdown",
 ]
@@ -61,6 +71,14 @@ class QosSpec:
     durability: str = "volatile"       # volatile | transient_local
     history: str = "keep_last"
     depth: int = 10
+
+
+@dataclass(frozen=True)
+class ServiceSpec:
+    name: str
+    type_name: str          # rosidl form, e.g. "std_srvs/srv/Trigger"
+    server: str
+    description: str
 
 
 @dataclass(frozen=True)
@@ -130,9 +148,36 @@ ITERATION_SUMMARY = TopicSpec(
     "per iteration", "SI (see metrics.COLUMNS)",
     "RMS and max errors, barrier and constraint margins of each finished iteration")
 
+CONTROLLER_STATUS = TopicSpec(
+    "controller_status", "diagnostic_msgs/msg/DiagnosticArray",
+    QosSpec("reliable", "transient_local", "keep_last", 10), "pm_ilc_controller",
+    "on every mode change, and 1 Hz", "counts",
+    "mode (see CONTROLLER_MODES) and why; level OK running, WARN safe (watchdog, or "
+    "waiting), ERROR latched fault; rejected-sample counts by rule")
+
+#: ``controller_status`` modes (the KeyValue ``mode``): what the controller commands.
+CONTROLLER_MODES: tuple[tuple[str, str], ...] = (
+    ("waiting", "no command yet: reference or subscribers missing (start gate)"),
+    ("running", "the law's command P0 + u"),
+    ("watchdog", "no valid state within watchdog.timeout: the safe pressure, until "
+                 "valid samples return"),
+    ("fault", "a latched fault: the safe pressure until reset_fault is called"),
+    ("done", "trial.iterations finished: P0"),
+)
+
+#: The ``sim_status`` level (diagnostic_msgs/DiagnosticStatus ERROR) at which a
+#: plant's status is a fault the controller latches.
+PLANT_FAULT_LEVEL = 2
+
+RESET_FAULT = ServiceSpec(
+    "reset_fault", "std_srvs/srv/Trigger", "pm_ilc_controller",
+    "clear a latched fault; refused (success = false, with the reason) while its cause "
+    "persists; the law resumes at the next iteration boundary from the last learned buffers")
+
 TOPICS: tuple[TopicSpec, ...] = (STATE, PRESSURE, PRESSURE_COMMAND, CLOCK, SIM_STATUS,
                                  REFERENCE_TRAJECTORY, REFERENCE, CONTROLLER_STATE,
-                                 ITERATION_SUMMARY)
+                                 ITERATION_SUMMARY, CONTROLLER_STATUS)
+SERVICES: tuple[ServiceSpec, ...] = (RESET_FAULT,)
 #: The per-sample topics of the loop (one message per state sample each).
 LOOP_TOPICS: tuple[TopicSpec, ...] = (STATE, PRESSURE, PRESSURE_COMMAND, REFERENCE,
                                       CONTROLLER_STATE)
@@ -215,8 +260,28 @@ def markdown() -> str:
         f"3. Subscribe `{PRESSURE_COMMAND.name}` and hold the newest command (zero-order hold) "
         "until the next one; a command answers the state whose stamp it carries.",
         f"4. Publish `{SIM_STATUS.name}` about once a second: late/missing command counts and "
-        "faults, as `diagnostic_msgs/KeyValue` pairs.",
+        "faults, as `diagnostic_msgs/KeyValue` pairs. A fault the plant cannot fix itself "
+        "(a board fault, a dead sensor link) is a status of level ERROR "
+        f"({PLANT_FAULT_LEVEL}), published at once: the controller latches it.",
         "5. Start with the valve at P0 (u = 0) before the first command.",
+        "",
+        "## Services",
+        "",
+        "| service | type | server | meaning |",
+        "| --- | --- | --- | --- |",
+    ]
+    for v in SERVICES:
+        lines.append(f"| `{v.name}` | `{v.type_name}` | {v.server} | {v.description} |")
+    lines += [
+        "",
+        f"## Controller modes (`{CONTROLLER_STATUS.name}`)",
+        "",
+        "| mode | what the controller commands |",
+        "| --- | --- |",
+    ]
+    for mode, meaning in CONTROLLER_MODES:
+        lines.append(f"| `{mode}` | {meaning} |")
+    lines += [
         "",
         "## The controller's view",
         "",

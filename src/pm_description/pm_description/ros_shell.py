@@ -20,11 +20,11 @@ from rclpy.executors import ExternalShutdownException, SingleThreadedExecutor
 from rclpy.node import Node
 from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPolicy
 
-from .interface import NANOSECONDS_PER_SECOND, QosSpec, TopicSpec
+from .interface import NANOSECONDS_PER_SECOND, QosSpec, ServiceSpec, TopicSpec
 from .scenario import SCHEMA, ParamSpec, Scenario, ScenarioError, _check_value, specs_for
 
 __all__ = ["qos_profile", "declare_scenario", "stamp_ns", "set_stamp", "run_node",
-           "declare_extra", "msg_type"]
+           "declare_extra", "msg_type", "srv_type"]
 
 _RELIABILITY = {"reliable": ReliabilityPolicy.RELIABLE, "best_effort": ReliabilityPolicy.BEST_EFFORT}
 _DURABILITY = {"volatile": DurabilityPolicy.VOLATILE,
@@ -46,6 +46,13 @@ def msg_type(spec: TopicSpec) -> Any:
     """The Python message class of a topic, imported from its rosidl name."""
     package, _, name = spec.type_name.split("/")
     module = __import__(f"{package}.msg", fromlist=[name])
+    return getattr(module, name)
+
+
+def srv_type(spec: ServiceSpec) -> Any:
+    """The Python service class of a contract service, imported from its rosidl name."""
+    package, _, name = spec.type_name.split("/")
+    module = __import__(f"{package}.srv", fromlist=[name])
     return getattr(module, name)
 
 
