@@ -53,7 +53,8 @@ __all__ = [
     "JOINT_NAME", "QosSpec", "TopicSpec", "STATE", "PRESSURE", "PRESSURE_COMMAND", "CLOCK",
     "SIM_STATUS", "REFERENCE_TRAJECTORY", "REFERENCE", "CONTROLLER_STATE",
     "ITERATION_SUMMARY", "CONTROLLER_STATUS", "ServiceSpec", "RESET_FAULT", "SERVICES",
-    "CONTROLLER_MODES", "PLANT_FAULT_LEVEL", "TOPICS", "CONTROLLER_STATE_FIELDS", "NANOSECONDS_PER_SECOND",
+    "CONTROLLER_MODES", "PLANT_FAULT_LEVEL", "REFERENCE_LIVELINESS_LEASE", "TOPICS",
+    "CONTROLLER_STATE_FIELDS", "NANOSECONDS_PER_SECOND",
     "PA_PER_KPA", "command_to_pressure", "pressure_to_command", "sample_period_ns",
     "PRESSURE_FRAME", "LOOP_TOPICS", "LOOP_HISTORY_DEPTH", "LOOP_CONSUMER_QOS", "markdown",
 ]
@@ -71,6 +72,9 @@ class QosSpec:
     durability: str = "volatile"       # volatile | transient_local
     history: str = "keep_last"
     depth: int = 10
+    #: automatic liveliness lease [s] the publisher offers (0 = infinite): a reader
+    #: asking for a lease of at least this learns within it that the writer died.
+    liveliness_lease: float = 0.0
 
 
 @dataclass(frozen=True)
@@ -103,6 +107,11 @@ _LOOP_QOS = QosSpec("reliable", "volatile", "keep_last", LOOP_HISTORY_DEPTH)
 #: samples.  In lockstep one sample is in flight, so nothing is dropped.
 LOOP_CONSUMER_QOS = QosSpec("reliable", "volatile", "keep_last", 1)
 _LATCHED_QOS = QosSpec("reliable", "transient_local", "keep_last", 1)
+#: The liveliness lease pm_reference offers on reference_trajectory by default
+#: (its ``liveliness.lease``): the controller, which asks for its
+#: ``watchdog.timeout`` (so at least this), learns of the node's death within its
+#: watchdog deadline.  DDS asserts it from its own thread; nothing per sample.
+REFERENCE_LIVELINESS_LEASE = 0.1
 
 STATE = TopicSpec(
     "joint_states", "sensor_msgs/msg/JointState", _LOOP_QOS, "plant (pm_sim or driver)",
@@ -128,7 +137,9 @@ SIM_STATUS = TopicSpec(
     "1 Hz", "counts",
     "clock mode, samples published, late and missing commands (realtime), etc.")
 REFERENCE_TRAJECTORY = TopicSpec(
-    "reference_trajectory", "trajectory_msgs/msg/JointTrajectory", _LATCHED_QOS,
+    "reference_trajectory", "trajectory_msgs/msg/JointTrajectory",
+    QosSpec("reliable", "transient_local", "keep_last", 1,
+            liveliness_lease=REFERENCE_LIVELINESS_LEASE),
     "pm_reference", "once (latched)", "m, m/s, m/s^2, s",
     "lead-in (time_from_start < 0) and one period (0 <= time_from_start < T) of "
     "(x1r, x2r, x2r_dot) as positions/velocities/accelerations; header.stamp = t0, the "
@@ -162,6 +173,9 @@ CONTROLLER_MODES: tuple[tuple[str, str], ...] = (
     ("watchdog", "no valid state within watchdog.timeout: the safe pressure, until "
                  "valid samples return"),
     ("fault", "a latched fault: the safe pressure until reset_fault is called"),
+    ("resuming", "reset accepted: the safe pressure until the next iteration boundary, then "
+                 "a lead-in from the measured state and learning from the last finished "
+                 "iteration's buffers"),
     ("done", "trial.iterations finished: P0"),
 )
 
@@ -172,7 +186,7 @@ PLANT_FAULT_LEVEL = 2
 RESET_FAULT = ServiceSpec(
     "reset_fault", "std_srvs/srv/Trigger", "pm_ilc_controller",
     "clear a latched fault; refused (success = false, with the reason) while its cause "
-    "persists; the law resumes at the next iteration boundary from the last learned buffers")
+    "persists; then mode resuming")
 
 TOPICS: tuple[TopicSpec, ...] = (STATE, PRESSURE, PRESSURE_COMMAND, CLOCK, SIM_STATUS,
                                  REFERENCE_TRAJECTORY, REFERENCE, CONTROLLER_STATE,
@@ -221,7 +235,8 @@ def pressure_to_command(pressure_pa: float, nominal_pressure_kpa: float) -> floa
 
 
 def _qos_text(q: QosSpec) -> str:
-    return f"{q.reliability}, {q.durability}, {q.history} {q.depth}"
+    lease = f", liveliness lease {q.liveliness_lease:g} s" if q.liveliness_lease else ""
+    return f"{q.reliability}, {q.durability}, {q.history} {q.depth}{lease}"
 
 
 def markdown() -> str:

@@ -18,13 +18,15 @@ import rclpy
 from rcl_interfaces.msg import ParameterDescriptor, ParameterType
 from rclpy.executors import ExternalShutdownException, SingleThreadedExecutor
 from rclpy.node import Node
-from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPolicy
+from rclpy.duration import Duration
+from rclpy.qos import DurabilityPolicy, HistoryPolicy, LivelinessPolicy, QoSProfile, \
+    ReliabilityPolicy
 
 from .interface import NANOSECONDS_PER_SECOND, QosSpec, ServiceSpec, TopicSpec
 from .scenario import SCHEMA, ParamSpec, Scenario, ScenarioError, _check_value, specs_for
 
 __all__ = ["qos_profile", "declare_scenario", "stamp_ns", "set_stamp", "run_node",
-           "declare_extra", "msg_type", "srv_type"]
+           "declare_extra", "msg_type", "srv_type", "with_liveliness"]
 
 _RELIABILITY = {"reliable": ReliabilityPolicy.RELIABLE, "best_effort": ReliabilityPolicy.BEST_EFFORT}
 _DURABILITY = {"volatile": DurabilityPolicy.VOLATILE,
@@ -40,6 +42,15 @@ def qos_profile(spec: QosSpec | TopicSpec) -> QoSProfile:
     q = spec.qos if isinstance(spec, TopicSpec) else spec
     return QoSProfile(reliability=_RELIABILITY[q.reliability], durability=_DURABILITY[q.durability],
                       history=_HISTORY[q.history], depth=q.depth)
+
+
+def with_liveliness(profile: QoSProfile, lease_s: float) -> QoSProfile:
+    """``profile`` with automatic liveliness and a lease of ``lease_s``: a publisher offers
+    it, a reader that asks for a lease at least as long learns of the writer's death
+    within the writer's lease.  Other readers ask for none (infinite) and match any."""
+    profile.liveliness = LivelinessPolicy.AUTOMATIC
+    profile.liveliness_lease_duration = Duration(nanoseconds=int(round(lease_s * 1e9)))
+    return profile
 
 
 def msg_type(spec: TopicSpec) -> Any:

@@ -199,6 +199,9 @@ def _build_schema() -> tuple[ParamSpec, ...]:
                   "paths are relative to the scenario file"),
         ParamSpec(SHARED, "alignment.lead_in_duration", 1.0, "s",
                   "duration of the lead-in onto the orbit when the plant does not start on it"),
+        ParamSpec(SHARED, "alignment.dwell", 0.25, "s",
+                  "a plant at rest first dwells this long where it is before the lead-in "
+                  "moves (room for a realtime controller's take-over delay)"),
         ParamSpec(SHARED, "alignment.position_tolerance", 1e-6, "m",
                   "a first state within this of x1r(0) (and velocity_tolerance of x2r(0)) "
                   "counts as on the orbit: no lead-in"),
@@ -412,7 +415,8 @@ class Scenario:
             path = plan_lead_in(ref, x1, x2, float(self.get("alignment.lead_in_duration")),
                                 self.sample_rate,
                                 float(self.get("alignment.position_tolerance")),
-                                float(self.get("alignment.velocity_tolerance")))
+                                float(self.get("alignment.velocity_tolerance")),
+                                float(self.get("alignment.dwell")))
         except TrajectoryError as exc:
             raise ScenarioError(str(exc)) from None
         if path is not None:

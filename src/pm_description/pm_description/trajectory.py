@@ -225,7 +225,7 @@ def lead_in(start_position: float, start_velocity: float, target: tuple[float, f
 
 def plan_lead_in(reference: PeriodicReference, position: float, velocity: float,
                  duration: float, sample_rate: float, position_tolerance: float,
-                 velocity_tolerance: float) -> PeriodicReference | None:
+                 velocity_tolerance: float, dwell: float = 0.0) -> PeriodicReference | None:
     """The lead-in from a measured state onto the orbit, or None if the state is on it.
 
     "On the orbit" means within the tolerances of ``(x1r(0), x2r(0))``.
@@ -234,7 +234,12 @@ def plan_lead_in(reference: PeriodicReference, position: float, velocity: float,
     tie; for the sinusoid, its peak), followed by the orbit itself from ``k*``
     to the end of the period: learning iteration 1 then starts at phase 0 on
     the orbit.  The quintic is lengthened so that the whole lead-in is a whole
-    number of periods (1.25 s + 0.75 s for the paper's sinusoid and 1 s).  Entering at the slowest point keeps the quintic from overshooting
+    number of periods (1.25 s + 0.75 s for the paper's sinusoid and 1 s).
+    A plant at rest (``|velocity| <= velocity_tolerance``) first dwells
+    ``dwell`` seconds where it is: a controller that takes over a little after
+    the state the lead-in was planned from (a realtime start) meets a reference
+    that has not moved yet (with the scenario default 0.25 s: 0.25 s dwell +
+    1 s quintic + 0.75 s of orbit).  Entering at the slowest point keeps the quintic from overshooting
     (a quintic from rest straight to ``x2r(0) = 0.03 pi`` must swing 37 mm
     the other way first).  The offline run and the reference node both plan
     with this function, so they run the same lead-in.
@@ -257,14 +262,19 @@ def plan_lead_in(reference: PeriodicReference, position: float, velocity: float,
     # starts at a time that is a multiple of T, and a plant whose parameters vary
     # with the period (Fig. 2's B(t), K(t)) is in the paper's phase at t = 0 of
     # every iteration.
+    if not (dwell >= 0.0 and math.isfinite(dwell)):
+        raise TrajectoryError(f"alignment.dwell = {dwell!r} s must be a finite time >= 0")
     n = reference.samples
     tail = n - entry
+    hold = samples_per_period(dwell, sample_rate) if dwell > 0.0 and \
+        abs(velocity) <= velocity_tolerance else 0
     approach_samples = samples_per_period(duration, sample_rate)
-    approach_samples += (-(approach_samples + tail)) % n
+    approach_samples += (-(hold + approach_samples + tail)) % n
     approach = lead_in(position, velocity, target, approach_samples / sample_rate, sample_rate)
-    x1 = np.concatenate([approach.x1, reference.x1[entry:]])
-    x2 = np.concatenate([approach.x2, reference.x2[entry:]])
-    acc = np.concatenate([approach.x2_dot, reference.x2_dot[entry:]])
+    x1 = np.concatenate([np.full(hold, position), approach.x1, reference.x1[entry:]])
+    x2 = np.concatenate([np.zeros(hold), approach.x2, reference.x2[entry:]])
+    acc = np.concatenate([np.zeros(hold), approach.x2_dot, reference.x2_dot[entry:]])
     return PeriodicReference(x1, x2, acc, len(x1) / sample_rate, start,
-                             description=f"lead-in: {approach_samples / sample_rate:g} s quintic"
-                                         f" + orbit from k = {entry}")
+                             description=(f"{hold / sample_rate:g} s dwell + " if hold else "")
+                             + f"{approach_samples / sample_rate:g} s quintic"
+                             f" + orbit from k = {entry}")

@@ -87,6 +87,10 @@ class LearningBuffers:
                 and self.theta_hat.tobytes() == other.theta_hat.tobytes())
 
     # -- files --------------------------------------------------------------
+    def sha256(self) -> str:
+        """The SHA-256 a saved file stores: of the values bit for bit, iteration and scenario."""
+        return self._digest()
+
     def _digest(self) -> str:
         h = hashlib.sha256()
         h.update(str(FORMAT_VERSION).encode())

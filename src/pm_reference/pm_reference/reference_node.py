@@ -47,7 +47,7 @@ from trajectory_msgs.msg import JointTrajectoryPoint
 from pm_description.interface import (JOINT_NAME, NANOSECONDS_PER_SECOND, REFERENCE,
                                       REFERENCE_TRAJECTORY, STATE, sample_period_ns)
 from pm_description.ros_shell import (declare_extra, declare_scenario, msg_type, qos_profile,
-                                      run_node, set_stamp)
+                                      run_node, set_stamp, with_liveliness)
 from pm_description.scenario import REFERENCE_NODE, ScenarioError
 from pm_description.trajectory import PeriodicReference, TrajectoryError
 
@@ -98,8 +98,15 @@ class PmReferenceNode(Node):
         self._tfs = point.time_from_start
         self._stamp = self._msg.header.stamp
 
-        self._trajectory_pub = self.create_publisher(traj_type, REFERENCE_TRAJECTORY.name,
-                                                     qos_profile(REFERENCE_TRAJECTORY))
+        lease = float(declare_extra(
+            self, "liveliness.lease", REFERENCE_TRAJECTORY.qos.liveliness_lease,
+            "liveliness lease offered on reference_trajectory: the controller notices this "
+            "node's death within it; at most the controller's watchdog.timeout [s]"))
+        if not lease > 0.0:
+            raise ScenarioError(f"liveliness.lease = {lease!r} s must be > 0")
+        self._trajectory_pub = self.create_publisher(
+            traj_type, REFERENCE_TRAJECTORY.name,
+            with_liveliness(qos_profile(REFERENCE_TRAJECTORY), lease))
         self._reference_pub = self.create_publisher(msg_type(REFERENCE), REFERENCE.name,
                                                     qos_profile(REFERENCE))
         self._publish_reference = self._reference_pub.publish

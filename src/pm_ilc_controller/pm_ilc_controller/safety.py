@@ -1,0 +1,152 @@
+"""The controller's safety rules as pure code (no rclpy): input checks, the
+runtime-parameter check, and the counters and wording the node reports.
+
+The node (:mod:`pm_ilc_controller.controller_node`) applies them per sample;
+they live here so that they are tested without ROS and read in one place.
+The rules (README "Faults"):
+
+* a state sample is **rejected** (never reaches the law or the buffers, is not
+  answered, is counted by rule and logged with its value) when its stamp is off
+  the sample grid, repeats or goes backwards, its joint is not the rig's, it
+  has no position/velocity, a value is not finite, or a value is outside the
+  physical range of the sensor (``input.position_range`` /
+  ``input.velocity_range``);
+* a valid sample at or beyond a constraint (``|x1| >= k_s1``, ``|x2| >= k_s2``),
+  at or beyond a barrier (``|e1| >= kb1``, ``|gamma2| >= kb2``), or whose
+  command ``P0 + u`` is outside the valve's range **latches a fault**.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from math import isfinite
+from typing import Any, Iterable, Mapping
+
+from pm_description.scenario import CONTROLLER_NODE, SCHEMA, Scenario, ScenarioError, \
+    _check_value
+
+from .law import check_preconditions
+
+__all__ = ["REJECTION_RULES", "FAULT_KINDS", "SafetyLimits", "RejectionCounter",
+           "check_state", "runtime_change", "RUNTIME_PARAMETERS", "describe_changes"]
+
+#: Why a state sample is rejected: (rule, what it means).
+REJECTION_RULES: tuple[tuple[str, str], ...] = (
+    ("off_grid", "stamp not on the sample grid t0 + n dt"),
+    ("stamp_repeated", "stamp equal to the last accepted sample's"),
+    ("stamp_backwards", "stamp older than the last accepted sample's"),
+    ("wrong_joint", "joint names are not the rig's one joint"),
+    ("malformed", "no position or no velocity value"),
+    ("non_finite", "position or velocity is NaN or infinite"),
+    ("out_of_range", "position or velocity outside the sensor's physical range"),
+)
+
+#: What latches a fault: (kind, what it means).
+FAULT_KINDS: tuple[tuple[str, str], ...] = (
+    ("constraint", "a valid sample with |x1| >= k_s1 or |x2| >= k_s2"),
+    ("barrier", "a sample at or beyond a barrier: |e1| >= kb1 or |gamma2| >= kb2"),
+    ("valve_range", "a command P0 + u outside [valve.min_pressure, valve.max_pressure]"),
+    ("plant", "the plant (simulator or driver) reported a fault (sim_status level ERROR)"),
+    ("reference_lost", "pm_reference's liveliness lease expired (the node died)"),
+)
+
+
+@dataclass(frozen=True)
+class SafetyLimits:
+    """The bounds a valid sample must respect (all > 0)."""
+
+    position_range: float   # m: the sensor cannot read beyond this
+    velocity_range: float   # m/s
+    position_limit: float   # k_s1, m: a valid sample at or past it is a fault
+    velocity_limit: float   # k_s2, m/s
+
+    def __post_init__(self) -> None:
+        for name in ("position_range", "velocity_range"):
+            value = getattr(self, name)
+            if not (isfinite(value) and value > 0.0):
+                raise ScenarioError(f"input.{name} = {value!r} must be a finite value > 0")
+        if not self.position_range > self.position_limit:
+            raise ScenarioError(f"input.position_range = {self.position_range!r} m must exceed "
+                                f"constraints.position_limit = {self.position_limit!r} m (a "
+                                "reading past the constraint is a fault, not a bad sample)")
+        if not self.velocity_range > self.velocity_limit:
+            raise ScenarioError(f"input.velocity_range = {self.velocity_range!r} m/s must exceed "
+                                f"constraints.velocity_limit = {self.velocity_limit!r} m/s")
+
+
+def check_state(names: Any, position: Any, velocity: Any, joint_names: list[str],
+                limits: SafetyLimits) -> str | None:
+    """The rejection rule a sample's content breaks, or None (stamps are the node's).
+
+    The common case -- a good sample -- costs one list compare and four float tests.
+    """
+    if names != joint_names:
+        return "wrong_joint"
+    if len(position) < 1 or len(velocity) < 1:
+        return "malformed"
+    x1 = position[0]
+    x2 = velocity[0]
+    if not (isfinite(x1) and isfinite(x2)):
+        return "non_finite"
+    if abs(x1) > limits.position_range or abs(x2) > limits.velocity_range:
+        return "out_of_range"
+    return None
+
+
+@dataclass
+class RejectionCounter:
+    """Counts per rule; says when a rejection is worth a log line (first, then 1/s)."""
+
+    log_period_ns: int = 1_000_000_000
+    counts: dict[str, int] = field(default_factory=lambda: {r: 0 for r, _ in REJECTION_RULES})
+    _logged_ns: dict[str, int] = field(default_factory=dict)
+
+    def add(self, rule: str, now_ns: int) -> bool:
+        """Count one rejection; True if it should be logged now."""
+        self.counts[rule] += 1
+        last = self._logged_ns.get(rule)
+        if last is None or now_ns - last >= self.log_period_ns:
+            self._logged_ns[rule] = now_ns
+            return True
+        return False
+
+    @property
+    def total(self) -> int:
+        return sum(self.counts.values())
+
+
+#: Controller parameters that may change during a trial (gains and bounds of the law).
+RUNTIME_PARAMETERS: frozenset[str] = frozenset(
+    s.name for s in SCHEMA if s.section == CONTROLLER_NODE and s.name != "controller.law")
+
+
+def runtime_change(scenario: Scenario, changes: Mapping[str, Any], reference: Any,
+                   sample_period: float) -> Scenario:
+    """The scenario with ``changes`` (name -> value) applied, or ScenarioError saying why not.
+
+    Only the law's gains and bounds (the ``pm_ilc_controller`` section, but not
+    ``controller.law``) may change while a trial runs; the new settings must
+    pass :func:`~pm_ilc_controller.law.check_preconditions` (Remark 2, the
+    barrier clamp, ...) against the trial's reference when it is known.
+    """
+    values = dict(scenario.values)
+    by_name = {s.name: s for s in SCHEMA if s.section == CONTROLLER_NODE}
+    for name, value in changes.items():
+        if name not in RUNTIME_PARAMETERS:
+            raise ScenarioError(f"{name} cannot change while the node runs (only the law's "
+                                f"gains and bounds can: {', '.join(sorted(RUNTIME_PARAMETERS))}); "
+                                "restart the trial to change it")
+        spec = by_name[name]
+        if spec.type_name == "double_array" and not isinstance(value, list):
+            value = [float(v) for v in value]
+        values[(spec.section, name)] = _check_value(spec, value, "")
+    changed = Scenario(values, scenario.source_text, scenario.source_path)
+    check_preconditions(changed.controller(),
+                        reference if reference is not None else changed.reference(),
+                        changed.position_limit, changed.velocity_limit,
+                        sample_period=sample_period)
+    return changed
+
+
+def describe_changes(changes: Iterable[tuple[str, Any]]) -> str:
+    return ", ".join(f"{name} = {value!r}" for name, value in changes)
