@@ -30,3 +30,27 @@ def test_docs_offline_tables_are_what_pm_ilc_offline_computes_now(case):
         np.testing.assert_allclose(float(stored["rms_e1_m"]), now["rms_e1"], rtol=1e-12)
         np.testing.assert_allclose(float(stored["max_gamma2_mps"]), now["max_gamma2"], rtol=1e-12)
         np.testing.assert_allclose(float(stored["max_u_kPa"]), now["max_u"], rtol=1e-12)
+
+
+def test_every_test_the_readme_fault_table_names_exists():
+    """README "Faults and safety": each row cites a test; a renamed or deleted test fails here."""
+    import ast
+    import re
+
+    readme = (ROOT / "README.md").read_text()
+    table = readme.split("## Faults and safety", 1)[1].split("\n## ", 1)[0]
+    rows = [line for line in table.splitlines() if line.startswith("| ") and "---" not in line]
+    assert len(rows) > 10
+    defined: dict[str, set[str]] = {}
+    for path in (ROOT / "tests").glob("test_*.py"):
+        tree = ast.parse(path.read_text())
+        defined[path.name] = {n.name for n in tree.body if isinstance(n, ast.FunctionDef)}
+    cited = 0
+    for row in rows[1:]:
+        for file, name in re.findall(r"(test_\w+\.py)::(test_\w+)", row):
+            assert name in defined[file], f"README cites {file}::{name}, which does not exist"
+            cited += 1
+        for name in re.findall(r"`(test_\w+)`", row):   # a bare name: any test file
+            assert any(name in names for names in defined.values()), name
+            cited += 1
+    assert cited >= len(rows) - 1

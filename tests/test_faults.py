@@ -378,3 +378,46 @@ def test_runtime_parameters_are_checked_and_take_effect_at_the_next_iteration(ri
     for n in range(N, N + 200):
         x1, x2 = state_of(n)
         assert plant.step(n) == expected.pressure(n, x1, x2), f"sample {n}"
+
+
+def test_pm_ilc_ctl_shows_the_status_resets_and_sets_parameters_from_a_terminal(rig):
+    import os
+    import subprocess
+    import sys
+    import threading
+
+    from node_processes import PYTHONPATH
+
+    plant, start = rig
+    start("watchdog.timeout:=30.0")
+    for n in range(10):
+        plant.step(n)
+    x1 = SCENARIO.position_limit * 1.01
+    plant.step(10, x1, 0.0)
+    plant.spin_until(lambda: plant.status.get("mode") == "fault", 2.0, "fault")
+    env = dict(os.environ, PYTHONPATH=os.pathsep.join(filter(None, [PYTHONPATH,
+                                                                       os.environ.get("PYTHONPATH")])))
+
+    def ctl(*args: str) -> subprocess.CompletedProcess[str]:
+        """Run pm_ilc_ctl while this process keeps answering the graph (spinning)."""
+        box: list[subprocess.CompletedProcess[str]] = []
+        thread = threading.Thread(target=lambda: box.append(subprocess.run(
+            [sys.executable, "-m", "pm_ilc_controller.ctl_cli", *args], capture_output=True,
+            text=True, env=env, timeout=60)))
+        thread.start()
+        plant.spin_until(lambda: not thread.is_alive(), 60.0, f"pm_ilc_ctl {args}")
+        return box[0]
+
+    status = ctl("status")
+    assert status.returncode == 0, status.stderr
+    assert status.stdout.startswith("fault: constraint:") and "mode: fault" in status.stdout
+    refused = ctl("set", "bounds.kb1=0.006")
+    assert refused.returncode == 1 and "Remark 2" in refused.stdout
+    accepted = ctl("set", "gains.k2=55.0")
+    assert accepted.returncode == 0 and "accepted" in accepted.stdout
+    reset = ctl("reset")
+    assert reset.returncode == 0 and "cleared" in reset.stdout, reset.stdout + reset.stderr
+    again = ctl("reset")
+    assert again.returncode == 1 and "no latched fault" in again.stdout
+    bad = ctl("set", "gains.k2")
+    assert bad.returncode == 2 and "NAME=VALUE" in bad.stderr

@@ -40,8 +40,10 @@ second:
 * **watchdog**: no valid state for ``watchdog.timeout`` s -> the safe pressure
   ``watchdog.safe_pressure`` (repeated every timeout while silent), back to the
   law as soon as valid samples return;
+* pm_reference's liveliness lost (it died) -> the watchdog's safe pressure until
+  it returns;
 * **latched faults** (constraint, barrier, valve range, a plant fault on
-  ``sim_status``, pm_reference's liveliness lost) -> the safe pressure until
+  ``sim_status``) -> the safe pressure until
   the ``reset_fault`` service; the iteration in progress is abandoned (its
   learning discarded); after a reset the controller waits for the next
   iteration boundary, plans a lead-in from the measured state
@@ -345,6 +347,9 @@ class IlcControllerNode(Node):
         mode = self.mode
         if mode != "running":
             if mode == "watchdog":
+                if not self._reference_alive:
+                    self._answer(t_ns, self.safe_pressure)
+                    return
                 self._set_mode("running", "valid samples returned")
             elif mode == "done":
                 self._answer(t_ns, self.safe_pressure)
@@ -583,8 +588,6 @@ class IlcControllerNode(Node):
     def _fault_persists(self) -> str:
         if self._fault_kind == "plant" and self._plant_fault:
             return f"the plant still reports a fault: {self._plant_fault}"
-        if self._fault_kind == "reference_lost" and not self._reference_alive:
-            return "pm_reference is still gone (no liveliness)"
         if self._last_valid_ns is None or \
                 time.monotonic_ns() - self._last_valid_ns >= self._watchdog_ns:
             return f"no valid state for {self.watchdog_timeout_s:g} s"
@@ -626,10 +629,24 @@ class IlcControllerNode(Node):
         self._plant_fault = ""
 
     def _on_reference_liveliness(self, info: Any) -> None:
+        """pm_reference's liveliness: lost -> the watchdog's safe pressure until it returns.
+
+        Not a latched fault: the controller does not need the node per sample (it has the
+        latched trajectory), and a liveliness blip on a starved machine must not end a trial.
+        """
         self._reference_alive = info.alive_count > 0
-        if not self._reference_alive and self.mode not in ("waiting", "done"):
-            self._latch("reference_lost", f"{api.REFERENCE_TRAJECTORY.name}'s publisher "
-                        "(pm_reference) lost its liveliness: the node died")
+        if not self._reference_alive and self.mode == "running":
+            self.watchdog_trips += 1
+            reason = (f"{api.REFERENCE_TRAJECTORY.name}'s publisher (pm_reference) lost its "
+                      "liveliness: the node died or stalls")
+            self.get_logger().error(f"WATCHDOG: {reason}; commanding the safe pressure "
+                                    f"{self.safe_pressure:g} Pa until it is back")
+            self._set_mode("watchdog", reason)
+            self._command_safe()
+        elif self._reference_alive and self.mode == "watchdog" and self._last_valid_ns \
+                is not None and time.monotonic_ns() - self._last_valid_ns < self._watchdog_ns:
+            self.get_logger().info("pm_reference's liveliness is back")
+            self._set_mode("running", "pm_reference's liveliness returned")
 
     def _on_reference_incompatible(self, info: Any) -> None:
         self.get_logger().error(

@@ -47,7 +47,6 @@ FAULT_KINDS: tuple[tuple[str, str], ...] = (
     ("barrier", "a sample at or beyond a barrier: |e1| >= kb1 or |gamma2| >= kb2"),
     ("valve_range", "a command P0 + u outside [valve.min_pressure, valve.max_pressure]"),
     ("plant", "the plant (simulator or driver) reported a fault (sim_status level ERROR)"),
-    ("reference_lost", "pm_reference's liveliness lease expired (the node died)"),
 )
 
 
