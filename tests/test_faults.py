@@ -285,12 +285,16 @@ def test_a_constraint_breach_latches_until_reset_and_resumes_at_the_boundary(rig
     plant.spin_until(lambda: time.monotonic() - t_quiet > WATCHDOG_S * 1.5, 2.0, "quiet")
     refused = plant.reset()
     assert not refused.success and "no valid state" in refused.message
-    # ... and accepted once valid samples flow again.
-    plant.step(150)
+    # ... as it is while the state is still past the constraint ...
+    plant.step(150, x1, 0.0)
+    refused = plant.reset()
+    assert not refused.success and "still at or past a constraint" in refused.message
+    # ... and accepted once valid samples inside the constraints flow again.
+    plant.step(151)
     accepted = plant.reset()
     assert accepted.success, accepted.message
     plant.spin_until(lambda: plant.status.get("mode") == "resuming", 2.0, "resuming")
-    for n in range(151, N):                          # the safe pressure until the boundary
+    for n in range(152, N):                          # the safe pressure until the boundary
         assert plant.step(n) == SAFE_PA
     # At the boundary the state is on the orbit: no lead-in; learning resumes from the last
     # finished buffers (none finished: zeros), iteration 1 again.
@@ -415,6 +419,9 @@ def test_pm_ilc_ctl_shows_the_status_resets_and_sets_parameters_from_a_terminal(
     assert refused.returncode == 1 and "Remark 2" in refused.stdout
     accepted = ctl("set", "gains.k2=55.0")
     assert accepted.returncode == 0 and "accepted" in accepted.stdout
+    refused_reset = ctl("reset")
+    assert refused_reset.returncode == 1 and "still at or past a constraint" in refused_reset.stdout
+    plant.step(11)                                   # back inside the constraints
     reset = ctl("reset")
     assert reset.returncode == 0 and "cleared" in reset.stdout, reset.stdout + reset.stderr
     again = ctl("reset")

@@ -136,7 +136,7 @@ def test_lockstep_trial_from_rest_records_the_labelled_lead_in(tmp_path):
                 "--set", "initial_state.mode=rest")
     offline = simulate(scenario, ITERATIONS)
     lead_samples = offline.lead_in["x1"].shape[0]
-    assert lead_samples == 2000  # 1.25 s quintic + 0.75 s of orbit: whole periods
+    assert lead_samples == 3000  # 0.75 s dwell + 1.5 s quintic + 0.75 s of orbit: whole periods
     topics = decode(tmp_path / "rest")
     check_against_offline(topics, offline, api.sample_period_ns(scenario.sample_rate),
                           scenario.nominal_pressure / 1000.0, lead_samples)
@@ -181,7 +181,11 @@ def test_bag_reads_back_with_rosbags_and_matches_metadata(lockstep_trial):
 
 
 def test_realtime_trial_completes_and_reports_late_commands(tmp_path):
-    proc = run_bringup(tmp_path, "rt", "--iterations", "2", "--clock-mode", "realtime")
+    # This test is about realtime timing and its accounting.  On a loaded 2-core machine
+    # a late loop can reach the barrier, and the controller's barrier fault would then
+    # (rightly) stop the trial: tests/test_faults.py tests that; here it is off.
+    proc = run_bringup(tmp_path, "rt", "--iterations", "2", "--clock-mode", "realtime",
+                       "--param", "pm_ilc_controller:faults.barrier=false")
     match = re.search(r"late commands (\d+), missing commands (\d+) \(realtime\)", proc.stderr)
     assert match, proc.stderr[-2000:]
     topics = decode(tmp_path / "rt")

@@ -199,7 +199,7 @@ def _build_schema() -> tuple[ParamSpec, ...]:
                   "paths are relative to the scenario file"),
         ParamSpec(SHARED, "alignment.lead_in_duration", 1.0, "s",
                   "duration of the lead-in onto the orbit when the plant does not start on it"),
-        ParamSpec(SHARED, "alignment.dwell", 0.25, "s",
+        ParamSpec(SHARED, "alignment.dwell", 0.75, "s",
                   "a plant at rest first dwells this long where it is before the lead-in "
                   "moves (room for a realtime controller's take-over delay)"),
         ParamSpec(SHARED, "alignment.position_tolerance", 1e-6, "m",

@@ -238,8 +238,8 @@ def plan_lead_in(reference: PeriodicReference, position: float, velocity: float,
     A plant at rest (``|velocity| <= velocity_tolerance``) first dwells
     ``dwell`` seconds where it is: a controller that takes over a little after
     the state the lead-in was planned from (a realtime start) meets a reference
-    that has not moved yet (with the scenario default 0.25 s: 0.25 s dwell +
-    1 s quintic + 0.75 s of orbit).  Entering at the slowest point keeps the quintic from overshooting
+    that has not moved yet (with the scenario default 0.75 s and the paper's
+    sinusoid: 0.75 s dwell + 1.5 s quintic + 0.75 s of orbit, 3 periods).  Entering at the slowest point keeps the quintic from overshooting
     (a quintic from rest straight to ``x2r(0) = 0.03 pi`` must swing 37 mm
     the other way first).  The offline run and the reference node both plan
     with this function, so they run the same lead-in.

@@ -168,6 +168,7 @@ class IlcControllerNode(Node):
         self._gate_timer = self.create_timer(0.01, self._release_pending, clock=steady)
         self._last_n: int | None = None
         self._last_t_ns = 0
+        self._last_x1 = self._last_x2 = 0.0
         self._last_valid_ns: int | None = None   # monotonic time of the last valid sample
         self._last_safe_ns = 0
         self._iteration_index: int | None = None  # stamp iteration (0-based) in progress
@@ -343,6 +344,8 @@ class IlcControllerNode(Node):
         x2 = msg.velocity[0]
         self._last_n = n
         self._last_t_ns = t_ns
+        self._last_x1 = x1
+        self._last_x2 = x2
         self._last_valid_ns = time.monotonic_ns()
         mode = self.mode
         if mode != "running":
@@ -591,6 +594,11 @@ class IlcControllerNode(Node):
         if self._last_valid_ns is None or \
                 time.monotonic_ns() - self._last_valid_ns >= self._watchdog_ns:
             return f"no valid state for {self.watchdog_timeout_s:g} s"
+        if abs(self._last_x1) >= self.safety.position_limit or \
+                abs(self._last_x2) >= self.safety.velocity_limit:
+            return (f"the state ({self._last_x1!r} m, {self._last_x2!r} m/s) is still at or "
+                    f"past a constraint (|x1| < {self.safety.position_limit:g} m, "
+                    f"|x2| < {self.safety.velocity_limit:g} m/s)")
         return ""
 
     def _command_safe(self) -> None:
