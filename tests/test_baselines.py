@@ -472,7 +472,9 @@ def pd_trial(tmp_path_factory):
     from test_trial import run_bringup  # tests/ is on sys.path (pytest rootdir-relative import)
 
     bags = tmp_path_factory.mktemp("bags")
-    proc = run_bringup(bags, "pd2", "--iterations", "2", "--set", "controller.law=pd")
+    # PD crosses the BLF barrier (it knows none): a comparison trial turns that fault off.
+    proc = run_bringup(bags, "pd2", "--iterations", "2", "--set", "controller.law=pd",
+                       "--param", "pm_ilc_controller:faults.barrier=false")
     return bags / "pd2", proc
 
 
