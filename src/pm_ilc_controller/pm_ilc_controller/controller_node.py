@@ -85,10 +85,12 @@ from rclpy.clock import Clock, ClockType
 from rclpy.event_handler import SubscriptionEventCallbacks
 from rclpy.node import Node
 from rclpy.parameter import Parameter
+from rclpy.serialization import deserialize_message
 
 from pm_description import interface as api
+from pm_description.cdr import CdrTemplate, find_double, joint_names_bytes, read_joint_state
 from pm_description.ros_shell import declare_extra, declare_scenario, msg_type, qos_profile, \
-    run_node, set_stamp, srv_type, stamp_ns, with_liveliness
+    run_node, serialize_exact, set_stamp, srv_type, stamp_ns, with_liveliness
 from pm_description.scenario import CONTROLLER_NODE, ScenarioError
 from pm_description.trajectory import TrajectoryError, plan_lead_in
 from pm_reference.messages import message_to_trajectory
@@ -97,13 +99,14 @@ from .baselines import describe_law, make_law
 from .buffers import BufferFileError, LearningBuffers
 from .law import IterativeLaw, check_preconditions
 from .metrics import COLUMNS, Limits, iteration_metrics
-from .safety import REJECTION_RULES, RUNTIME_PARAMETERS, RejectionCounter, SafetyLimits, \
-    check_state, describe_changes, runtime_change
+from .safety import REJECTION_RULES, RejectionCounter, SafetyLimits, check_state, \
+    check_values, describe_changes, runtime_change
 
 __all__ = ["IlcControllerNode", "main", "LATEST_BUFFERS"]
 
 LATEST_BUFFERS = "latest.npz"
 _STATUS_PERIOD_S = 1.0
+_MARKER = 1.0e300      # a value no field of a template holds, to find the offsets to patch
 _PLANT_FAULT_LEVEL = bytes([api.PLANT_FAULT_LEVEL])
 _LEVELS = {"waiting": DiagnosticStatus.WARN, "running": DiagnosticStatus.OK,
            "watchdog": DiagnosticStatus.WARN, "fault": DiagnosticStatus.ERROR,
@@ -152,14 +155,27 @@ class IlcControllerNode(Node):
         self._status_pub = self.create_publisher(
             DiagnosticArray, api.CONTROLLER_STATUS.name, qos_profile(api.CONTROLLER_STATUS))
 
-        self._command = msg_type(api.PRESSURE_COMMAND)()
-        self._command.header.frame_id = api.PRESSURE_FRAME
-        self._law_msg = msg_type(api.CONTROLLER_STATE)()
-        self._law_msg.name = [field[0] for field in api.CONTROLLER_STATE_FIELDS]
-        self._law_msg.position = array.array("d", [0.0] * len(api.CONTROLLER_STATE_FIELDS))
-        # The setter stores a copy: update the array the message holds, in place.
-        self._law_values = self._law_msg.position
+        # The loop's messages go out as CDR templates patched in place (pm_description.cdr:
+        # 4 us a publish instead of rclpy's 11-17 us conversion), and joint_states is
+        # read from its bytes; the messages are the contract's types, byte for byte.
+        command = msg_type(api.PRESSURE_COMMAND)()
+        command.header.frame_id = api.PRESSURE_FRAME
+        command.fluid_pressure = _MARKER
+        data = serialize_exact(command)
+        self._command_cdr = CdrTemplate(data, [find_double(data, _MARKER)])
+        fields = len(api.CONTROLLER_STATE_FIELDS)
+        law_msg = msg_type(api.CONTROLLER_STATE)()
+        law_msg.name = [field[0] for field in api.CONTROLLER_STATE_FIELDS]
+        markers = [_MARKER + i * 1e285 for i in range(fields)]
+        law_msg.position = array.array("d", markers)
+        data = serialize_exact(law_msg)
+        self._law_cdr = CdrTemplate(data, [find_double(data, m) for m in markers])
+        self._law_values = array.array("d", [0.0] * fields)
+        self._publish_command = self._command_pub.publish
+        self._publish_law = self._state_pub.publish
         self._joint_names = [api.JOINT_NAME]
+        self._joint_names_cdr = joint_names_bytes(self._joint_names)
+        self._state_type = msg_type(api.STATE)
 
         self.law: IterativeLaw | None = None
         self._pending: Any = None
@@ -198,7 +214,7 @@ class IlcControllerNode(Node):
                 liveliness=self._on_reference_liveliness,
                 incompatible_qos=self._on_reference_incompatible))
         self.create_subscription(msg_type(api.STATE), api.STATE.name, self._on_state,
-                                 qos_profile(api.LOOP_CONSUMER_QOS))
+                                 qos_profile(api.LOOP_CONSUMER_QOS), raw=True)
         self.create_subscription(DiagnosticArray, api.SIM_STATUS.name, self._on_plant_status,
                                  qos_profile(api.SIM_STATUS))
         self.create_service(srv_type(api.RESET_FAULT), api.RESET_FAULT.name, self._on_reset)
@@ -322,12 +338,19 @@ class IlcControllerNode(Node):
             self._on_state(pending)
 
     # -- the 1 kHz path -------------------------------------------------------
-    def _on_state(self, msg: Any) -> None:
+    def _on_state(self, data: bytes) -> None:
+        """A ``joint_states`` sample, as the CDR bytes that came over the wire."""
         if not self._gate_open:
-            self._pending = msg
+            self._pending = data
             self._release_pending()
             return
-        t_ns = stamp_ns(msg.header.stamp)
+        fast = read_joint_state(data, self._joint_names_cdr)
+        if fast is not None:   # the usual sample: one rig joint, little-endian
+            t_ns, x1, x2 = fast
+            msg = None
+        else:                  # anything else: rclpy decodes it, the full rules judge it
+            msg = deserialize_message(data, self._state_type)
+            t_ns = stamp_ns(msg.header.stamp)
         n, off_grid = divmod(t_ns - self.t0_ns, self.dt_ns)
         last_n = self._last_n
         if off_grid or (last_n is not None and n <= last_n):
@@ -335,13 +358,20 @@ class IlcControllerNode(Node):
                                                 else "stamp_backwards")
             self._reject(rule, f"stamp {t_ns} ns (last accepted {self._last_t_ns} ns)")
             return
-        rule = check_state(msg.name, msg.position, msg.velocity, self._joint_names, self.safety)
-        if rule is not None:
-            self._reject(rule, f"name {list(msg.name)!r}, position {list(msg.position)!r}, "
-                               f"velocity {list(msg.velocity)!r} at {t_ns} ns")
-            return
-        x1 = msg.position[0]
-        x2 = msg.velocity[0]
+        if msg is None:
+            rule = check_values(x1, x2, self.safety)
+            if rule is not None:
+                self._reject(rule, f"position {x1!r}, velocity {x2!r} at {t_ns} ns")
+                return
+        else:
+            rule = check_state(msg.name, msg.position, msg.velocity, self._joint_names,
+                               self.safety)
+            if rule is not None:
+                self._reject(rule, f"name {list(msg.name)!r}, position {list(msg.position)!r}, "
+                                   f"velocity {list(msg.velocity)!r} at {t_ns} ns")
+                return
+            x1 = msg.position[0]
+            x2 = msg.velocity[0]
         self._last_n = n
         self._last_t_ns = t_ns
         self._last_x1 = x1
@@ -431,16 +461,12 @@ class IlcControllerNode(Node):
         values[11] = out.margin_e1
         values[12] = out.margin_gamma2
         values[13] = 1.0 if out.barrier_reached else 0.0
-        set_stamp(self._law_msg.header.stamp, t_ns)
-        self._state_pub.publish(self._law_msg)
+        self._publish_law(self._law_cdr.pack(t_ns, values))
         if self.mode == "running" and n >= self._learn_from_n and law.visited == self.samples:
             self._close_iteration(law, t_ns)
 
     def _answer(self, t_ns: int, pressure_pa: float) -> None:
-        command = self._command
-        command.fluid_pressure = pressure_pa
-        set_stamp(command.header.stamp, t_ns)
-        self._command_pub.publish(command)
+        self._publish_command(self._command_cdr.pack1(t_ns, pressure_pa))
 
     def _reject(self, rule: str, detail: str) -> None:
         """A bad sample: counted, logged (first, then once a second), never used."""

@@ -28,7 +28,7 @@ from pm_description.scenario import CONTROLLER_NODE, SCHEMA, Scenario, ScenarioE
 from .law import check_preconditions
 
 __all__ = ["REJECTION_RULES", "FAULT_KINDS", "SafetyLimits", "RejectionCounter",
-           "check_state", "runtime_change", "RUNTIME_PARAMETERS", "describe_changes"]
+           "check_state", "check_values", "runtime_change", "RUNTIME_PARAMETERS", "describe_changes"]
 
 #: Why a state sample is rejected: (rule, what it means).
 REJECTION_RULES: tuple[tuple[str, str], ...] = (
@@ -83,8 +83,11 @@ def check_state(names: Any, position: Any, velocity: Any, joint_names: list[str]
         return "wrong_joint"
     if len(position) < 1 or len(velocity) < 1:
         return "malformed"
-    x1 = position[0]
-    x2 = velocity[0]
+    return check_values(position[0], velocity[0], limits)
+
+
+def check_values(x1: float, x2: float, limits: SafetyLimits) -> str | None:
+    """The value rules of :func:`check_state` (the node's fast path has checked the rest)."""
     if not (isfinite(x1) and isfinite(x2)):
         return "non_finite"
     if abs(x1) > limits.position_range or abs(x2) > limits.velocity_range:
