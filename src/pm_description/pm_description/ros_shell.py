@@ -26,7 +26,7 @@ from .interface import NANOSECONDS_PER_SECOND, QosSpec, ServiceSpec, TopicSpec
 from .scenario import SCHEMA, ParamSpec, Scenario, ScenarioError, _check_value, specs_for
 
 __all__ = ["qos_profile", "declare_scenario", "stamp_ns", "set_stamp", "run_node",
-           "declare_extra", "msg_type", "srv_type", "with_liveliness"]
+           "declare_extra", "msg_type", "srv_type", "with_liveliness", "serialize_exact"]
 
 _RELIABILITY = {"reliable": ReliabilityPolicy.RELIABLE, "best_effort": ReliabilityPolicy.BEST_EFFORT}
 _DURABILITY = {"volatile": DurabilityPolicy.VOLATILE,
@@ -42,6 +42,28 @@ def qos_profile(spec: QosSpec | TopicSpec) -> QoSProfile:
     q = spec.qos if isinstance(spec, TopicSpec) else spec
     return QoSProfile(reliability=_RELIABILITY[q.reliability], durability=_DURABILITY[q.durability],
                       history=_HISTORY[q.history], depth=q.depth)
+
+
+def serialize_exact(msg: Any) -> bytes:
+    """``msg`` as CDR bytes of exactly its length (for :class:`pm_description.cdr.CdrTemplate`).
+
+    rclpy 7.1's ``serialize_message`` can return its buffer with stale bytes after the
+    message (a JointState with empty trailing arrays: 8 of them); published raw, they
+    would go on the wire, and strict readers (rosbags) refuse the message.  The exact
+    length is the shortest prefix rclpy deserializes.
+    """
+    from rclpy.serialization import deserialize_message, serialize_message
+
+    data = serialize_message(msg)
+    kind = type(msg)
+    cut = len(data)
+    while cut > 4:
+        try:
+            deserialize_message(data[:cut - 1], kind)
+        except Exception:  # noqa: BLE001 - rclpy raises RMWError (too short)
+            break
+        cut -= 1
+    return data[:cut]
 
 
 def with_liveliness(profile: QoSProfile, lease_s: float) -> QoSProfile:
@@ -135,6 +157,39 @@ def default_executor() -> Any:
     return EventsExecutor()
 
 
+PRIORITY_ENV = "PM_ILC_RT_PRIORITY"
+
+
+def apply_realtime_priority() -> str | None:
+    """``$PM_ILC_RT_PRIORITY`` = N (1..99): this process's threads under SCHED_FIFO N.
+
+    Opt-in (unset or 0: the normal scheduler).  Applied to the calling thread
+    before ``rclpy.init``, so every thread rclpy and the RMW create afterwards
+    (DDS receive threads, the executor, a node's own loop thread) inherits it.
+    The loop's nodes then preempt everything else on a shared machine, which
+    is what a 1 kHz loop needs (docs/performance.md measures both); each uses a
+    fraction of a core and sleeps between samples, and the kernel's RT
+    throttling keeps a share for the rest.  Needs CAP_SYS_NICE or an rtprio
+    limit; without it a warning is returned and scheduling stays normal.
+    Returns a line to log, or None when not requested.
+    """
+    text = os.environ.get(PRIORITY_ENV, "").strip()
+    if text in ("", "0"):
+        return None
+    try:
+        priority = int(text)
+        if not 1 <= priority <= 99:
+            raise ValueError
+    except ValueError:
+        raise ScenarioError(f"{PRIORITY_ENV} = {text!r} must be an integer in 1..99 "
+                            "(or 0/unset for normal scheduling)") from None
+    try:
+        os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(priority))
+    except (OSError, AttributeError) as exc:
+        return f"{PRIORITY_ENV}={priority}: SCHED_FIFO refused ({exc}); normal scheduling"
+    return f"{PRIORITY_ENV}={priority}: running under SCHED_FIFO priority {priority}"
+
+
 def run_node(factory: Callable[[], Node], args: Sequence[str] | None = None,
              executor_factory: Callable[[], Any] = default_executor) -> int:
     """Jazzy ``main``: init, spin, and always destroy the node and shut down.
@@ -152,6 +207,13 @@ def run_node(factory: Callable[[], Node], args: Sequence[str] | None = None,
     """
     signal.signal(signal.SIGINT, _ignore_signal)
     signal.signal(signal.SIGTERM, _ignore_signal)
+    try:
+        priority_note = apply_realtime_priority()
+    except ScenarioError as exc:
+        print(f"[FATAL] {exc}", file=sys.stderr, flush=True)
+        return 2
+    if priority_note:
+        print(f"[run_node] {priority_note}", file=sys.stderr, flush=True)
     rclpy.init(args=list(args) if args is not None else sys.argv)
     node: Node | None = None
     code = 0
