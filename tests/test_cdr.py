@@ -135,3 +135,35 @@ def test_templates_are_exact_so_that_strict_readers_accept_them():
     decoded = store.deserialize_cdr(CdrTemplate(data, [find_double(data, 1e300)]).pack1(9, 2.0),
                                     "sensor_msgs/msg/FluidPressure")
     assert decoded.fluid_pressure == 2.0
+
+
+@pytest.mark.parametrize("tfs_ns", [0, 1_500_000, -1_000_000, -2_999_000_000, 7_000_000_000])
+def test_a_one_point_trajectory_template_with_a_negative_time_from_start(tfs_ns):
+    from builtin_interfaces.msg import Duration
+    from trajectory_msgs.msg import JointTrajectory, JointTrajectoryPoint
+
+    from pm_description.cdr import find_time
+    from pm_description.ros_shell import serialize_exact
+
+    msg = JointTrajectory()
+    msg.joint_names = [JOINT_NAME]
+    point = JointTrajectoryPoint(positions=[1e300], velocities=[1.1e300], accelerations=[1.2e300],
+                                 time_from_start=Duration(sec=123456789, nanosec=987654321))
+    msg.points = [point]
+    data = serialize_exact(msg)
+    template = CdrTemplate(data, [find_double(data, m) for m in (1e300, 1.1e300, 1.2e300)],
+                           duration_offset=find_time(data, 123456789, 987654321))
+    back = deserialize_message(template.pack_with_duration(11_000_000_123, [0.1, 0.2, 0.3],
+                                                           tfs_ns), JointTrajectory)
+    (p,) = back.points
+    assert (list(p.positions), list(p.velocities), list(p.accelerations)) == ([0.1], [0.2], [0.3])
+    assert p.time_from_start.sec * 10**9 + p.time_from_start.nanosec == tfs_ns
+    assert (back.header.stamp.sec, back.header.stamp.nanosec) == (11, 123)
+    assert list(back.joint_names) == [JOINT_NAME]
+
+
+def test_read_stamp():
+    from pm_description.cdr import read_stamp
+
+    assert read_stamp(serialize_message(joint_state(12_000_000_345, 0.0, 0.0))) == 12_000_000_345
+    assert read_stamp(b"\x00\x00" + bytes(20)) is None

@@ -18,7 +18,8 @@ from __future__ import annotations
 import struct
 from typing import Sequence
 
-__all__ = ["CdrTemplate", "read_joint_state", "joint_names_bytes", "find_double"]
+__all__ = ["CdrTemplate", "read_joint_state", "read_stamp", "joint_names_bytes", "find_double",
+           "find_time"]
 
 _ORIGIN = 4                       # CDR alignment is relative to the end of the encapsulation
 _LITTLE_ENDIAN = b"\x00\x01"
@@ -40,6 +41,24 @@ def find_double(data: bytes, marker: float) -> int:
     return at
 
 
+def find_time(data: bytes, sec: int, nanosec: int) -> int:
+    """The offset of the one builtin_interfaces Time/Duration ``(sec, nanosec)`` in ``data``."""
+    packed = _I32_U32.pack(sec, nanosec)
+    at = data.find(packed)
+    if at < 0 or data.find(packed, at + 1) >= 0:
+        raise ValueError(f"time marker ({sec}, {nanosec}) not found exactly once in the "
+                         "serialized message")
+    return at
+
+
+def read_stamp(data: bytes) -> int | None:
+    """The header stamp (ns) of a little-endian CDR message with a std_msgs/Header first."""
+    if data[:2] != _LITTLE_ENDIAN or len(data) < 12:
+        return None
+    sec, nanosec = _I32_U32.unpack_from(data, 4)
+    return sec * 1_000_000_000 + nanosec
+
+
 class CdrTemplate:
     """A serialized message whose stamp and some doubles are patched per sample.
 
@@ -50,10 +69,12 @@ class CdrTemplate:
     (nanosec).
     """
 
-    def __init__(self, data: bytes, offsets: Sequence[int]) -> None:
+    def __init__(self, data: bytes, offsets: Sequence[int], duration_offset: int | None = None
+                 ) -> None:
         if data[:2] != _LITTLE_ENDIAN:
             raise ValueError("CdrTemplate needs little-endian CDR")
         self._buffer = bytearray(data)
+        self._duration_offset = duration_offset
         self._offsets = tuple(offsets)
         contiguous = all(b - a == 8 for a, b in zip(self._offsets, self._offsets[1:]))
         self._block = struct.Struct(f"<{len(self._offsets)}d") if contiguous and offsets else None
@@ -69,6 +90,15 @@ class CdrTemplate:
             for offset, value in zip(self._offsets, values):
                 _F64.pack_into(buffer, offset, value)
         return bytes(buffer)
+
+    def pack_with_duration(self, stamp_ns: int, values: Sequence[float], duration_ns: int
+                           ) -> bytes:
+        """:meth:`pack`, and the Duration at ``duration_offset`` (``sec`` may be negative;
+        ``nanosec`` in [0, 1e9), as builtin_interfaces/Duration has it)."""
+        assert self._duration_offset is not None
+        _I32_U32.pack_into(self._buffer, self._duration_offset,
+                           *divmod(duration_ns, 1_000_000_000))
+        return self.pack(stamp_ns, values)
 
     def pack1(self, stamp_ns: int, value: float) -> bytes:
         """:meth:`pack` for a template with one double (no sequence to unpack)."""

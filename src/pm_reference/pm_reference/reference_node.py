@@ -36,18 +36,20 @@ from __future__ import annotations
 
 import math
 import sys
-from array import array
 from typing import Any
 
 from rclpy.clock import Clock, ClockType
 from rclpy.exceptions import InvalidParameterTypeException, InvalidParameterValueException
 from rclpy.node import Node
+from builtin_interfaces.msg import Duration
+from rclpy.serialization import deserialize_message
 from trajectory_msgs.msg import JointTrajectoryPoint
 
 from pm_description.interface import (JOINT_NAME, NANOSECONDS_PER_SECOND, REFERENCE,
                                       REFERENCE_TRAJECTORY, STATE, sample_period_ns)
+from pm_description.cdr import CdrTemplate, find_double, find_time, read_stamp
 from pm_description.ros_shell import (declare_extra, declare_scenario, msg_type, qos_profile,
-                                      run_node, set_stamp, with_liveliness)
+                                      run_node, serialize_exact, with_liveliness)
 from pm_description.scenario import REFERENCE_NODE, ScenarioError
 from pm_description.trajectory import PeriodicReference, TrajectoryError
 
@@ -84,19 +86,18 @@ class PmReferenceNode(Node):
         self._off_grid = 0
 
         traj_type = msg_type(REFERENCE_TRAJECTORY)
-        self._msg = traj_type()
-        self._msg.joint_names = [JOINT_NAME]
-        point = JointTrajectoryPoint()
-        point.positions = array("d", [0.0])
-        point.velocities = array("d", [0.0])
-        point.accelerations = array("d", [0.0])
-        self._msg.points = [point]
-        self._point = point
-        self._positions = point.positions
-        self._velocities = point.velocities
-        self._accelerations = point.accelerations
-        self._tfs = point.time_from_start
-        self._stamp = self._msg.header.stamp
+        # The per-sample reference goes out as a CDR template patched in place
+        # (pm_description.cdr): a one-point JointTrajectory, marker values to find.
+        msg = traj_type()
+        msg.joint_names = [JOINT_NAME]
+        markers = (1.0e300, 1.1e300, 1.2e300)
+        msg.points = [JointTrajectoryPoint(positions=[markers[0]], velocities=[markers[1]],
+                                           accelerations=[markers[2]],
+                                           time_from_start=Duration(sec=123456789,
+                                                                    nanosec=987654321))]
+        data = serialize_exact(msg)
+        self._template = CdrTemplate(data, [find_double(data, m) for m in markers],
+                                     duration_offset=find_time(data, 123456789, 987654321))
 
         lease = float(declare_extra(
             self, "liveliness.lease", REFERENCE_TRAJECTORY.qos.liveliness_lease,
@@ -117,7 +118,9 @@ class PmReferenceNode(Node):
         self._pending: Any = None
         self._gate_timer = self.create_timer(0.01, self._release_pending,
                                              clock=Clock(clock_type=ClockType.STEADY_TIME))
-        self.create_subscription(msg_type(STATE), STATE.name, self._on_state, qos_profile(STATE))
+        self._state_type = msg_type(STATE)
+        self.create_subscription(self._state_type, STATE.name, self._on_state, qos_profile(STATE),
+                                 raw=True)
         self.get_logger().info(
             f"reference {reference.description}: N = {self._n} samples, T = "
             f"{reference.period:g} s, dt = {dt_ns} ns; waiting for the first {STATE.name}")
@@ -169,13 +172,17 @@ class PmReferenceNode(Node):
         pending, self._pending = self._pending, None
         self._on_state(pending)
 
-    def _on_state(self, msg: Any) -> None:
-        """Publish the reference point for this state's stamp."""
-        stamp = msg.header.stamp
-        t = stamp.sec * NANOSECONDS_PER_SECOND + stamp.nanosec
+    def _on_state(self, data: bytes) -> None:
+        """Publish the reference point for this state's stamp (the state as CDR bytes:
+        only its stamp is needed per sample; pm_description.cdr)."""
+        t = read_stamp(data)
+        if t is None or self._t0_ns is None:
+            msg = deserialize_message(data, self._state_type)
+            stamp = msg.header.stamp
+            t = stamp.sec * NANOSECONDS_PER_SECOND + stamp.nanosec
         if self._t0_ns is None:
             if self._reference_pub.get_subscription_count() < self._min_subscribers:
-                self._pending = msg  # the gate timer plans from it once matched
+                self._pending = data  # the gate timer plans from it once matched
                 return
             self._gate_timer.cancel()
             self._plan(msg, t)
@@ -200,13 +207,8 @@ class PmReferenceNode(Node):
         else:
             i = n % self._n
             x1, x2, acc = self._ref
-        self._positions[0] = x1[i]
-        self._velocities[0] = x2[i]
-        self._accelerations[0] = acc[i]
-        set_stamp(self._tfs, since)
-        self._stamp.sec = stamp.sec
-        self._stamp.nanosec = stamp.nanosec
-        self._publish_reference(self._msg)
+        self._publish_reference(self._template.pack_with_duration(t, (x1[i], x2[i], acc[i]),
+                                                                  since))
 
     def close(self) -> None:
         """Report off-grid stamps, if any (called by run_node before destroy_node)."""
