@@ -33,6 +33,7 @@ ROSDEP_KEY = {
     "yaml": "python3-yaml",
     "matplotlib": "python3-matplotlib",
     "mcap": "python3-mcap-pip",
+    "serial": "python3-serial",   # pyserial
 }
 # Imports a package may make without an <exec_depend>: lazy, optional back-ends only.
 OPTIONAL_IMPORTS = {

@@ -42,7 +42,8 @@ from node_processes import DT_NS, PARAMS, PYTHONPATH, Process, own_context  # no
 
 pytestmark = pytest.mark.ros
 
-DEADLINE_S = 0.5     # watchdog.timeout and pm_reference's liveliness.lease in these tests
+DEADLINE_S = 1.0     # watchdog.timeout and pm_reference's liveliness.lease in these tests
+# (1 s, as pm_bringup sets in lockstep: a 0.5 s lease blipped on a machine at load 9)
 context = pytest.fixture(scope="module")(own_context)
 
 
@@ -57,6 +58,7 @@ class Observer:
         self.status_at: dict[str, float] = {}     # mode -> first time seen (monotonic)
         self.rows: dict[int, dict[str, str]] = {}
         self.position = (0, 0)                     # (iteration, sample) of controller_state
+        self.state_stamp = -1                      # and its stamp
         self.commands: list[tuple[int, float]] = []
         self.node.create_subscription(DiagnosticArray, api.CONTROLLER_STATUS.name,
                                       self._on_status, qos_profile(api.CONTROLLER_STATUS))
@@ -79,6 +81,7 @@ class Observer:
 
     def _on_state(self, msg: Any) -> None:
         self.position = (int(msg.position[0]), int(msg.position[1]))
+        self.state_stamp = stamp_ns(msg.header.stamp)
 
     def _on_command(self, msg: Any) -> None:
         self.commands.append((stamp_ns(msg.header.stamp), msg.fluid_pressure))
@@ -169,7 +172,9 @@ def test_a_dead_simulator_trips_the_watchdog_within_the_deadline(stack):
     assert noticed <= DEADLINE_S * 1.2 + 0.4, noticed
     p0 = load_scenario(PARAMS).nominal_pressure
     obs.spin_until(lambda: obs.commands and obs.commands[-1][1] == p0, 5.0, "P0", (ctl,))
-    assert obs.commands[-1][0] > 0        # stamped as the plant's present sample
+    # Stamped as the newest sample the law answered (its last controller_state): a plant
+    # takes it as a new answer to that sample.
+    assert obs.commands[-1][0] == obs.state_stamp
 
 
 def test_a_controller_killed_mid_iteration_resumes_from_its_saved_buffers(stack, tmp_path):

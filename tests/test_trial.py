@@ -13,6 +13,7 @@
 
 from __future__ import annotations
 
+import os
 import re
 import subprocess
 import sys
@@ -32,11 +33,12 @@ pytestmark = pytest.mark.ros
 ITERATIONS = 5
 
 
-def run_bringup(bags: Path, trial: str, *extra: str, timeout: float = 240.0
-                ) -> subprocess.CompletedProcess[str]:
+def run_bringup(bags: Path, trial: str, *extra: str, timeout: float = 240.0,
+                env: dict[str, str] | None = None) -> subprocess.CompletedProcess[str]:
     cmd = [sys.executable, "-m", "pm_ilc_controller.bringup", "--case", "paper_case1",
            "--bags", str(bags), "--trial", trial, *extra]
-    proc = subprocess.run(cmd, capture_output=True, text=True, timeout=timeout)
+    proc = subprocess.run(cmd, capture_output=True, text=True, timeout=timeout,
+                          env=None if env is None else {**os.environ, **env})
     if proc.returncode != 0:
         logs = "\n".join(f"--- {p.name}\n{p.read_text()[-3000:]}"
                          for p in sorted((bags / trial / "logs").glob("*.log")))
@@ -183,9 +185,12 @@ def test_bag_reads_back_with_rosbags_and_matches_metadata(lockstep_trial):
 def test_realtime_trial_completes_and_reports_late_commands(tmp_path):
     # This test is about realtime timing and its accounting.  On a loaded 2-core machine
     # a late loop can reach the barrier, and the controller's barrier fault would then
-    # (rightly) stop the trial: tests/test_faults.py tests that; here it is off.
+    # (rightly) stop the trial: tests/test_faults.py tests that; here it is off, and the
+    # loop runs as docs/rig.md advises for a shared machine (SCHED_FIFO; without the
+    # privilege the nodes say so and run normally).
     proc = run_bringup(tmp_path, "rt", "--iterations", "2", "--clock-mode", "realtime",
-                       "--param", "pm_ilc_controller:faults.barrier=false")
+                       "--param", "pm_ilc_controller:faults.barrier=false",
+                       env={"PM_ILC_RT_PRIORITY": "10"})
     match = re.search(r"late commands (\d+), missing commands (\d+) \(realtime\)", proc.stderr)
     assert match, proc.stderr[-2000:]
     topics = decode(tmp_path / "rt")

@@ -3,7 +3,7 @@
 <package format="3">
   <name>pm_sim_node</name>
   <version>0.1.0</version>
-  <description>ROS 2 node simulating the pneumatic-muscle plant of pm_description at the scenario's sample rate.</description>
+  <description>ROS 2 nodes for the pneumatic-muscle plant: the simulator of pm_description's plant at the scenario's sample rate, and the rig driver for a serial board (with its emulator).</description>
   <maintainer email="pm-ilc@example.com">pm-ilc maintainers</maintainer>
   <license>Apache-2.0</license>
 
@@ -16,6 +16,7 @@
   <exec_depend>sensor_msgs</exec_depend>
   <exec_depend>trajectory_msgs</exec_depend>
   <exec_depend>python3-numpy</exec_depend>
+  <exec_depend>python3-serial</exec_depend>
 
   <test_depend>python3-pytest</test_depend>
 

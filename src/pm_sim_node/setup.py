@@ -22,12 +22,14 @@ setup(
     zip_safe=True,
     maintainer='pm-ilc maintainers',
     maintainer_email='pm-ilc@example.com',
-    description='ROS 2 node that simulates the pneumatic-muscle plant.',
+    description='ROS 2 nodes for the pneumatic-muscle plant: the simulator and the rig driver.',
     license='Apache-2.0',
     extras_require={'test': ['pytest']},
     entry_points={
         'console_scripts': [
             'pm_sim = pm_sim_node.sim_node:main',
+            'pm_rig_driver = pm_sim_node.driver_node:main',
+            'pm_board_emulator = pm_sim_node.board_emulator:main',
         ],
     },
 )

@@ -273,7 +273,9 @@ def markdown() -> str:
         f"2. Publish `{PRESSURE.name}` with the same stamp: the measured absolute muscle "
         "pressure in Pa (`frame_id` " + f"`{PRESSURE_FRAME}`).",
         f"3. Subscribe `{PRESSURE_COMMAND.name}` and hold the newest command (zero-order hold) "
-        "until the next one; a command answers the state whose stamp it carries.",
+        "until the next one; a command answers the state whose stamp it carries. A second "
+        "command for the sample answered last replaces the first (the controller's watchdog "
+        "and faults re-command the safe pressure so); older stamps are stale.",
         f"4. Publish `{SIM_STATUS.name}` about once a second: late/missing command counts and "
         "faults, as `diagnostic_msgs/KeyValue` pairs. A fault the plant cannot fix itself "
         "(a board fault, a dead sensor link) is a status of level ERROR "

@@ -47,7 +47,15 @@ NODE_MODULES = {
     "pm_ilc_controller": "pm_ilc_controller.controller_node",
     "pm_reference": "pm_reference.reference_node",
     "pm_sim": "pm_sim_node.sim_node",
+    "pm_rig_driver": "pm_sim_node.driver_node",
 }
+PLANTS = ("sim", "rig")   # --plant: the simulator, or the rig driver (docs/rig.md)
+_PLANT_NODES = ("pm_sim", "pm_rig_driver", "pm_board_emulator")
+#: Safety settings for lockstep trials: a simulated plant waits for its command, so a
+#: pause of the loop (a loaded machine) is no danger, and a short watchdog would
+#: only interrupt a deterministic trial; a dead peer is still noticed within 1 s.
+LOCKSTEP_SAFETY = {"pm_ilc_controller": {"watchdog.timeout": 1.0},
+                   "pm_reference": {"liveliness.lease": 1.0}}
 
 
 def node_command(node: str, params_file: Path, overrides: dict[str, Any]) -> list[str]:
@@ -92,7 +100,7 @@ class NodeProcess:
         proc = self.process
         if proc is None:
             return None
-        for sig, wait in ((signal.SIGINT, timeout), (signal.SIGTERM, 2.0), (signal.SIGKILL, 2.0)):
+        for sig, wait in ((signal.SIGINT, timeout), (signal.SIGTERM, 1.0), (signal.SIGKILL, 2.0)):
             if proc.poll() is not None:
                 break
             proc.send_signal(sig)
@@ -121,14 +129,37 @@ class TrialProcesses:
                 return node
         return None
 
-    def stop(self) -> dict[str, int | None]:
-        codes = {}
-        # The simulator first (no more samples), the recorder last (it sees everything).
-        for node in sorted(self.nodes, key=lambda n: ["pm_sim", "pm_reference",
-                                                       "pm_ilc_controller",
-                                                       "pm_recorder"].index(n.name)):
-            codes[node.name] = node.stop()
-        return codes
+    def stop(self, plant_grace: float = 0.2, timeout: float = 3.0) -> dict[str, int | None]:
+        """Stop every process, within well under a second when they answer SIGINT.
+
+        The plant first (no more samples; ``plant_grace`` s for its last messages to be
+        recorded), then all the others at once; a process that has not exited after
+        ``timeout`` s gets SIGTERM, then SIGKILL (NodeProcess.stop).
+        """
+        plants = [n for n in self.nodes if n.name in _PLANT_NODES]
+        others = [n for n in self.nodes if n.name not in _PLANT_NODES]
+        for group, grace in ((plants, plant_grace), (others, timeout)):
+            for node in group:
+                if node.poll() is None and node.process is not None:
+                    node.process.send_signal(signal.SIGINT)
+            deadline = time.monotonic() + grace
+            while time.monotonic() < deadline and any(n.poll() is None for n in group):
+                time.sleep(0.01)
+        return {node.name: node.stop(timeout=0.0) for node in self.nodes}
+
+    def memory_kib(self) -> dict[str, int]:
+        """Resident memory (VmRSS) of each running node process, KiB (Linux /proc)."""
+        rss = {}
+        for node in self.nodes:
+            if node.process is None or node.poll() is not None:
+                continue
+            try:
+                for line in Path(f"/proc/{node.process.pid}/status").read_text().splitlines():
+                    if line.startswith("VmRSS:"):
+                        rss[node.name] = int(line.split()[1])
+            except OSError:
+                pass
+        return rss
 
 
 class _SummaryListener:
@@ -174,10 +205,68 @@ class _SummaryListener:
         self._rclpy.try_shutdown()
 
 
+def _plant_nodes(plant: str, folder: Path, params: Path, overrides: dict[str, Any],
+                 clock_mode: str, rig: dict[str, Any]) -> list[NodeProcess]:
+    """The plant's processes: ``pm_sim``, or ``pm_rig_driver`` (+ the board emulator)."""
+    logs = folder / "logs"
+    if plant == "sim":
+        return [NodeProcess("pm_sim", node_command("pm_sim", params, {
+            "clock_mode": clock_mode, **overrides}), logs / "pm_sim.log")]
+    nodes = []
+    port = rig.get("port")
+    if rig.get("emulate"):
+        port = str(folder / "board.pty")   # the emulator's pty, as a symlink
+        nodes.append(NodeProcess("pm_board_emulator", [
+            sys.executable, "-m", "pm_sim_node.board_emulator", "--scenario", str(params),
+            "--link", port], logs / "pm_board_emulator.log"))
+    if port:
+        overrides = {**overrides, "serial.port": port}
+    # Node-qualified, so that they win over the pm_rig_driver section of --rig-params.
+    command = node_command("pm_rig_driver", params,
+                           {f"pm_rig_driver:{name}": value for name, value in overrides.items()})
+    if rig.get("params"):     # the driver's own params file, after the scenario's
+        at = command.index("--params-file") + 2
+        command[at:at] = ["--params-file", str(rig["params"])]
+    nodes.append(NodeProcess("pm_rig_driver", command, logs / "pm_rig_driver.log"))
+    return nodes
+
+
+def _sigterm_as_interrupt(signum: int, frame: Any) -> None:
+    """SIGTERM stops a trial as Ctrl-C does: every node stopped, the bag closed."""
+    raise KeyboardInterrupt
+
+
+def _write_memory(memory: dict[int, dict[str, int]], path: Path, log: Any) -> None:
+    """memory.csv: each node's resident memory at each iteration end; print the first
+    and the last (and iteration 10 when there are more)."""
+    nodes = sorted({name for row in memory.values() for name in row})
+    lines = ["iteration," + ",".join(f"{name}_rss_kib" for name in nodes)]
+    for i in sorted(memory):
+        lines.append(f"{i}," + ",".join(str(memory[i].get(name, "")) for name in nodes))
+    path.write_text("\n".join(lines) + "\n")
+    shown = sorted({min(memory), max(memory)} | ({10} if 10 in memory else set()))
+    text = "; ".join(f"iteration {i}: " + ", ".join(f"{name} {memory[i][name] / 1024:.1f}"
+                                                     for name in nodes if name in memory[i])
+                     for i in shown)
+    print(f"[pm_bringup] resident memory (MiB): {text} ({path.name})", file=log)
+
+
 def run_trial(scenario: Scenario, scenario_path: Path, iterations: int, clock_mode: str,
               bags: Path, trial: str, record: bool, timeout: float,
-              log: Any = sys.stderr) -> tuple[Path, list[dict[str, Any]]]:
-    """Run one trial; returns its folder and the per-iteration rows."""
+              log: Any = sys.stderr, plant: str = "sim",
+              rig: dict[str, Any] | None = None,
+              node_params: dict[str, dict[str, Any]] | None = None,
+              ) -> tuple[Path, list[dict[str, Any]]]:
+    """Run one trial; returns its folder and the per-iteration rows.
+
+    ``node_params`` (node name -> {parameter: value}) are passed as ``-p`` to that
+    node after bring-up's own settings (so they win); in lockstep
+    :data:`LOCKSTEP_SAFETY` comes first.
+    """
+    extra: dict[str, dict[str, Any]] = {}
+    for source in ((LOCKSTEP_SAFETY if clock_mode == "lockstep" else {}), node_params or {}):
+        for node, values in source.items():
+            extra.setdefault(node, {}).update(values)
     folder = bags / trial
     if folder.exists() and any(folder.iterdir()):
         raise ScenarioError(f"trial folder '{folder}' exists and is not empty; choose another "
@@ -191,20 +280,23 @@ def run_trial(scenario: Scenario, scenario_path: Path, iterations: int, clock_mo
     nodes: list[NodeProcess] = []
     if record:
         nodes.append(NodeProcess("pm_recorder", node_command("pm_recorder", params, {
-            "bag.folder": str(folder), "bag.trial": trial, "scenario_file": str(params)}),
+            "bag.folder": str(folder), "bag.trial": trial, "scenario_file": str(params),
+            **extra.get("pm_recorder", {})}),
             folder / "logs" / "pm_recorder.log"))
     nodes.append(NodeProcess("pm_ilc_controller", node_command("pm_ilc_controller", params, {
         "trial.iterations": iterations, "buffers.directory": str(buffers),
         "start.min_command_subscribers": 1 + int(record),
-        "start.min_state_subscribers": int(record)}),
+        "start.min_state_subscribers": int(record), **extra.get("pm_ilc_controller", {})}),
         folder / "logs" / "pm_ilc_controller.log"))
     nodes.append(NodeProcess("pm_reference", node_command("pm_reference", params, {
-        "start.min_reference_subscribers": int(record)}), folder / "logs" / "pm_reference.log"))
-    nodes.append(NodeProcess("pm_sim", node_command("pm_sim", params, {
-        "clock_mode": clock_mode, "start.min_subscribers": subscribers,
+        "start.min_reference_subscribers": int(record), **extra.get("pm_reference", {})}),
+        folder / "logs" / "pm_reference.log"))
+    nodes += _plant_nodes(plant, folder, params, {
+        "start.min_subscribers": subscribers,
         "start.min_pressure_subscribers": int(record),
         "start.min_command_publishers": 1,
-        "trial.iterations": iterations}), folder / "logs" / "pm_sim.log"))
+        "trial.iterations": iterations,
+        **extra.get("pm_sim" if plant == "sim" else "pm_rig_driver", {})}, clock_mode, rig or {})
     processes = TrialProcesses(nodes)
     listener = _SummaryListener()
     env = dict(os.environ)
@@ -214,10 +306,14 @@ def run_trial(scenario: Scenario, scenario_path: Path, iterations: int, clock_mo
     shown = 0
     finished_at: float | None = None
     arrivals: dict[int, float] = {}
+    memory: dict[int, dict[str, int]] = {}
+    previous_sigterm = signal.signal(signal.SIGTERM, _sigterm_as_interrupt)
     try:
         processes.start(env)
         print(f"[pm_bringup] trial '{trial}': {iterations} iterations of {scenario.name}, "
-              f"{clock_mode} clock, {'recording' if record else 'not recording'}", file=log)
+              f"{clock_mode} clock, {'recording' if record else 'not recording'}"
+              + (f", plant: rig driver ({'emulated board' if (rig or {}).get('emulate') else 'board'})"
+                 if plant == "rig" else ""), file=log)
         while True:
             listener.spin_once(0.05)
             rows = listener.rows
@@ -225,16 +321,20 @@ def run_trial(scenario: Scenario, scenario_path: Path, iterations: int, clock_mo
             for i in new:
                 r = rows[i]
                 arrivals[i] = time.monotonic()
+                memory[i] = processes.memory_kib()
                 print(f"[pm_bringup] iteration {i:3d}  rms e1 {r['rms_e1']:.3e} m  "
                       f"max|gamma2| {r['max_gamma2']:.3e} m/s  "
                       f"({time.monotonic() - started:.1f} s)", file=log, flush=True)
                 shown = i
-            if iterations in rows:
-                # Wait for the plant's final status (its late/missing counts), briefly.
+            complete = listener.sim_status.get("trial_complete") == "true"
+            if len(rows) >= iterations or complete:
+                # Wait briefly for the plant's final status (its late/missing counts), or
+                # for the last summary when the plant finished first (a fault can cost
+                # iterations: the plant ends on time, not on the learned count).
                 if finished_at is None:
                     finished_at = time.monotonic()
-                if (listener.sim_status.get("trial_complete") == "true"
-                        or time.monotonic() - finished_at > 5.0):
+                if ((complete and len(rows) >= iterations)
+                        or time.monotonic() - finished_at > (2.0 if complete else 5.0)):
                     break
             failed = processes.exited()
             if failed is not None:
@@ -246,9 +346,12 @@ def run_trial(scenario: Scenario, scenario_path: Path, iterations: int, clock_mo
     finally:
         codes = processes.stop()
         listener.close()
+        signal.signal(signal.SIGTERM, previous_sigterm)
     rows = [listener.rows[i] for i in sorted(listener.rows)]
     if rows:
         write_csv(rows, folder / "summary.csv")
+    if memory:
+        _write_memory(memory, folder / "memory.csv", log)
     done = sorted(arrivals)
     if len(done) >= 2:
         # Between the first and the last iteration end: start-up excluded.
@@ -285,17 +388,45 @@ def _build_parser() -> argparse.ArgumentParser:
     parser.add_argument("--case", choices=PAPER_CASES, default="paper_case1",
                         help="shipped scenario when no --scenario (paper_case1)")
     parser.add_argument("--iterations", type=int, default=20, help="learning iterations (20)")
-    parser.add_argument("--clock-mode", choices=("lockstep", "realtime"), default="lockstep",
+    parser.add_argument("--clock-mode", choices=("lockstep", "realtime"), default=None,
                         help="lockstep (default; deterministic) or realtime (1 kHz wall clock; "
-                             "starts from rest with a lead-in unless --set initial_state.mode)")
+                             "starts from rest with a lead-in unless --set initial_state.mode; "
+                             "the only mode, and the default, with --plant rig)")
+    parser.add_argument("--plant", choices=PLANTS, default="sim",
+                        help="sim: the simulator pm_sim (default); rig: the rig driver "
+                             "pm_rig_driver talking to the board (docs/rig.md)")
+    parser.add_argument("--port", help="rig: the board's serial port (else serial.port of "
+                                       "--rig-params, default /dev/ttyACM0)")
+    parser.add_argument("--rig-params", type=Path,
+                        help="rig: a ROS 2 params file with the pm_rig_driver section")
+    parser.add_argument("--emulate", action="store_true",
+                        help="rig: start pm_board_emulator (the scenario's plant behind a pty) "
+                             "and drive it instead of a board")
     parser.add_argument("--bags", type=Path, default=Path("bags"), help="bag folder (bags)")
     parser.add_argument("--trial", help="trial name (default: <scenario>_<mode>_<time>)")
     parser.add_argument("--set", action="append", default=[], metavar="NAME=VALUE",
                         help="override a scenario parameter; repeatable")
+    parser.add_argument("--param", action="append", default=[], metavar="NODE:NAME=VALUE",
+                        help="a node's own parameter (not a scenario one), e.g. "
+                             "pm_ilc_controller:watchdog.timeout=0.2; repeatable")
     parser.add_argument("--no-record", action="store_true", help="run without recording a bag")
     parser.add_argument("--timeout", type=float, default=None,
                         help="wall-clock limit in s (default: generous for the mode)")
     return parser
+
+
+def parse_node_params(items: Sequence[str]) -> dict[str, dict[str, Any]]:
+    """``--param NODE:NAME=VALUE`` items as {node: {name: value}} (values read as YAML)."""
+    out: dict[str, dict[str, Any]] = {}
+    for item in items:
+        node, sep, rest = item.partition(":")
+        if not sep or "=" not in rest or node not in NODE_MODULES:
+            raise ScenarioError(f"--param {item!r} must be NODE:NAME=VALUE with NODE one of "
+                                f"{', '.join(NODE_MODULES)}, e.g. "
+                                "pm_ilc_controller:watchdog.timeout=0.2")
+        for name, value in parse_overrides([rest]).items():
+            out.setdefault(node, {})[name.replace("__", ".")] = value
+    return out
 
 
 def main(argv: Sequence[str] | None = None) -> int:
@@ -303,8 +434,18 @@ def main(argv: Sequence[str] | None = None) -> int:
     try:
         if args.iterations < 1:
             raise ScenarioError(f"--iterations {args.iterations} must be >= 1")
+        if args.clock_mode is None:
+            args.clock_mode = "realtime" if args.plant == "rig" else "lockstep"
+        if args.plant == "rig" and args.clock_mode != "realtime":
+            raise ScenarioError("--plant rig runs in realtime only (the board is the clock); "
+                                f"drop --clock-mode {args.clock_mode}")
+        if args.plant == "sim" and (args.port or args.rig_params or args.emulate):
+            raise ScenarioError("--port, --rig-params and --emulate need --plant rig")
+        if args.rig_params is not None and not args.rig_params.is_file():
+            raise ScenarioError(f"--rig-params '{args.rig_params}' does not exist")
         path = args.scenario if args.scenario is not None else paper_scenario_path(args.case)
         overrides = parse_overrides(args.set)
+        node_params = parse_node_params(args.param)
         if args.clock_mode == "realtime" and "initial_state__mode" not in overrides:
             # A realtime trial starts from rest, as a rig does, and runs the lead-in: the
             # paper's on-orbit start needs the plant moving at exactly t0, which only
@@ -318,12 +459,15 @@ def main(argv: Sequence[str] | None = None) -> int:
                             scenario.velocity_limit, plant,
                             None if lead is not None else scenario.initial_state(reference),
                             sample_period=reference.dt)
-        trial = args.trial or (f"{scenario.name}_{args.clock_mode}_"
+        trial = args.trial or (f"{scenario.name}_{'rig' if args.plant == 'rig' else args.clock_mode}_"
                                f"{datetime.now().strftime('%Y%m%d-%H%M%S')}")
         seconds = args.iterations * reference.period + (lead.period if lead else 0.0)
         timeout = args.timeout if args.timeout is not None else 60.0 + 10.0 * seconds
         folder, rows = run_trial(scenario, Path(path), args.iterations, args.clock_mode,
-                                 args.bags, trial, not args.no_record, timeout)
+                                 args.bags, trial, not args.no_record, timeout,
+                                 plant=args.plant, rig={"port": args.port, "emulate": args.emulate,
+                                                        "params": args.rig_params},
+                                 node_params=node_params)
     except (ScenarioError, TrajectoryError) as exc:
         print(f"pm_bringup: error: {exc}", file=sys.stderr)
         return 2

@@ -38,7 +38,8 @@ second:
 * bad state samples are rejected (not answered; counted per rule, logged with
   the value, first and then once a second);
 * **watchdog**: no valid state for ``watchdog.timeout`` s -> the safe pressure
-  ``watchdog.safe_pressure`` (repeated every timeout while silent), back to the
+  ``watchdog.safe_pressure`` (repeated every timeout while silent, stamped as the
+  newest sample answered, which a plant takes as a new answer to it), back to the
   law as soon as valid samples return;
 * pm_reference's liveliness lost (it died) -> the watchdog's safe pressure until
   it returns;
@@ -628,11 +629,10 @@ class IlcControllerNode(Node):
         return ""
 
     def _command_safe(self) -> None:
-        """The safe pressure, stamped as the plant's current sample (newest known + elapsed)."""
-        now = time.monotonic_ns()
-        self._last_safe_ns = now
-        elapsed = 0 if self._last_valid_ns is None else (now - self._last_valid_ns) // self.dt_ns
-        self._answer(self._last_t_ns + elapsed * self.dt_ns, self.safe_pressure)
+        """The safe pressure, stamped as the newest sample answered: the plant takes it as a
+        new answer to that sample (interface, "What a plant must do")."""
+        self._last_safe_ns = time.monotonic_ns()
+        self._answer(self._last_t_ns, self.safe_pressure)
 
     def _check_watchdog(self) -> None:
         if not self._gate_open or self._last_valid_ns is None or self.mode == "done":

@@ -26,7 +26,19 @@ and
   state stamp would reach ``t_end = t0 + iterations T`` (t0, T from
   ``reference_trajectory``; no end until it is known);
 * ``lockstep.stall_warning`` (double s, default 5.0): warn once per stall when
-  the awaited command has not come for this many wall seconds.
+  the awaited command has not come for this many wall seconds.  When a new
+  ``pressure_command`` publisher appears during a stall (a controller restarted
+  after a crash), the awaited sample is published again, unchanged;
+* ``realtime.spin_window`` (double us, default 0): busy-wait this long before each
+  realtime tick instead of sleeping up to it (0: sleep; a spin starves the command
+  callback of the GIL, see docs/performance.md).
+
+Loop statistics (``sim_status`` and the log at close; preallocated, nothing
+allocated per sample): ``latency_p50_us``, ``latency_p99_us``, ``latency_max_us``
+(publishing a state to the callback of the command answering it),
+``tick_late_*_us`` and ``period_jitter_*_us`` (realtime: the tick after its
+deadline, ``|period - dt|``) and ``late_commands_in_window``, over the samples
+stamped at or after t0 once the reference is known (``stats_window``).
 
 Timing.  The plant steps exactly as the offline run
 (:func:`pm_ilc_controller.simulation.simulate`): ``PlantSimulator`` with
@@ -57,6 +69,7 @@ Start it alone::
 
 from __future__ import annotations
 
+import math
 import sys
 import threading
 import time
@@ -64,6 +77,7 @@ from array import array
 from collections import deque
 from typing import Any, Callable
 
+import numpy as np
 import rclpy
 from rclpy.clock import Clock, ClockType
 from rclpy.exceptions import InvalidParameterTypeException, InvalidParameterValueException
@@ -88,7 +102,92 @@ __all__ = ["PmSimNode", "main", "CLOCK_MODES"]
 CLOCK_MODES = ("lockstep", "realtime")
 _START_POLL_S = 0.02       # wall period of the start-up subscriber poll
 _STATUS_PERIOD_S = 1.0     # sim_status period (wall)
-_SPIN_WINDOW_NS = 200_000  # realtime: sleep until this long before a deadline, then spin
+_RESEND_AFTER_S = 1.0      # lockstep: a stall this long + a new controller -> resend the sample
+# realtime: the loop sleeps right up to each deadline (parameter realtime.spin_window =
+# 0): a thread spinning on sleep(0) keeps retaking the GIL, and the command callback
+# waiting for it then waits up to the 5 ms switch interval (docs/performance.md measures
+# a 200 us spin against none).  The loop thread's timer slack is set to 1 us instead.
+_TIMER_SLACK_NS = 1_000
+
+
+def _set_thread_timer_slack(ns: int) -> bool:
+    """prctl(PR_SET_TIMERSLACK) for the calling thread (Linux); False where unavailable."""
+    try:
+        import ctypes
+        libc = ctypes.CDLL(None, use_errno=True)
+        return libc.prctl(29, ctypes.c_ulong(ns), 0, 0, 0) == 0  # 29 = PR_SET_TIMERSLACK
+    except (OSError, AttributeError):
+        return False
+
+
+_NO_WINDOW = -(1 << 62)     # loop statistics from the first sample until t0 is known
+_SENT_RING = 4096           # send times kept for the state-to-command latency (samples)
+
+
+class DurationHistogram:
+    """Counts of durations (ns) in fixed bins, preallocated: no allocation per sample.
+
+    1 us bins up to 2 ms, then 100 us bins up to 102 ms; longer durations go
+    into the last bin, and the exact maximum is kept.  A percentile is the
+    upper edge of the bin holding it (it errs high by less than one bin).  A
+    summary scans at most the occupied bins once (a few tens of microseconds).
+    """
+
+    FINE_NS = 1_000
+    FINE_BINS = 2_000
+    COARSE_NS = 100_000
+    BINS = 3_000
+
+    __slots__ = ("counts", "count", "max_ns", "_top", "_zeros")
+
+    def __init__(self) -> None:
+        self.counts = array("q", bytes(8 * self.BINS))
+        self._zeros = array("q", bytes(8 * self.BINS))
+        self.count = 0
+        self.max_ns = 0
+        self._top = 0
+
+    def add(self, ns: int) -> None:
+        if ns < 2_000_000:
+            i = ns // 1_000 if ns > 0 else 0
+        else:
+            i = 2_000 + (ns - 2_000_000) // 100_000
+            if i >= 3_000:
+                i = 2_999
+        self.counts[i] += 1
+        self.count += 1
+        if i > self._top:
+            self._top = i
+        if ns > self.max_ns:
+            self.max_ns = ns
+
+    def reset(self) -> None:
+        self.counts[:] = self._zeros
+        self.count = 0
+        self.max_ns = 0
+        self._top = 0
+
+    def _upper_edge_ns(self, i: int) -> int:
+        if i < self.FINE_BINS:
+            return (i + 1) * self.FINE_NS
+        return self.FINE_BINS * self.FINE_NS + (i - self.FINE_BINS + 1) * self.COARSE_NS
+
+    def percentiles_ns(self, *fractions: float) -> list[int]:
+        """The durations below which each fraction of the samples lie (0 if empty)."""
+        if self.count == 0:
+            return [0 for _ in fractions]
+        cumulative = np.cumsum(np.frombuffer(self.counts, dtype=np.int64)[:self._top + 1])
+        out = []
+        for fraction in fractions:
+            rank = max(1, math.ceil(fraction * self.count))
+            i = int(np.searchsorted(cumulative, rank))
+            out.append(min(self._upper_edge_ns(i), self.max_ns))
+        return out
+
+    def summary_us(self) -> tuple[float, float, float]:
+        """(p50, p99, max) in microseconds."""
+        p50, p99 = self.percentiles_ns(0.5, 0.99)
+        return (p50 / 1e3, p99 / 1e3, self.max_ns / 1e3)
 
 
 class PmSimNode(Node):
@@ -119,6 +218,11 @@ class PmSimNode(Node):
             stall_warning = declare_extra(
                 self, "lockstep.stall_warning", 5.0,
                 "wall seconds without the awaited command before a warning (once per stall) [s]")
+            spin_us = declare_extra(
+                self, "realtime.spin_window", 0.0,
+                "realtime: busy-wait (sleep(0)) this long before each tick instead of sleeping "
+                "up to it; 0 = sleep (default; a spin starves the command callback of the GIL) "
+                "[us]")
         except (InvalidParameterTypeException, InvalidParameterValueException) as exc:
             raise ScenarioError(f"{SIM_NODE}: {exc}") from None
         if mode not in CLOCK_MODES:
@@ -170,6 +274,17 @@ class PmSimNode(Node):
         self._samples_before_first_command = 0
         self._missing_commands = 0
         self._tick_overruns = 0
+        # Loop statistics (preallocated): state-to-command latency (the state's publish to
+        # its command's callback, both in this process), tick lateness after the deadline
+        # and |tick period - dt| (realtime).  Counted for samples stamped at or after
+        # t0 (the learning iterations: the lead-in and the take-over excluded) once the
+        # reference is known, from the first sample until then.
+        self._stats_from_ns = _NO_WINDOW
+        self._sent_ns = array("q", bytes(8 * _SENT_RING))
+        self._latency = DurationHistogram()
+        self._tick_late = DurationHistogram()
+        self._period_jitter = DurationHistogram()
+        self._late_in_window = 0
         # realtime: written by the command callback only (one tuple assignment) ...
         self._latest: tuple[float, int] = (0.0, -1)     # (u kPa, answered sample index)
         self._arrivals: deque[int] = deque()            # accepted answer indices, in order
@@ -221,11 +336,16 @@ class PmSimNode(Node):
         self._start_timer = self.create_timer(_START_POLL_S, self._try_start, clock=wall)
         self._status_timer = self.create_timer(_STATUS_PERIOD_S, self._publish_status, clock=wall)
         self._stall_s = float(stall_warning)
+        if not 0.0 <= spin_us < 1e6 * dt_ns * 1e-9:
+            raise ScenarioError(f"{SIM_NODE}: realtime.spin_window = {spin_us!r} us must be in "
+                                f"[0, dt)")
+        self._spin_window_ns = int(round(spin_us * 1000.0))
         self._stall_k = -2
         self._stall_since = time.monotonic()
         self._stall_warned = False
+        self._command_publishers_seen = 0
         if not self._realtime:
-            self._stall_timer = self.create_timer(max(0.01, self._stall_s / 5.0),
+            self._stall_timer = self.create_timer(min(0.1, self._stall_s / 5.0),
                                                   self._check_stall, clock=wall)
 
         self.get_logger().info(
@@ -269,7 +389,10 @@ class PmSimNode(Node):
         for stamp in self._stamps:
             stamp.sec = sec
             stamp.nanosec = nanosec
-        if self._publish_clock is not None:
+        # /clock and pressure are published only when matched: a volatile topic's sample
+        # reaches no one while no reader is matched, so skipping it then changes nothing
+        # seen, and saves its conversion and write (the counts are one cheap C call).
+        if self._publish_clock is not None and self._clock_pub.get_subscription_count():
             self._publish_clock(self._clock_msg)
         n1, n2 = self._noise()
         sim = self._sim
@@ -278,7 +401,9 @@ class PmSimNode(Node):
         self._pressure_msg.fluid_pressure = self._held_pa
         self._k = k            # before the state goes out: its answer may come at once
         self._await_ns = t
-        self._publish_pressure(self._pressure_msg)
+        if self._pressure_pub.get_subscription_count():
+            self._publish_pressure(self._pressure_msg)
+        self._sent_ns[k % _SENT_RING] = time.monotonic_ns()
         self._publish_state(self._state_msg)
 
     def _at_end(self, k: int) -> bool:
@@ -294,6 +419,8 @@ class PmSimNode(Node):
         if stamp_ns(msg.header.stamp) != self._await_ns:
             self._stale_commands += 1
             return
+        if self._await_ns >= self._stats_from_ns:
+            self._latency.add(time.monotonic_ns() - self._sent_ns[self._k % _SENT_RING])
         u = self._valve(msg.fluid_pressure)
         self._held_pa = command_to_pressure(u, self._p0_kpa)
         self._sim.step(u)
@@ -304,8 +431,24 @@ class PmSimNode(Node):
         self._publish_sample(k)
 
     def _check_stall(self) -> None:
-        """Warn once per stall when the awaited command does not come (wall timer)."""
+        """Warn once per stall when the awaited command does not come (wall timer); resend
+        the awaited sample when a new controller appears during a stall (a restart after a
+        crash: the sample went out before it subscribed)."""
         now = time.monotonic()
+        publishers = self._command_sub.get_publisher_count()
+        # A restart takes seconds; a stall of 1 s past sample 0 with a new publisher is
+        # one, not discovery finishing late (two hosts) -- a resend there would record a
+        # sample twice.
+        if (publishers > self._command_publishers_seen and self._started and not self._complete
+                and self._k > 0 and self._k == self._stall_k
+                and now - self._stall_since >= _RESEND_AFTER_S):
+            self.get_logger().info(f"a new {PRESSURE_COMMAND.name} publisher during a stall: "
+                                   f"resending sample {self._k} (stamp {self._await_ns} ns)")
+            if self._publish_clock is not None:
+                self._publish_clock(self._clock_msg)
+            self._publish_pressure(self._pressure_msg)
+            self._publish_state(self._state_msg)
+        self._command_publishers_seen = publishers
         if self._k != self._stall_k:
             self._stall_k = self._k
             self._stall_since = now
@@ -327,12 +470,22 @@ class PmSimNode(Node):
     # --- realtime --------------------------------------------------------------------
 
     def _on_command_realtime(self, msg: Any) -> None:
-        """Store the newest command as ``(u, sample index)``; older or off-grid: stale."""
+        """Store the newest command as ``(u, sample index)``; older or off-grid: stale.
+
+        A command for the sample answered last replaces that answer (the controller's
+        watchdog and faults re-command the safe pressure so); it is no new arrival."""
         self._commands_received += 1
-        j, rem = divmod(stamp_ns(msg.header.stamp) - self._epoch_ns, self._dt_ns)
-        if rem or not self._latest[1] < j <= self._k:
+        stamp = stamp_ns(msg.header.stamp)
+        j, rem = divmod(stamp - self._epoch_ns, self._dt_ns)
+        latest = self._latest[1]
+        if rem or not latest <= j <= self._k:
             self._stale_commands += 1
             return
+        if j == latest:
+            self._latest = (self._valve(msg.fluid_pressure), j)
+            return
+        if stamp >= self._stats_from_ns and self._k - j < _SENT_RING:
+            self._latency.add(time.monotonic_ns() - self._sent_ns[j % _SENT_RING])
         self._latest = (self._valve(msg.fluid_pressure), j)
         self._arrivals.append(j)
 
@@ -363,7 +516,12 @@ class PmSimNode(Node):
         sim_step = self._sim.step
         sim_hold = self._sim.hold
         p0_kpa = self._p0_kpa
-        window = _SPIN_WINDOW_NS
+        window = self._spin_window_ns
+        _set_thread_timer_slack(_TIMER_SLACK_NS)
+        add_late = self._tick_late.add
+        add_jitter = self._period_jitter.add
+        epoch = self._epoch_ns
+        previous_tick = 0
         k = 0
         while not stop.is_set():
             deadline = start_ns + k * dt
@@ -371,13 +529,22 @@ class PmSimNode(Node):
             if remaining > window:
                 sleep((remaining - window) * 1e-9)
             while monotonic_ns() < deadline:
-                sleep(0)          # releases the GIL while spinning
-            if monotonic_ns() - deadline > dt:
+                sleep(0)          # (only with a spin window) releases the GIL while spinning
+            tick = monotonic_ns()
+            if tick - deadline > dt:
                 self._tick_overruns += 1
+            in_window = epoch + (k - 1) * dt >= self._stats_from_ns
+            if in_window:
+                add_late(tick - deadline)
+                if k > 0:
+                    add_jitter(abs(tick - previous_tick - dt))
+            previous_tick = tick
             if k > 0:
                 u, j = self._latest
                 if j != k - 1:
                     self._late_commands += 1
+                    if in_window:
+                        self._late_in_window += 1
                 if self._arrivals:
                     self._account_arrivals()
                 if j >= 0:
@@ -413,7 +580,8 @@ class PmSimNode(Node):
         self.get_logger().info(
             f"trial complete after {k} samples (last stamp {self._epoch_ns + (k - 1) * self._dt_ns}"
             f" ns, t_end {self._t_end_ns} ns); late {self._late_commands}, missing "
-            f"{self._missing_commands}, stale {self._stale_commands}")
+            f"{self._missing_commands}, stale {self._stale_commands}; "
+            + ", ".join(f"{key} {value}" for key, value in self._loop_statistics()))
         self._publish_status()
 
     def _on_reference_trajectory(self, msg: Any) -> None:
@@ -428,6 +596,11 @@ class PmSimNode(Node):
                 f"ignoring {REFERENCE_TRAJECTORY.name}: its sample period {dt_ns} ns differs "
                 f"from this plant's {self._dt_ns} ns")
             return
+        if self._stats_from_ns != t0_ns:
+            self._stats_from_ns = t0_ns
+            self._late_in_window = 0
+            for histogram in (self._latency, self._tick_late, self._period_jitter):
+                histogram.reset()
         if self._iterations > 0:
             self._t_end_ns = t0_ns + self._iterations * reference.samples * dt_ns
             self.get_logger().info(
@@ -455,11 +628,29 @@ class PmSimNode(Node):
                   ("trial_complete", "true" if self._complete else "false"),
                   ("tick_overruns", self._tick_overruns),
                   ("samples_before_first_command", self._samples_before_first_command))
+        values += self._loop_statistics()
         status.values = [KeyValue(key=key, value=str(value)) for key, value in values]
         array_msg = DiagnosticArray()
         array_msg.header.stamp = self._wall_stamp()
         array_msg.status = [status]
         return array_msg
+
+    def _loop_statistics(self) -> tuple[tuple[str, Any], ...]:
+        """sim_status values of the loop statistics (microseconds; see ``__init__``)."""
+        p50, p99, peak = self._latency.summary_us()
+        values: tuple[tuple[str, Any], ...] = (
+            ("stats_window", "from t0" if self._stats_from_ns != _NO_WINDOW else "from start"),
+            ("latency_samples", self._latency.count), ("latency_p50_us", f"{p50:.0f}"),
+            ("latency_p99_us", f"{p99:.0f}"), ("latency_max_us", f"{peak:.0f}"))
+        if self._realtime:
+            l50, l99, lmax = self._tick_late.summary_us()
+            _j50, j99, jmax = self._period_jitter.summary_us()
+            values += (("tick_late_p50_us", f"{l50:.0f}"), ("tick_late_p99_us", f"{l99:.0f}"),
+                       ("tick_late_max_us", f"{lmax:.0f}"),
+                       ("period_jitter_p99_us", f"{j99:.0f}"),
+                       ("period_jitter_max_us", f"{jmax:.0f}"),
+                       ("late_commands_in_window", self._late_in_window))
+        return values
 
     def _wall_stamp(self) -> Any:
         stamp = Time()
@@ -480,6 +671,10 @@ class PmSimNode(Node):
             self._thread = None
         if not self._complete:
             self._count_trailing_missing()
+        if self._started:
+            print(f"[pm_sim] loop statistics at close: "
+                  + ", ".join(f"{key} {value}" for key, value in self._loop_statistics()),
+                  file=sys.stderr, flush=True)
         if rclpy.ok(context=self.context):
             try:
                 self._publish_status()
