@@ -33,6 +33,7 @@ setup(
             'pm_bringup = pm_ilc_controller.bringup:main',
             'pm_ilc_analyze = pm_ilc_controller.analyze_cli:main',
             'pm_ilc_compare = pm_ilc_controller.compare_cli:main',
+            'pm_ilc_sweep = pm_ilc_controller.sweep_cli:main',
             'pm_replay = pm_ilc_controller.replay_node:main',
             'pm_ilc_ctl = pm_ilc_controller.ctl_cli:main',
         ],

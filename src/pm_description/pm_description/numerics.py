@@ -47,7 +47,20 @@ def _scalar_all_finite(*values: float) -> bool:
 
 
 def _array_all_finite(*values: Any) -> bool:
-    return all(bool(np.all(np.isfinite(v))) for v in values)
+    isfinite = math.isfinite
+    for v in values:
+        if isinstance(v, float):  # a reference sample is a float even in a batch
+            if not isfinite(v):
+                return False
+        elif not np.isfinite(v).all():
+            return False
+    return True
+
+
+def _array_clip(x: Any, lo: Any, hi: Any) -> Any:
+    """``np.clip`` as ``minimum(maximum(x, lo), hi)``: the same values (NaN propagates,
+    ``hi`` wins where ``lo > hi``), without np.clip's per-call overhead."""
+    return np.minimum(np.maximum(x, lo), hi)
 
 
 class Ops:
@@ -87,7 +100,7 @@ SCALAR = Ops(
 
 ARRAY = Ops(
     "array", sin=np.sin, cos=np.cos, tanh=np.tanh, sqrt=np.sqrt,
-    abs=np.abs, sign=np.sign, clip=np.clip, where=np.where,
+    abs=np.abs, sign=np.sign, clip=_array_clip, where=np.where,
     minimum=np.minimum, maximum=np.maximum, all_finite=_array_all_finite,
 )
 

@@ -49,6 +49,7 @@ __all__ = [
     "NormalizedCoefficients",
     "Friction",
     "SensorNoise",
+    "Dynamics",
     "Plant",
     "BenchmarkPlant",
     "PhysicalPlant",
@@ -238,6 +239,10 @@ class SensorNoise:
         return draw_batch
 
 
+#: dx2/dt as a function of (t, x1, x2, u) on fixed branches (:meth:`Plant.dynamics`).
+Dynamics = Callable[[Any, Any, Any, Any], Any]
+
+
 class Plant(Protocol):
     """A plant in the normalized coordinates of (2)/(3): x1 (m), x2 (m/s), u (kPa)."""
 
@@ -247,6 +252,11 @@ class Plant(Protocol):
     def accelerations(self, t: Any, x1: Any, x2: Any, u: Any, inflating: Any,
                       high_pressure: Any, ops: Ops) -> Any:
         """dx2/dt of (3) under command u held on the given branches."""
+
+    def dynamics(self, inflating: Any, high_pressure: Any, ops: Ops) -> Dynamics:
+        """``f(t, x1, x2, u)`` = dx2/dt of (3) on the given branches, with everything
+        that depends on the branches only selected once (on floats, once per plant).
+        ``accelerations`` is ``dynamics(inflating, high_pressure, ops)(t, x1, x2, u)``."""
 
     def is_high_pressure(self, u: Any, ops: Ops) -> Any:
         """True where the held command puts P above the K switch pressure."""
@@ -268,17 +278,23 @@ class BenchmarkPlant:
     friction: Friction = field(default_factory=Friction)
     name: str = "benchmark"
 
+    def _branch_coefficients(self, inflating: Any, high_pressure: Any,
+                             ops: Ops) -> tuple[Any, Any, Any, Any]:
+        """(mean, amplitude) of B and of K on the given inflation and pressure branches."""
+        p = self.params
+        where = ops.where
+        return (where(inflating, p.damping_inflation_mean, p.damping_deflation_mean),
+                where(inflating, p.damping_inflation_amplitude, p.damping_deflation_amplitude),
+                where(high_pressure, p.stiffness_high_pressure_mean,
+                      p.stiffness_low_pressure_mean),
+                where(high_pressure, p.stiffness_high_pressure_amplitude,
+                      p.stiffness_low_pressure_amplitude))
+
     def coefficients(self, t: Any, inflating: Any, high_pressure: Any, ops: Ops) -> tuple[Any, Any]:
         """(B(t), K(t)) of Fig. 2 on the given inflation and pressure branches."""
-        p = self.params
-        s = ops.sin(2.0 * math.pi * p.variation_frequency * t)
-        damping = ops.where(inflating,
-                            p.damping_inflation_mean + p.damping_inflation_amplitude * s,
-                            p.damping_deflation_mean + p.damping_deflation_amplitude * s)
-        stiffness = ops.where(high_pressure,
-                              p.stiffness_high_pressure_mean + p.stiffness_high_pressure_amplitude * s,
-                              p.stiffness_low_pressure_mean + p.stiffness_low_pressure_amplitude * s)
-        return damping, stiffness
+        b_mean, b_amp, k_mean, k_amp = self._branch_coefficients(inflating, high_pressure, ops)
+        s = ops.sin(2.0 * math.pi * self.params.variation_frequency * t)
+        return b_mean + b_amp * s, k_mean + k_amp * s
 
     def is_high_pressure(self, u: Any, ops: Ops) -> Any:
         # Compared in absolute pressure: 338.536 + (-8.536) is exactly 330.0, while
@@ -292,12 +308,41 @@ class BenchmarkPlant:
 
     def accelerations(self, t: Any, x1: Any, x2: Any, u: Any, inflating: Any,
                       high_pressure: Any, ops: Ops) -> Any:
+        return self.dynamics(inflating, high_pressure, ops)(t, x1, x2, u)
+
+    def dynamics(self, inflating: Any, high_pressure: Any, ops: Ops) -> Dynamics:
+        """See :meth:`Plant.dynamics`: ``-K(t) x1 - B(t) x2 + (a x2 + b x1 + c) u [+ d]``."""
+        if ops is SCALAR:
+            return _cached_branches(self, ops)[inflating, high_pressure]
+        return self._branch_dynamics(inflating, high_pressure, ops)
+
+    def _branch_dynamics(self, inflating: Any, high_pressure: Any, ops: Ops) -> Dynamics:
         p = self.params
-        damping, stiffness = self.coefficients(t, inflating, high_pressure, ops)
-        accel = -stiffness * x1 - damping * x2 + (p.a * x2 + p.b * x1 + p.c) * u
-        if self.friction.enabled:
-            accel = accel + _friction_acceleration(self.friction, x2, ops)
-        return accel
+        b_mean, b_amp, k_mean, k_amp = self._branch_coefficients(inflating, high_pressure, ops)
+        omega = 2.0 * math.pi * p.variation_frequency
+        a, b, c = p.a, p.b, p.c
+        sin = ops.sin
+        friction = self.friction if self.friction.enabled else None
+
+        def f(t: Any, x1: Any, x2: Any, u: Any) -> Any:
+            s = sin(omega * t)
+            accel = -(k_mean + k_amp * s) * x1 - (b_mean + b_amp * s) * x2 + (a * x2 + b * x1 + c) * u
+            if friction is not None:
+                accel = accel + _friction_acceleration(friction, x2, ops)
+            return accel
+        return f
+
+
+def _cached_branches(plant: Any, ops: Ops) -> dict[tuple[bool, bool], Dynamics]:
+    """The plant's four float-backend branch functions, built once (a cache on the frozen
+    instance, not a field: ``replace`` and ``==`` ignore it)."""
+    try:
+        return plant.__dict__["_scalar_dynamics"]
+    except KeyError:
+        table = {(i, h): plant._branch_dynamics(i, h, ops)
+                 for i in (True, False) for h in (True, False)}
+        object.__setattr__(plant, "_scalar_dynamics", table)
+        return table
 
 
 @dataclass(frozen=True)
@@ -322,20 +367,36 @@ class PhysicalPlant:
 
     def accelerations(self, t: Any, x1: Any, x2: Any, u: Any, inflating: Any,
                       high_pressure: Any, ops: Ops) -> Any:
+        return self.dynamics(inflating, high_pressure, ops)(t, x1, x2, u)
+
+    def dynamics(self, inflating: Any, high_pressure: Any, ops: Ops) -> Dynamics:
+        """See :meth:`Plant.dynamics`: (1) with B, K, F at the held pressure, in x = x_s - x0."""
+        if ops is SCALAR:
+            return _cached_branches(self, ops)[inflating, high_pressure]
+        return self._branch_dynamics(inflating, high_pressure, ops)
+
+    def _branch_dynamics(self, inflating: Any, high_pressure: Any, ops: Ops) -> Dynamics:
         p = self.params
-        pressure = p.nominal_pressure + u * PA_PER_KPA
-        damping = ops.where(inflating,
-                            p.damping_inflation_slope * pressure + p.damping_inflation_offset,
-                            p.damping_deflation_slope * pressure + p.damping_deflation_offset)
-        stiffness = ops.where(high_pressure,
-                              p.stiffness_high_slope * pressure + p.stiffness_high_offset,
-                              p.stiffness_low_slope * pressure + p.stiffness_low_offset)
-        contraction = x1 + self.x0
-        force = p.force_slope * pressure + p.force_offset
-        accel = (force - p.load_weight - damping * x2 - stiffness * contraction) / p.mass
-        if self.friction.enabled:
-            accel = accel + _friction_acceleration(self.friction, x2, ops)
-        return accel
+        where = ops.where
+        b1 = where(inflating, p.damping_inflation_slope, p.damping_deflation_slope)
+        b0 = where(inflating, p.damping_inflation_offset, p.damping_deflation_offset)
+        k1 = where(high_pressure, p.stiffness_high_slope, p.stiffness_low_slope)
+        k0 = where(high_pressure, p.stiffness_high_offset, p.stiffness_low_offset)
+        p0, f1, f0 = p.nominal_pressure, p.force_slope, p.force_offset
+        x0 = self.x0
+        load, mass = p.load_weight, p.mass
+        friction = self.friction if self.friction.enabled else None
+
+        def f(t: Any, x1: Any, x2: Any, u: Any) -> Any:
+            pressure = p0 + u * PA_PER_KPA
+            damping = b1 * pressure + b0
+            stiffness = k1 * pressure + k0
+            force = f1 * pressure + f0
+            accel = (force - load - damping * x2 - stiffness * (x1 + x0)) / mass
+            if friction is not None:
+                accel = accel + _friction_acceleration(friction, x2, ops)
+            return accel
+        return f
 
 
 class PlantSimulator:
@@ -375,35 +436,51 @@ class PlantSimulator:
         self.t = float(t0)
         self.steps_taken = 0
         self._t0 = float(t0)
+        self._batch = batch
+        self._h = self.dt / self.substeps
+        self._half = 0.5 * self._h
+        self._sixth = self._h / 6.0
+        self._dynamics = plant.dynamics
+        self._is_high = plant.is_high_pressure
 
     def step(self, u: Any) -> None:
         """Advance one sample period holding command ``u`` (kPa)."""
         ops = self._ops
-        self.inflating = ops.where(u > self.previous_command, True,
-                                   ops.where(u < self.previous_command, False, self.inflating))
+        if self._batch:
+            self.inflating = ops.where(u > self.previous_command, True,
+                                       ops.where(u < self.previous_command, False,
+                                                 self.inflating))
+        elif u > self.previous_command:
+            self.inflating = True
+        elif u < self.previous_command:
+            self.inflating = False
         self.previous_command = u
-        high = self.plant.is_high_pressure(u, ops)
-        inflating = self.inflating
-        accel = self.plant.accelerations
-        h = self.dt / self.substeps
+        # The branches are fixed over the sample: the plant selects what depends on them
+        # once (dynamics), the RK4 stages evaluate only what varies with t, x and u.
+        f = self._dynamics(self.inflating, self._is_high(u, ops), ops)
+        h = self._h
+        half = self._half
+        sixth = self._sixth
         x1, x2 = self.x1, self.x2
         t = self.t
         for _ in range(self.substeps):
-            a1 = accel(t, x1, x2, u, inflating, high, ops)
-            y2 = x2 + 0.5 * h * a1
-            a2 = accel(t + 0.5 * h, x1 + 0.5 * h * x2, y2, u, inflating, high, ops)
-            z2 = x2 + 0.5 * h * a2
-            a3 = accel(t + 0.5 * h, x1 + 0.5 * h * y2, z2, u, inflating, high, ops)
+            a1 = f(t, x1, x2, u)
+            y2 = x2 + half * a1
+            mid = t + half
+            a2 = f(mid, x1 + half * x2, y2, u)
+            z2 = x2 + half * a2
+            a3 = f(mid, x1 + half * y2, z2, u)
             w2 = x2 + h * a3
-            a4 = accel(t + h, x1 + h * z2, w2, u, inflating, high, ops)
-            x1 = x1 + (h / 6.0) * (x2 + 2.0 * y2 + 2.0 * z2 + w2)
-            x2 = x2 + (h / 6.0) * (a1 + 2.0 * a2 + 2.0 * a3 + a4)
+            a4 = f(t + h, x1 + h * z2, w2, u)
+            x1 = x1 + sixth * (x2 + 2.0 * y2 + 2.0 * z2 + w2)
+            x2 = x2 + sixth * (a1 + 2.0 * a2 + 2.0 * a3 + a4)
             t = t + h
         self.x1, self.x2 = x1, x2
-        self.steps_taken += 1
+        steps = self.steps_taken + 1
+        self.steps_taken = steps
         # Time from the step count, not by accumulation, so that sample k is
         # always at t0 + k dt exactly as the controller and reference see it.
-        self.t = self._t0 + self.steps_taken * self.dt
+        self.t = self._t0 + steps * self.dt
 
     def hold(self) -> None:
         """Advance one sample period with the state held where it is.

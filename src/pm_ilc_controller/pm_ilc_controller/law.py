@@ -65,6 +65,7 @@ __all__ = ["BlfIlcLaw", "IterativeLaw", "LawSample", "check_preconditions", "sug
            "desired_input", "desired_input_profile"]
 
 HALF_PI = 0.5 * math.pi
+PI = math.pi
 
 
 def tangent_blf(gamma: Any, kb: Any) -> Any:
@@ -148,7 +149,8 @@ def barrier_terms(ops: Ops, e1: Any, e2: Any, x2: Any, x2r: Any, x2r_dot: Any, k
     """
     cos, where = ops.cos, ops.where
     # Barrier on e1: phi1 = pi e1^2 / (2 kb1^2), clamped (module docstring).
-    r1_sq = (e1 / kb1) * (e1 / kb1)
+    ratio1 = e1 / kb1
+    r1_sq = ratio1 * ratio1
     inside1 = r1_sq < clamp_sq
     r1c_sq = where(inside1, r1_sq, clamp_sq)
     phi1 = HALF_PI * r1c_sq
@@ -156,10 +158,10 @@ def barrier_terms(ops: Ops, e1: Any, e2: Any, x2: Any, x2r: Any, x2r_dot: Any, k
     c1 = c1 * c1
     sigma = x2r - c1 * k1 * e1
     # Where clamped, cos^2(phi1) is held constant, so its derivative term is 0.
-    sigma_dot = x2r_dot - k1 * e2 * (c1 - where(inside1, math.pi * r1c_sq * ops.sin(2.0 * phi1),
-                                                 0.0))
+    sigma_dot = x2r_dot - k1 * e2 * (c1 - where(inside1, PI * r1c_sq * ops.sin(2.0 * phi1), 0.0))
     gamma2 = x2 - sigma
-    r2_sq = (gamma2 / kb2) * (gamma2 / kb2)
+    ratio2 = gamma2 / kb2
+    r2_sq = ratio2 * ratio2
     inside2 = r2_sq < clamp_sq
     r2c_sq = where(inside2, r2_sq, clamp_sq)
     c2 = cos(HALF_PI * r2c_sq)
@@ -408,6 +410,10 @@ class BlfIlcLaw(IterativeLaw):
         self._clamp_sq = self._clamp * self._clamp
         self._layer = s.switching == "boundary_layer"
         self._delta = conv(s.boundary_layer_width)
+        # Everything _evaluate reads, in one tuple (unpacked once per sample).
+        self._constants = (self._k1, self._kb1, self._kb2, self._clamp_sq, self._u_bar,
+                           self._th_bar_1, self._th_bar_2, self._alpha, self._beta, self._k2,
+                           self._g_min, self._layer, self._delta)
 
     # -- the law ----------------------------------------------------------
     def _step(self, k: int, x1: Any, x2: Any, x1r: Any, x2r: Any, x2r_dot: Any) -> LawSample:
@@ -447,30 +453,34 @@ class BlfIlcLaw(IterativeLaw):
     def _evaluate(self, x1: Any, x2: Any, x1r: Any, x2r: Any, x2r_dot: Any,
                   u_prev: Any, th1_prev: Any, th2_prev: Any, p: Any, q: Any) -> LawSample:
         ops = self._ops
-        require_finite(ops, x1, x2, x1r, x2r, x2r_dot)
+        if not ops.all_finite(x1, x2, x1r, x2r, x2r_dot):
+            require_finite(ops, x1, x2, x1r, x2r, x2r_dot)  # raises, naming the values
+        (k1, kb1, kb2, clamp_sq, u_bar, th_bar_1, th_bar_2, alpha, beta, k2, g_min, layer,
+         delta) = self._constants
         absolute = ops.abs
+        clip = ops.clip
         e1 = x1 - x1r
         e2 = x2 - x2r
         sigma, sigma_dot, gamma2, c1, c2, inside1, inside2 = barrier_terms(
-            ops, e1, e2, x2, x2r, x2r_dot, self._k1, self._kb1, self._kb2, self._clamp_sq)
+            ops, e1, e2, x2, x2r, x2r_dot, k1, kb1, kb2, clamp_sq)
         gain = gamma2 / c2  # gamma2 / cos^2(phi2), the learning direction of (5)-(6)
 
         # Learning laws (5) and (6), with projection.
-        u_ilc = ops.clip(u_prev, -self._u_bar, self._u_bar) - p * gain
-        th1 = ops.clip(th1_prev, -self._th_bar_1, self._th_bar_1) + q * gain * e1
-        th2 = ops.clip(th2_prev, -self._th_bar_2, self._th_bar_2) + q * gain * e2
+        u_ilc = clip(u_prev, -u_bar, u_bar) - p * gain
+        th1 = clip(th1_prev, -th_bar_1, th_bar_1) + q * gain * e1
+        th2 = clip(th2_prev, -th_bar_2, th_bar_2) + q * gain * e2
 
         # Robust part (4).
-        if self._layer:
-            s = ops.clip(gamma2 / self._delta, -1.0, 1.0)
+        if layer:
+            s = clip(gamma2 / delta, -1.0, 1.0)
         else:
             s = ops.sign(gamma2)
         norm_e = ops.sqrt(e1 * e1 + e2 * e2)
-        magnitude = ((self._alpha * absolute(u_ilc) + self._beta) * norm_e
+        magnitude = ((alpha * absolute(u_ilc) + beta) * norm_e
                      + absolute(th1 * e1 + th2 * e2)
                      + absolute(x2r_dot - sigma_dot)
                      + absolute(e1) * c2 / c1)
-        u_r = -(s * magnitude + self._k2 * gamma2 * c2) / self._g_min
+        u_r = -(s * magnitude + k2 * gamma2 * c2) / g_min
 
         out = self.sample
         out.u = u_ilc + u_r
@@ -483,7 +493,7 @@ class BlfIlcLaw(IterativeLaw):
         out.gamma2 = gamma2
         out.theta_hat_1 = th1
         out.theta_hat_2 = th2
-        report_barriers(out, ops, e1, gamma2, self._kb1, self._kb2, inside1, inside2)
+        report_barriers(out, ops, e1, gamma2, kb1, kb2, inside1, inside2)
         return out
 
 

@@ -13,6 +13,7 @@ from __future__ import annotations
 
 import time
 from dataclasses import dataclass, field
+from operator import attrgetter
 from typing import Any, Callable
 
 import numpy as np
@@ -64,12 +65,16 @@ def simulate(scenario: Scenario, iterations: int, settings: ControllerSettings |
              batch_shape: tuple[int, ...] = (),
              progress: Callable[[int, dict[str, np.ndarray]], None] | None = None,
              initial_buffers: LearningBuffers | None = None,
-             check: bool = True) -> TrialRecord:
+             check: bool = True, keep_signals: bool = True) -> TrialRecord:
     """Run ``iterations`` learning iterations of ``scenario`` offline.
 
     ``settings`` overrides the scenario's controller settings (arrays of shape
     ``batch_shape`` run a batch of parameter sets at once).  ``progress`` is
     called after each iteration with its index (1-based) and its signals.
+    ``keep_signals=False`` keeps only the last iteration's signals (the record's
+    ``signals[name]`` then has one row; ``progress`` still sees every iteration):
+    a large sweep needs ``N x sets`` values per signal instead of
+    ``iterations x N x sets``.
     """
     if int(iterations) != iterations or iterations < 1:
         raise ValueError(f"iterations = {iterations!r} must be a whole number >= 1")
@@ -94,34 +99,47 @@ def simulate(scenario: Scenario, iterations: int, settings: ControllerSettings |
     # range, back in kPa -- bit for bit what the simulator node applies.
     valve = scenario.valve()
     valve_ops = SCALAR if batch_shape == () else ARRAY
-
-    def through_valve(u: Any) -> Any:
-        return valve.command_through_valve(u, valve_ops)
+    through_valve = valve.command_through_valve
+    law_signals = tuple(name for name in RECORDED_SIGNALS
+                        if name not in ("x1", "x2", "x1r", "x2r"))
+    read_sample = attrgetter(*law_signals)  # one C call: the LawSample fields, as a tuple
     started = time.perf_counter()
 
     def run_phase(x1r: np.ndarray, x2r: np.ndarray, x2r_dot: np.ndarray, learning: bool,
                   store: dict[str, np.ndarray], row: int) -> None:
-        step = law.step if learning else None
+        step = law.step
         align = law.alignment_step
+        sim_step = sim.step
         x1r_l, x2r_l, acc_l = x1r.tolist(), x2r.tolist(), x2r_dot.tolist()
-        cols = [(store[name], name) for name in RECORDED_SIGNALS
-                if name not in ("x1", "x2", "x1r", "x2r")]
-        sx1, sx2, sx1r, sx2r = store["x1"], store["x2"], store["x1r"], store["x2r"]
+        # Samples are collected as tuples and written into the arrays once per phase
+        # (the same values; a per-sample array store per signal cost more than the law).
+        states: list[tuple[Any, Any]] = []
+        outputs: list[tuple[Any, ...]] = []
+        keep_state = states.append
+        keep_output = outputs.append
         for k in range(len(x1r_l)):
+            x1 = sim.x1
+            x2 = sim.x2
             n1, n2 = noise()
-            y1 = sim.x1 + n1
-            y2 = sim.x2 + n2
-            if step is not None:
-                out = step(k, y1, y2, x1r_l[k], x2r_l[k], acc_l[k])
+            if learning:
+                out = step(k, x1 + n1, x2 + n2, x1r_l[k], x2r_l[k], acc_l[k])
             else:
-                out = align(y1, y2, x1r_l[k], x2r_l[k], acc_l[k])
-            sx1[row, k] = sim.x1
-            sx2[row, k] = sim.x2
-            sx1r[row, k] = x1r_l[k]
-            sx2r[row, k] = x2r_l[k]
-            for arr, name in cols:
-                arr[row, k] = getattr(out, name)
-            sim.step(through_valve(out.u))
+                out = align(x1 + n1, x2 + n2, x1r_l[k], x2r_l[k], acc_l[k])
+            keep_state((x1, x2))
+            keep_output(read_sample(out))
+            sim_step(through_valve(out.u, valve_ops))
+        def put(name: str, column: Any) -> None:
+            target = store[name]
+            values = np.asarray(column)  # (N,) or (N,) + batch_shape
+            target[row] = values.reshape(values.shape + (1,) * (target.ndim - 1 - values.ndim))
+
+        x1_column, x2_column = zip(*states) if states else ((), ())
+        put("x1", x1_column)
+        put("x2", x2_column)
+        put("x1r", x1r)
+        put("x2r", x2r)
+        for name, column in zip(law_signals, zip(*outputs)):
+            put(name, column)
 
     lead_store: dict[str, np.ndarray] = {}
     if lead is not None:
@@ -131,15 +149,17 @@ def simulate(scenario: Scenario, iterations: int, settings: ControllerSettings |
         run_phase(lead.x1, lead.x2, lead.x2_dot, False, lead_store, 0)
         lead_store = {k: v[0] for k, v in lead_store.items()}
 
-    signals = {name: np.zeros((iterations, n) + batch_shape,
+    rows = iterations if keep_signals else 1
+    signals = {name: np.zeros((rows, n) + batch_shape,
                               dtype=bool if name in _BOOLEAN_SIGNALS else float)
                for name in RECORDED_SIGNALS}
     for i in range(iterations):
+        row = i if keep_signals else 0
         law.start_iteration()
-        run_phase(reference.x1, reference.x2, reference.x2_dot, True, signals, i)
+        run_phase(reference.x1, reference.x2, reference.x2_dot, True, signals, row)
         law.finish_iteration()
         if progress is not None:
-            progress(i + 1, {name: arr[i] for name, arr in signals.items()})
+            progress(i + 1, {name: arr[row] for name, arr in signals.items()})
     wall = time.perf_counter() - started
     buffers = law.finished.with_scenario(scenario.to_yaml())
     return TrialRecord(scenario, settings, reference, signals, lead_store, buffers, wall)
