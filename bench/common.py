@@ -185,6 +185,14 @@ class TrialResult:
 
     @property
     def samples_per_second(self) -> float:
+        """The plant's own figure when it gives one (a lockstep pm_sim: its send times from
+        iteration 2 on), else from the arrival times of the iteration summaries here --
+        which bunch up when this process is slow to discover a fast trial (a 10-iteration
+        run read 3956 samples/s that way; the plant and the recorder's receive times
+        both said ~2000)."""
+        plant = self.status_float("loop_samples_per_s")
+        if plant == plant:
+            return plant
         if not self.span_s == self.span_s or self.span_s <= 0:
             return float("nan")
         return self.samples_in_span / self.span_s

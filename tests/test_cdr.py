@@ -167,3 +167,18 @@ def test_read_stamp():
 
     assert read_stamp(serialize_message(joint_state(12_000_000_345, 0.0, 0.0))) == 12_000_000_345
     assert read_stamp(b"\x00\x00" + bytes(20)) is None
+
+
+@pytest.mark.parametrize("frame_id", ["", "pm_muscle_link", "abc", "abcdefg"])
+def test_read_fluid_pressure_equals_rclpy(frame_id):
+    from pm_description.cdr import read_fluid_pressure
+
+    msg = FluidPressure()
+    msg.header.frame_id = frame_id
+    msg.header.stamp.sec, msg.header.stamp.nanosec = 1_797_000_000, 999_999_999
+    for pressure in (0.0, 338536.0, -1.0e-300, math.inf):
+        msg.fluid_pressure = pressure
+        msg.variance = 7.0
+        assert read_fluid_pressure(serialize_message(msg)) == \
+            (1_797_000_000_999_999_999, pressure)
+    assert read_fluid_pressure(serialize_message(msg)[:14]) is None

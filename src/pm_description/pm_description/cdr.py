@@ -18,7 +18,7 @@ from __future__ import annotations
 import struct
 from typing import Sequence
 
-__all__ = ["CdrTemplate", "read_joint_state", "read_stamp", "joint_names_bytes", "find_double",
+__all__ = ["CdrTemplate", "read_joint_state", "read_fluid_pressure", "read_stamp", "joint_names_bytes", "find_double",
            "find_time"]
 
 _ORIGIN = 4                       # CDR alignment is relative to the end of the encapsulation
@@ -147,3 +147,17 @@ def read_joint_state(data: bytes, names: bytes) -> tuple[int, float, float] | No
     except struct.error:
         return None
     return sec * 1_000_000_000 + nanosec, x1, x2
+
+
+def read_fluid_pressure(data: bytes) -> tuple[int, float] | None:
+    """``(stamp_ns, fluid_pressure)`` of a little-endian sensor_msgs/FluidPressure, or None
+    (then decode with rclpy)."""
+    try:
+        if data[:2] != _LITTLE_ENDIAN:
+            return None
+        sec, nanosec = _I32_U32.unpack_from(data, 4)
+        (frame_len,) = _U32.unpack_from(data, 12)
+        (pressure,) = _F64.unpack_from(data, _align(16 + frame_len, 8))
+    except struct.error:
+        return None
+    return sec * 1_000_000_000 + nanosec, pressure

@@ -353,7 +353,15 @@ def run_trial(scenario: Scenario, scenario_path: Path, iterations: int, clock_mo
     if memory:
         _write_memory(memory, folder / "memory.csv", log)
     done = sorted(arrivals)
-    if len(done) >= 2:
+    plant_rate = listener.sim_status.get("loop_samples_per_s")
+    if plant_rate is not None:
+        # The plant's own figure (lockstep): arrival times of the summaries here can bunch
+        # up when this process is slow to discover a fast trial.
+        print(f"[pm_bringup] loop throughput: {plant_rate} samples/s over "
+              f"{listener.sim_status.get('loop_samples')} samples from iteration 2 on "
+              f"({clock_mode}, {'recording' if record else 'not recording'}, measured by the "
+              "plant)", file=log)
+    elif len(done) >= 2:
         # Between the first and the last iteration end: start-up excluded.
         span = arrivals[done[-1]] - arrivals[done[0]]
         samples = (len(done) - 1) * scenario.reference().samples

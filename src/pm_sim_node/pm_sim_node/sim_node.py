@@ -82,17 +82,19 @@ import rclpy
 from rclpy.clock import Clock, ClockType
 from rclpy.exceptions import InvalidParameterTypeException, InvalidParameterValueException
 from rclpy.node import Node
+from rclpy.serialization import deserialize_message
 
 from builtin_interfaces.msg import Time
 from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus, KeyValue
-from pm_description.interface import (CLOCK, JOINT_NAME, NANOSECONDS_PER_SECOND, PA_PER_KPA,
+from pm_description.interface import (CLOCK, JOINT_NAME, PA_PER_KPA,
                                       PRESSURE, PRESSURE_COMMAND, PRESSURE_FRAME,
                                       REFERENCE_TRAJECTORY, SIM_STATUS, STATE,
-                                      command_to_pressure, pressure_to_command,
+                                      command_to_pressure,
                                       LOOP_CONSUMER_QOS, sample_period_ns)
+from pm_description.cdr import CdrTemplate, find_double, read_fluid_pressure
 from pm_description.plant import PlantSimulator
 from pm_description.ros_shell import (declare_extra, declare_scenario, msg_type, qos_profile,
-                                      run_node, set_stamp, stamp_ns)
+                                      run_node, serialize_exact, set_stamp, stamp_ns)
 from pm_description.scenario import SIM_NODE, ScenarioError
 from pm_description.trajectory import TrajectoryError
 from pm_reference.messages import message_to_trajectory
@@ -103,6 +105,7 @@ CLOCK_MODES = ("lockstep", "realtime")
 _START_POLL_S = 0.02       # wall period of the start-up subscriber poll
 _STATUS_PERIOD_S = 1.0     # sim_status period (wall)
 _RESEND_AFTER_S = 1.0      # lockstep: a stall this long + a new controller -> resend the sample
+_MARKER = 1.0e300          # a value no template field holds: finds the offsets to patch
 # realtime: the loop sleeps right up to each deadline (parameter realtime.spin_window =
 # 0): a thread spinning on sleep(0) keeps retaking the GIL, and the command callback
 # waiting for it then waits up to the 5 ms switch interval (docs/performance.md measures
@@ -280,6 +283,8 @@ class PmSimNode(Node):
         # t0 (the learning iterations: the lead-in and the take-over excluded) once the
         # reference is known, from the first sample until then.
         self._stats_from_ns = _NO_WINDOW
+        self._rate_from_k = -1            # lockstep: sample index where iteration 2 starts
+        self._rate_mark_ns = 0            # and its send time
         self._sent_ns = array("q", bytes(8 * _SENT_RING))
         self._latency = DurationHistogram()
         self._tick_late = DurationHistogram()
@@ -294,22 +299,25 @@ class PmSimNode(Node):
         self._thread: threading.Thread | None = None
         self._status_lock = threading.Lock()
 
-        # Preallocated messages, updated in place per sample.
+        # The per-sample messages as CDR templates patched in place (pm_description.cdr:
+        # rclpy's conversion was most of a publish); the contract's types, byte for byte.
         js_type = msg_type(STATE)
-        self._state_msg = js_type()
-        self._state_msg.name = [JOINT_NAME]
-        self._state_msg.position = array("d", [0.0])
-        self._state_msg.velocity = array("d", [0.0])
-        self._position = self._state_msg.position
-        self._velocity = self._state_msg.velocity
-        self._pressure_msg = msg_type(PRESSURE)()
-        self._pressure_msg.header.frame_id = PRESSURE_FRAME
-        self._pressure_msg.fluid_pressure = self._p0_pa
-        self._pressure_msg.variance = 0.0
-        self._clock_msg = msg_type(CLOCK)()
-        self._stamps = [self._state_msg.header.stamp, self._pressure_msg.header.stamp]
-        if not self._realtime:
-            self._stamps.append(self._clock_msg.clock)
+        state = js_type()
+        state.name = [JOINT_NAME]
+        state.position = array("d", [_MARKER])
+        state.velocity = array("d", [_MARKER * 1.1])
+        data = serialize_exact(state)
+        self._state_cdr = CdrTemplate(data, [find_double(data, _MARKER),
+                                             find_double(data, _MARKER * 1.1)])
+        pressure = msg_type(PRESSURE)()
+        pressure.header.frame_id = PRESSURE_FRAME
+        pressure.fluid_pressure = _MARKER
+        pressure.variance = 0.0
+        data = serialize_exact(pressure)
+        self._pressure_cdr = CdrTemplate(data, [find_double(data, _MARKER)])
+        self._clock_cdr = CdrTemplate(serialize_exact(msg_type(CLOCK)()), [])
+        self._command_type = msg_type(PRESSURE_COMMAND)
+        self._sent = (b"", b"", b"")      # the last sample's (clock, pressure, state) bytes
 
         self._state_pub = self.create_publisher(js_type, STATE.name, qos_profile(STATE))
         self._pressure_pub = self.create_publisher(msg_type(PRESSURE), PRESSURE.name,
@@ -327,7 +335,7 @@ class PmSimNode(Node):
             self._on_command_realtime if self._realtime else self._on_command_lockstep,
             # realtime: the newest command only (zero-order hold); lockstep: one valid
             # command is in flight, and a deeper queue lets stale ones be counted.
-            qos_profile(LOOP_CONSUMER_QOS if self._realtime else PRESSURE_COMMAND))
+            qos_profile(LOOP_CONSUMER_QOS if self._realtime else PRESSURE_COMMAND), raw=True)
         self.create_subscription(msg_type(REFERENCE_TRAJECTORY), REFERENCE_TRAJECTORY.name,
                                  self._on_reference_trajectory, qos_profile(REFERENCE_TRAJECTORY))
 
@@ -385,26 +393,27 @@ class PmSimNode(Node):
     def _publish_sample(self, k: int) -> None:
         """Publish sample k: /clock (lockstep), pressure, then the measured state."""
         t = self._epoch_ns + k * self._dt_ns
-        sec, nanosec = divmod(t, NANOSECONDS_PER_SECOND)
-        for stamp in self._stamps:
-            stamp.sec = sec
-            stamp.nanosec = nanosec
         # /clock and pressure are published only when matched: a volatile topic's sample
         # reaches no one while no reader is matched, so skipping it then changes nothing
-        # seen, and saves its conversion and write (the counts are one cheap C call).
+        # seen, and saves its write (the counts are one cheap C call).
+        clock = b""
         if self._publish_clock is not None and self._clock_pub.get_subscription_count():
-            self._publish_clock(self._clock_msg)
+            clock = self._clock_cdr.pack(t, ())
+            self._publish_clock(clock)
         n1, n2 = self._noise()
         sim = self._sim
-        self._position[0] = sim.x1 + n1
-        self._velocity[0] = sim.x2 + n2
-        self._pressure_msg.fluid_pressure = self._held_pa
+        state = self._state_cdr.pack(t, (sim.x1 + n1, sim.x2 + n2))
         self._k = k            # before the state goes out: its answer may come at once
         self._await_ns = t
+        pressure = b""
         if self._pressure_pub.get_subscription_count():
-            self._publish_pressure(self._pressure_msg)
-        self._sent_ns[k % _SENT_RING] = time.monotonic_ns()
-        self._publish_state(self._state_msg)
+            pressure = self._pressure_cdr.pack1(t, self._held_pa)
+            self._publish_pressure(pressure)
+        self._sent = (clock, pressure, state)
+        sent = self._sent_ns[k % _SENT_RING] = time.monotonic_ns()
+        if k == self._rate_from_k:
+            self._rate_mark_ns = sent
+        self._publish_state(state)
 
     def _at_end(self, k: int) -> bool:
         """True when sample k's stamp reaches the trial end."""
@@ -413,15 +422,24 @@ class PmSimNode(Node):
 
     # --- lockstep --------------------------------------------------------------------
 
-    def _on_command_lockstep(self, msg: Any) -> None:
+    def _command(self, data: bytes) -> tuple[int, float]:
+        """``(stamp_ns, pressure_pa)`` of a ``pressure_command`` as it came over the wire."""
+        fast = read_fluid_pressure(data)
+        if fast is not None:
+            return fast
+        msg = deserialize_message(data, self._command_type)
+        return stamp_ns(msg.header.stamp), msg.fluid_pressure
+
+    def _on_command_lockstep(self, data: bytes) -> None:
         """A command for the awaited stamp steps the plant and publishes the next sample."""
         self._commands_received += 1
-        if stamp_ns(msg.header.stamp) != self._await_ns:
+        stamp, pressure_pa = self._command(data)
+        if stamp != self._await_ns:
             self._stale_commands += 1
             return
         if self._await_ns >= self._stats_from_ns:
             self._latency.add(time.monotonic_ns() - self._sent_ns[self._k % _SENT_RING])
-        u = self._valve(msg.fluid_pressure)
+        u = self._valve(pressure_pa)
         self._held_pa = command_to_pressure(u, self._p0_kpa)
         self._sim.step(u)
         k = self._k + 1
@@ -444,10 +462,12 @@ class PmSimNode(Node):
                 and now - self._stall_since >= _RESEND_AFTER_S):
             self.get_logger().info(f"a new {PRESSURE_COMMAND.name} publisher during a stall: "
                                    f"resending sample {self._k} (stamp {self._await_ns} ns)")
-            if self._publish_clock is not None:
-                self._publish_clock(self._clock_msg)
-            self._publish_pressure(self._pressure_msg)
-            self._publish_state(self._state_msg)
+            clock, pressure, state = self._sent
+            if clock:
+                self._publish_clock(clock)
+            if pressure:
+                self._publish_pressure(pressure)
+            self._publish_state(state)
         self._command_publishers_seen = publishers
         if self._k != self._stall_k:
             self._stall_k = self._k
@@ -469,24 +489,24 @@ class PmSimNode(Node):
 
     # --- realtime --------------------------------------------------------------------
 
-    def _on_command_realtime(self, msg: Any) -> None:
+    def _on_command_realtime(self, data: bytes) -> None:
         """Store the newest command as ``(u, sample index)``; older or off-grid: stale.
 
         A command for the sample answered last replaces that answer (the controller's
         watchdog and faults re-command the safe pressure so); it is no new arrival."""
         self._commands_received += 1
-        stamp = stamp_ns(msg.header.stamp)
+        stamp, pressure_pa = self._command(data)
         j, rem = divmod(stamp - self._epoch_ns, self._dt_ns)
         latest = self._latest[1]
         if rem or not latest <= j <= self._k:
             self._stale_commands += 1
             return
         if j == latest:
-            self._latest = (self._valve(msg.fluid_pressure), j)
+            self._latest = (self._valve(pressure_pa), j)
             return
         if stamp >= self._stats_from_ns and self._k - j < _SENT_RING:
             self._latency.add(time.monotonic_ns() - self._sent_ns[j % _SENT_RING])
-        self._latest = (self._valve(msg.fluid_pressure), j)
+        self._latest = (self._valve(pressure_pa), j)
         self._arrivals.append(j)
 
     def _account_arrivals(self) -> None:
@@ -601,6 +621,7 @@ class PmSimNode(Node):
             self._late_in_window = 0
             for histogram in (self._latency, self._tick_late, self._period_jitter):
                 histogram.reset()
+        self._rate_from_k = (t0_ns - self._epoch_ns) // dt_ns + reference.samples
         if self._iterations > 0:
             self._t_end_ns = t0_ns + self._iterations * reference.samples * dt_ns
             self.get_logger().info(
@@ -642,6 +663,14 @@ class PmSimNode(Node):
             ("stats_window", "from t0" if self._stats_from_ns != _NO_WINDOW else "from start"),
             ("latency_samples", self._latency.count), ("latency_p50_us", f"{p50:.0f}"),
             ("latency_p99_us", f"{p99:.0f}"), ("latency_max_us", f"{peak:.0f}"))
+        span = self._k - self._rate_from_k
+        if not self._realtime and self._rate_mark_ns and span > 0:
+            # The loop's own rate from the start of learning iteration 2 (start-up, the
+            # lead-in and iteration 1 excluded), from the send times it keeps anyway.
+            elapsed = self._sent_ns[self._k % _SENT_RING] - self._rate_mark_ns
+            if elapsed > 0:
+                values += (("loop_samples", span),
+                           ("loop_samples_per_s", f"{span * 1e9 / elapsed:.0f}"))
         if self._realtime:
             l50, l99, lmax = self._tick_late.summary_us()
             _j50, j99, jmax = self._period_jitter.summary_us()
@@ -672,7 +701,7 @@ class PmSimNode(Node):
         if not self._complete:
             self._count_trailing_missing()
         if self._started:
-            print(f"[pm_sim] loop statistics at close: "
+            print("[pm_sim] loop statistics at close: "
                   + ", ".join(f"{key} {value}" for key, value in self._loop_statistics()),
                   file=sys.stderr, flush=True)
         if rclpy.ok(context=self.context):
