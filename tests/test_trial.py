@@ -13,7 +13,6 @@
 
 from __future__ import annotations
 
-import os
 import re
 import subprocess
 import sys
@@ -33,12 +32,11 @@ pytestmark = pytest.mark.ros
 ITERATIONS = 5
 
 
-def run_bringup(bags: Path, trial: str, *extra: str, timeout: float = 240.0,
-                env: dict[str, str] | None = None) -> subprocess.CompletedProcess[str]:
+def run_bringup(bags: Path, trial: str, *extra: str, timeout: float = 240.0
+                ) -> subprocess.CompletedProcess[str]:
     cmd = [sys.executable, "-m", "pm_ilc_controller.bringup", "--case", "paper_case1",
            "--bags", str(bags), "--trial", trial, *extra]
-    proc = subprocess.run(cmd, capture_output=True, text=True, timeout=timeout,
-                          env=None if env is None else {**os.environ, **env})
+    proc = subprocess.run(cmd, capture_output=True, text=True, timeout=timeout)
     if proc.returncode != 0:
         logs = "\n".join(f"--- {p.name}\n{p.read_text()[-3000:]}"
                          for p in sorted((bags / trial / "logs").glob("*.log")))
@@ -190,7 +188,7 @@ def test_realtime_trial_completes_and_reports_late_commands(tmp_path):
     # privilege the nodes say so and run normally).
     proc = run_bringup(tmp_path, "rt", "--iterations", "2", "--clock-mode", "realtime",
                        "--param", "pm_ilc_controller:faults.barrier=false",
-                       env={"PM_ILC_RT_PRIORITY": "10"})
+                       "--rt-priority", "10")
     match = re.search(r"late commands (\d+), missing commands (\d+) \(realtime\)", proc.stderr)
     assert match, proc.stderr[-2000:]
     topics = decode(tmp_path / "rt")

@@ -119,9 +119,14 @@ class TrialProcesses:
 
     nodes: list[NodeProcess] = field(default_factory=list)
 
-    def start(self, env: dict[str, str]) -> None:
+    def start(self, env: dict[str, str], rt_priority: int = 0) -> None:
+        """Start every node; with ``rt_priority`` the loop's nodes (not the recorder, which
+        has a 1 s history to catch up with) run under SCHED_FIFO (ros_shell.run_node)."""
         for node in self.nodes:
-            node.start(env)
+            node_env = env
+            if rt_priority and node.name != "pm_recorder":
+                node_env = {**env, "PM_ILC_RT_PRIORITY": str(rt_priority)}
+            node.start(node_env)
 
     def exited(self) -> NodeProcess | None:
         for node in self.nodes:
@@ -256,7 +261,7 @@ def run_trial(scenario: Scenario, scenario_path: Path, iterations: int, clock_mo
               log: Any = sys.stderr, plant: str = "sim",
               rig: dict[str, Any] | None = None,
               node_params: dict[str, dict[str, Any]] | None = None,
-              ) -> tuple[Path, list[dict[str, Any]]]:
+              rt_priority: int = 0) -> tuple[Path, list[dict[str, Any]]]:
     """Run one trial; returns its folder and the per-iteration rows.
 
     ``node_params`` (node name -> {parameter: value}) are passed as ``-p`` to that
@@ -309,7 +314,7 @@ def run_trial(scenario: Scenario, scenario_path: Path, iterations: int, clock_mo
     memory: dict[int, dict[str, int]] = {}
     previous_sigterm = signal.signal(signal.SIGTERM, _sigterm_as_interrupt)
     try:
-        processes.start(env)
+        processes.start(env, rt_priority)
         print(f"[pm_bringup] trial '{trial}': {iterations} iterations of {scenario.name}, "
               f"{clock_mode} clock, {'recording' if record else 'not recording'}"
               + (f", plant: rig driver ({'emulated board' if (rig or {}).get('emulate') else 'board'})"
@@ -417,6 +422,11 @@ def _build_parser() -> argparse.ArgumentParser:
     parser.add_argument("--param", action="append", default=[], metavar="NODE:NAME=VALUE",
                         help="a node's own parameter (not a scenario one), e.g. "
                              "pm_ilc_controller:watchdog.timeout=0.2; repeatable")
+    parser.add_argument("--rt-priority", type=int, default=0, metavar="N",
+                        help="run the loop's nodes (plant, controller, reference; not the "
+                             "recorder) under SCHED_FIFO priority N (1-99; needs CAP_SYS_NICE): "
+                             "what a realtime trial on a shared machine needs "
+                             "(docs/performance.md); 0 = normal scheduling (default)")
     parser.add_argument("--no-record", action="store_true", help="run without recording a bag")
     parser.add_argument("--timeout", type=float, default=None,
                         help="wall-clock limit in s (default: generous for the mode)")
@@ -442,6 +452,9 @@ def main(argv: Sequence[str] | None = None) -> int:
     try:
         if args.iterations < 1:
             raise ScenarioError(f"--iterations {args.iterations} must be >= 1")
+        if not 0 <= args.rt_priority <= 99:
+            raise ScenarioError(f"--rt-priority {args.rt_priority} must be in 0..99 "
+                                "(0 = normal scheduling)")
         if args.clock_mode is None:
             args.clock_mode = "realtime" if args.plant == "rig" else "lockstep"
         if args.plant == "rig" and args.clock_mode != "realtime":
@@ -475,7 +488,7 @@ def main(argv: Sequence[str] | None = None) -> int:
                                  args.bags, trial, not args.no_record, timeout,
                                  plant=args.plant, rig={"port": args.port, "emulate": args.emulate,
                                                         "params": args.rig_params},
-                                 node_params=node_params)
+                                 node_params=node_params, rt_priority=args.rt_priority)
     except (ScenarioError, TrajectoryError) as exc:
         print(f"pm_bringup: error: {exc}", file=sys.stderr)
         return 2
