@@ -117,7 +117,7 @@ class Controller:
         self._cmd = msg_type(PRESSURE_COMMAND)()
         self._pub = node.create_publisher(msg_type(PRESSURE_COMMAND), PRESSURE_COMMAND.name,
                                           qos_profile(PRESSURE_COMMAND))
-        # the publisher's 1 s history, as a recorder: every state is seen (and answered)
+        # the publisher's history, as a recorder: every state is seen (and answered)
         node.create_subscription(msg_type(STATE), STATE.name, self._on_state, qos_profile(STATE))
         node.create_subscription(msg_type(PRESSURE), PRESSURE.name, self._on_pressure,
                                  qos_profile(PRESSURE))

@@ -180,29 +180,40 @@ def test_a_dead_simulator_trips_the_watchdog_within_the_deadline(stack):
 def test_a_controller_killed_mid_iteration_resumes_from_its_saved_buffers(stack, tmp_path):
     start, obs, _ = stack
     buffers = tmp_path / "buffers"
-    args = (f"buffers.directory:={buffers}", "buffers.resume:=true")
-    ctl, ref, sim = start_loop(start, *args, iterations=7)
-    # Kill it in the middle of iteration 4 (3 finished and saved).
-    obs.spin_until(lambda: obs.position[0] == 4 and obs.position[1] >= 500, 60.0,
-                   "iteration 4", (ctl, ref, sim))
+    # start.min_state_subscribers: the loop waits for this test's controller_state reader
+    # (a fast lockstep trial would otherwise be half over before it is matched).
+    args = (f"buffers.directory:={buffers}", "buffers.resume:=true",
+            "start.min_state_subscribers:=1")
+    iterations = 9
+    ctl, ref, sim = start_loop(start, *args, iterations=iterations)
+    # Kill it in the middle of an iteration after the third (the lockstep loop is fast,
+    # and this process sees only some of its controller_state samples).
+    obs.spin_until(lambda: obs.position[0] >= 4 and 300 <= obs.position[1] <= 800, 60.0,
+                   "the middle of iteration 4 or later", (ctl, ref, sim))
     ctl.proc.kill()
     ctl.proc.wait(5.0)
+    killed_in = obs.position[0]
+    assert killed_in <= iterations - 2, "killed too late to see a full iteration after"
     saved = LearningBuffers.load(buffers / "latest.npz")
-    assert saved.iteration == 3
-    assert saved.equals(LearningBuffers.load(buffers / "iteration_0003.npz"))
-    restarted = start(CONTROLLER, f"watchdog.timeout:={DEADLINE_S}", "trial.iterations:=7", *args)
-    obs.spin_until(lambda: 7 in obs.rows, 90.0, "iteration 7", (restarted, ref, sim))
+    # The last finished iteration (or the one before, if its save was still being written).
+    assert killed_in - 2 <= saved.iteration <= killed_in - 1
+    assert saved.equals(LearningBuffers.load(buffers / f"iteration_{saved.iteration:04d}.npz"))
+    restarted = start(CONTROLLER, f"watchdog.timeout:={DEADLINE_S}",
+                      f"trial.iterations:={iterations}", *args)
+    obs.spin_until(lambda: iterations in obs.rows, 90.0, f"iteration {iterations}",
+                   (restarted, ref, sim))
     log = restarted.output()
-    assert f"resuming from {buffers / 'latest.npz'}: 3 iterations learned, " \
+    assert f"resuming from {buffers / 'latest.npz'}: {saved.iteration} iterations learned, " \
            f"sha256 {saved.sha256()}" in log
     assert obs.status["resumed_sha256"] == saved.sha256()     # the loaded buffers, bit for bit
     # The interrupted iteration: learned on from the first sample the new controller saw,
     # the earlier ones held (counted missing); its summary says partial.
-    assert obs.rows[4]["partial"] == "true"
-    assert int(obs.rows[4]["missing_samples_total"]) > 0
-    # The next full iteration learns like an uninterrupted run's.
-    offline = simulate(load_scenario(PARAMS), 7)
-    for i in (5, 6, 7):
+    interrupted = saved.iteration + 1
+    assert obs.rows[interrupted]["partial"] == "true"
+    assert int(obs.rows[interrupted]["missing_samples_total"]) > 0
+    # The next full iterations learn like an uninterrupted run's.
+    offline = simulate(load_scenario(PARAMS), iterations)
+    for i in range(interrupted + 1, iterations + 1):
         assert obs.rows[i]["partial"] == "false"
         resumed = float(obs.rows[i]["rms_e1"])
         uninterrupted = float(np.sqrt(np.mean(offline.signals["e1"][i - 1] ** 2)))

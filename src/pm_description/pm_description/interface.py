@@ -96,10 +96,12 @@ class TopicSpec:
     description: str
 
 
-# Reliable with a 1 s history: a reliable KEEP_LAST writer overwrites samples a
+# Reliable with a 10 s history: a reliable KEEP_LAST writer overwrites samples a
 # slow reader (the recorder, a loaded machine) has not acknowledged yet, so the
-# depth is what a reader may lag before anything is lost.
-LOOP_HISTORY_DEPTH = 1000
+# depth is what a reader may lag before anything is lost.  1000 (1 s) lost 207
+# samples of a 100-iteration lockstep soak once the loop ran faster than the
+# recorder (the loop's nodes on CDR templates, the recorder not).
+LOOP_HISTORY_DEPTH = 10000
 _LOOP_QOS = QosSpec("reliable", "volatile", "keep_last", LOOP_HISTORY_DEPTH)
 #: What the loop's own consumers subscribe with (the controller's joint_states, the
 #: plant's pressure_command): only the newest sample, so a consumer that falls

@@ -121,7 +121,7 @@ class TrialProcesses:
 
     def start(self, env: dict[str, str], rt_priority: int = 0) -> None:
         """Start every node; with ``rt_priority`` the loop's nodes (not the recorder, which
-        has a 1 s history to catch up with) run under SCHED_FIFO (ros_shell.run_node)."""
+        has a 10 s history to catch up with) run under SCHED_FIFO (ros_shell.run_node)."""
         for node in self.nodes:
             node_env = env
             if rt_priority and node.name != "pm_recorder":
@@ -177,7 +177,13 @@ class _SummaryListener:
         from pm_description import interface as api
         from pm_description.ros_shell import qos_profile
 
-        rclpy.init(args=["--ros-args", "--disable-rosout-logs"])
+        from rclpy.signals import SignalHandlerOptions
+
+        # No rclpy signal handlers here: SIGINT must reach run_trial as KeyboardInterrupt
+        # (with rclpy's, spin_once raised ExternalShutdownException and the trial's
+        # nodes were left to the finally clause without the "interrupted" report).
+        rclpy.init(args=["--ros-args", "--disable-rosout-logs"],
+                   signal_handler_options=SignalHandlerOptions.NO)
         self._rclpy = rclpy
         self.node = rclpy.create_node("pm_bringup")
         self.rows: dict[int, dict[str, Any]] = {}

@@ -68,11 +68,10 @@ from pm_description.interface import (JOINT_NAME, LOOP_CONSUMER_QOS, PLANT_FAULT
 from pm_description.ros_shell import (declare_extra, declare_scenario, msg_type, qos_profile,
                                       run_node, set_stamp, stamp_ns)
 from pm_description.scenario import ScenarioError
-from pm_description.trajectory import TrajectoryError
-from pm_reference.messages import message_to_trajectory
 
 from . import serial_protocol as proto
 from .device import Device, DeviceDisconnected, DeviceError, DeviceSettings, make_device
+from .plant_side import declare_plant_start, trial_end
 
 __all__ = ["PmRigDriverNode", "RIG_DRIVER_NODE", "main"]
 
@@ -93,19 +92,7 @@ class PmRigDriverNode(Node):
             scenario = declare_scenario(self, name)
             mode = declare_extra(self, "clock_mode", "realtime",
                                  "realtime only: the board is the clock")
-            min_subscribers = declare_extra(
-                self, "start.min_subscribers", 1,
-                "subscribers on joint_states to wait for before publishing sample 0")
-            min_pressure_subscribers = declare_extra(
-                self, "start.min_pressure_subscribers", 0,
-                "subscribers on pressure (the recorder) to wait for before sample 0")
-            min_command_publishers = declare_extra(
-                self, "start.min_command_publishers", 0,
-                "publishers on pressure_command (the controller) matched before sample 0")
-            iterations = declare_extra(
-                self, "trial.iterations", 0,
-                "learning iterations to run (0 = forever): no state is published at or after "
-                "t_end = t0 + iterations * T of reference_trajectory")
+            start = declare_plant_start(self, name)
             backend = declare_extra(self, "device.backend", "serial",
                                     "device backend: 'serial' or 'package.module:Class'")
             port = declare_extra(self, "serial.port", "/dev/ttyACM0",
@@ -137,12 +124,8 @@ class PmRigDriverNode(Node):
         if mode != "realtime":
             raise ScenarioError(f"{name}: clock_mode = {mode!r}: a rig runs in realtime only "
                                 "(the board is the clock; lockstep needs a simulator)")
-        for pname, value in (("start.min_subscribers", min_subscribers),
-                             ("start.min_pressure_subscribers", min_pressure_subscribers),
-                             ("start.min_command_publishers", min_command_publishers),
-                             ("trial.iterations", iterations), ("link.max_bad_frames", max_bad)):
-            if value < 0:
-                raise ScenarioError(f"{name}: {pname} = {value} must be >= 0")
+        if max_bad < 0:
+            raise ScenarioError(f"{name}: link.max_bad_frames = {max_bad} must be >= 0")
         if baud <= 0:
             raise ScenarioError(f"{name}: serial.baud = {baud} must be > 0")
         for pname, value in (("link.hello_timeout", hello_timeout),
@@ -170,10 +153,9 @@ class PmRigDriverNode(Node):
         self._rate_hz = scenario.sample_rate
         self._port = port
         self._backend = backend
-        self._min_subscribers = int(min_subscribers)
-        self._min_pressure_subscribers = int(min_pressure_subscribers)
-        self._min_command_publishers = int(min_command_publishers)
-        self._iterations = int(iterations)
+        self._start = start
+        self._min_subscribers = start.min_subscribers
+        self._iterations = start.iterations
         self._silence_ns = int(silence * 1e9)
         self._reconnect_s = float(reconnect)
         self._fault_after_ns = int(fault_after * 1e9)
@@ -261,10 +243,8 @@ class PmRigDriverNode(Node):
     # --- start gate ------------------------------------------------------------------
 
     def _try_start(self) -> None:
-        if (not self._connected
-                or self._state_pub.get_subscription_count() < self._min_subscribers
-                or self._pressure_pub.get_subscription_count() < self._min_pressure_subscribers
-                or self._command_sub.get_publisher_count() < self._min_command_publishers):
+        if not (self._connected and
+                self._start.gate_open(self._state_pub, self._pressure_pub, self._command_sub)):
             return
         self._start_timer.cancel()
         self._gate_open = True     # the link thread makes the next sample sample 0
@@ -549,21 +529,9 @@ class PmRigDriverNode(Node):
                 self._write_errors += 1
 
     def _on_reference_trajectory(self, msg: Any) -> None:
-        try:
-            _lead, reference, t0_ns, dt_ns = message_to_trajectory(msg)
-        except TrajectoryError as exc:
-            self.get_logger().error(f"ignoring {REFERENCE_TRAJECTORY.name}: {exc}")
-            return
-        if dt_ns != self._dt_ns:
-            self.get_logger().error(
-                f"ignoring {REFERENCE_TRAJECTORY.name}: its sample period {dt_ns} ns differs "
-                f"from this plant's {self._dt_ns} ns")
-            return
-        if self._iterations > 0:
-            self._t_end_ns = t0_ns + self._iterations * reference.samples * dt_ns
-            self.get_logger().info(
-                f"{REFERENCE_TRAJECTORY.name}: t0 = {t0_ns} ns, N = {reference.samples}; the "
-                f"trial ends at t_end = {self._t_end_ns} ns ({self._iterations} iterations)")
+        got = trial_end(self, msg, self._dt_ns, self._iterations)
+        if got is not None and got[2] is not None:
+            self._t_end_ns = got[2]
 
     # --- status ----------------------------------------------------------------------
 

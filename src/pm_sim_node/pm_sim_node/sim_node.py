@@ -97,7 +97,7 @@ from pm_description.ros_shell import (declare_extra, declare_scenario, msg_type,
                                       run_node, serialize_exact, set_stamp, stamp_ns)
 from pm_description.scenario import SIM_NODE, ScenarioError
 from pm_description.trajectory import TrajectoryError
-from pm_reference.messages import message_to_trajectory
+from .plant_side import declare_plant_start, trial_end
 
 __all__ = ["PmSimNode", "main", "CLOCK_MODES"]
 
@@ -200,24 +200,11 @@ class PmSimNode(Node):
         super().__init__(SIM_NODE)
         try:
             scenario = declare_scenario(self, SIM_NODE)
+            start = declare_plant_start(self, SIM_NODE)
             mode = declare_extra(self, "clock_mode", "lockstep",
                                  "lockstep: step on each command, publish /clock; realtime: "
                                  "1 kHz wall-clock loop with zero-order hold (one of: "
                                  + ", ".join(CLOCK_MODES) + ")")
-            min_subscribers = declare_extra(
-                self, "start.min_subscribers", 1,
-                "subscribers on joint_states to wait for before publishing sample 0")
-            min_pressure_subscribers = declare_extra(
-                self, "start.min_pressure_subscribers", 0,
-                "subscribers on pressure (the recorder) to wait for before sample 0")
-            min_command_publishers = declare_extra(
-                self, "start.min_command_publishers", 0,
-                "publishers on pressure_command (the controller) matched before sample 0, so "
-                "that the first answer cannot be lost and the plant is not left waiting")
-            iterations = declare_extra(
-                self, "trial.iterations", 0,
-                "learning iterations to run (0 = forever): no state is published at or after "
-                "t_end = t0 + iterations * T of reference_trajectory")
             stall_warning = declare_extra(
                 self, "lockstep.stall_warning", 5.0,
                 "wall seconds without the awaited command before a warning (once per stall) [s]")
@@ -231,12 +218,6 @@ class PmSimNode(Node):
         if mode not in CLOCK_MODES:
             raise ScenarioError(f"{SIM_NODE}: clock_mode = {mode!r} must be one of "
                                 + ", ".join(CLOCK_MODES))
-        if min_subscribers < 0:
-            raise ScenarioError(f"{SIM_NODE}: start.min_subscribers = {min_subscribers} "
-                                "must be >= 0")
-        if iterations < 0:
-            raise ScenarioError(f"{SIM_NODE}: trial.iterations = {iterations} must be >= 0 "
-                                "(0 = run forever)")
         if not stall_warning > 0.0:
             raise ScenarioError(f"{SIM_NODE}: lockstep.stall_warning = {stall_warning!r} s "
                                 "must be > 0")
@@ -251,10 +232,9 @@ class PmSimNode(Node):
 
         self._realtime = mode == "realtime"
         self._mode = mode
-        self._min_subscribers = int(min_subscribers)
-        self._min_pressure_subscribers = int(min_pressure_subscribers)
-        self._min_command_publishers = int(min_command_publishers)
-        self._iterations = int(iterations)
+        self._start = start
+        self._min_subscribers = start.min_subscribers
+        self._iterations = start.iterations
         self._dt_ns = dt_ns
         self._p0_kpa = scenario.nominal_pressure / PA_PER_KPA
         self._p0_pa = scenario.nominal_pressure
@@ -352,6 +332,7 @@ class PmSimNode(Node):
         self._stall_since = time.monotonic()
         self._stall_warned = False
         self._command_publishers_seen = 0
+        self._resend_pending = False
         if not self._realtime:
             self._stall_timer = self.create_timer(min(0.1, self._stall_s / 5.0),
                                                   self._check_stall, clock=wall)
@@ -367,9 +348,7 @@ class PmSimNode(Node):
 
     def _try_start(self) -> None:
         """Poll (20 ms wall) until ``start.min_subscribers`` are matched, then sample 0."""
-        if (self._state_pub.get_subscription_count() < self._min_subscribers
-                or self._pressure_pub.get_subscription_count() < self._min_pressure_subscribers
-                or self._command_sub.get_publisher_count() < self._min_command_publishers):
+        if not self._start.gate_open(self._state_pub, self._pressure_pub, self._command_sub):
             return
         self._start_timer.cancel()
         self._started = True
@@ -454,12 +433,15 @@ class PmSimNode(Node):
         crash: the sample went out before it subscribed)."""
         now = time.monotonic()
         publishers = self._command_sub.get_publisher_count()
+        stalled = self._started and not self._complete and self._k > 0 \
+            and self._k == self._stall_k
+        if publishers > self._command_publishers_seen and stalled:
+            self._resend_pending = True     # a controller appeared while this sample waits
         # A restart takes seconds; a stall of 1 s past sample 0 with a new publisher is
         # one, not discovery finishing late (two hosts) -- a resend there would record a
         # sample twice.
-        if (publishers > self._command_publishers_seen and self._started and not self._complete
-                and self._k > 0 and self._k == self._stall_k
-                and now - self._stall_since >= _RESEND_AFTER_S):
+        if self._resend_pending and stalled and now - self._stall_since >= _RESEND_AFTER_S:
+            self._resend_pending = False
             self.get_logger().info(f"a new {PRESSURE_COMMAND.name} publisher during a stall: "
                                    f"resending sample {self._k} (stamp {self._await_ns} ns)")
             clock, pressure, state = self._sent
@@ -468,6 +450,8 @@ class PmSimNode(Node):
             if pressure:
                 self._publish_pressure(pressure)
             self._publish_state(state)
+        if not stalled:
+            self._resend_pending = False
         self._command_publishers_seen = publishers
         if self._k != self._stall_k:
             self._stall_k = self._k
@@ -606,27 +590,18 @@ class PmSimNode(Node):
 
     def _on_reference_trajectory(self, msg: Any) -> None:
         """Learn t0 and T from the latched trajectory: the trial ends at t0 + iterations T."""
-        try:
-            _lead, reference, t0_ns, dt_ns = message_to_trajectory(msg)
-        except TrajectoryError as exc:
-            self.get_logger().error(f"ignoring {REFERENCE_TRAJECTORY.name}: {exc}")
+        got = trial_end(self, msg, self._dt_ns, self._iterations)
+        if got is None:
             return
-        if dt_ns != self._dt_ns:
-            self.get_logger().error(
-                f"ignoring {REFERENCE_TRAJECTORY.name}: its sample period {dt_ns} ns differs "
-                f"from this plant's {self._dt_ns} ns")
-            return
+        t0_ns, samples, t_end = got
         if self._stats_from_ns != t0_ns:
             self._stats_from_ns = t0_ns
             self._late_in_window = 0
             for histogram in (self._latency, self._tick_late, self._period_jitter):
                 histogram.reset()
-        self._rate_from_k = (t0_ns - self._epoch_ns) // dt_ns + reference.samples
-        if self._iterations > 0:
-            self._t_end_ns = t0_ns + self._iterations * reference.samples * dt_ns
-            self.get_logger().info(
-                f"{REFERENCE_TRAJECTORY.name}: t0 = {t0_ns} ns, N = {reference.samples}; the "
-                f"trial ends at t_end = {self._t_end_ns} ns ({self._iterations} iterations)")
+        self._rate_from_k = (t0_ns - self._epoch_ns) // self._dt_ns + samples
+        if t_end is not None:
+            self._t_end_ns = t_end
 
     def _status_message(self) -> DiagnosticArray:
         late, missing = self._late_commands, self._missing_commands
