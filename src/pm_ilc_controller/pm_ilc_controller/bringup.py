@@ -319,6 +319,9 @@ def run_trial(scenario: Scenario, scenario_path: Path, iterations: int, clock_mo
     arrivals: dict[int, float] = {}
     memory: dict[int, dict[str, int]] = {}
     previous_sigterm = signal.signal(signal.SIGTERM, _sigterm_as_interrupt)
+    # Explicitly: a process started in the background by a non-interactive shell inherits
+    # SIGINT ignored, and rclpy's own handlers are off in this process (_SummaryListener).
+    previous_sigint = signal.signal(signal.SIGINT, signal.default_int_handler)
     try:
         processes.start(env, rt_priority)
         print(f"[pm_bringup] trial '{trial}': {iterations} iterations of {scenario.name}, "
@@ -358,6 +361,7 @@ def run_trial(scenario: Scenario, scenario_path: Path, iterations: int, clock_mo
         codes = processes.stop()
         listener.close()
         signal.signal(signal.SIGTERM, previous_sigterm)
+        signal.signal(signal.SIGINT, previous_sigint)
     rows = [listener.rows[i] for i in sorted(listener.rows)]
     if rows:
         write_csv(rows, folder / "summary.csv")
