@@ -141,7 +141,7 @@ def start_loop(start: Callable[..., Process], *controller: str, iterations: int 
 def test_a_dead_reference_node_is_noticed_within_the_deadline_and_goes_safe(stack):
     start, obs, _ = stack
     ctl, ref, sim = start_loop(start)
-    obs.spin_until(lambda: obs.position[0] >= 1, 30.0, "learning", (ctl, ref, sim))
+    obs.spin_until(lambda: obs.position[0] >= 2, 30.0, "iteration 2", (ctl, ref, sim))
     killed = time.monotonic()
     ref.proc.kill()
     obs.spin_until(lambda: obs.status.get("mode") == "watchdog", 10.0, "watchdog", (ctl,))
@@ -162,7 +162,8 @@ def test_a_dead_reference_node_is_noticed_within_the_deadline_and_goes_safe(stac
 def test_a_dead_simulator_trips_the_watchdog_within_the_deadline(stack):
     start, obs, _ = stack
     ctl, ref, sim = start_loop(start)
-    obs.spin_until(lambda: obs.position[0] >= 1, 30.0, "learning", (ctl, ref, sim))
+    # In the steady loop, not amid the nodes' start-up (a first run killed at sample 1).
+    obs.spin_until(lambda: obs.position[0] >= 2, 30.0, "iteration 2", (ctl, ref, sim))
     killed = time.monotonic()
     sim.proc.kill()
     obs.spin_until(lambda: obs.status.get("mode") == "watchdog", 10.0, "watchdog", (ctl,))
