@@ -270,8 +270,28 @@ def _friction_acceleration(friction: Friction, x2: Any, ops: Ops) -> Any:
     return -(friction.coulomb * ops.tanh(x2 / friction.velocity_scale) + friction.viscous * x2)
 
 
+class _BranchedPlant:
+    """What both plant models share: the dynamics of a sample come from one of four
+    branches (inflating or not, above or below the pressure threshold), built once per
+    plant for floats (:func:`_cached_branches`) and per call for arrays; each model
+    writes its ``_branch_dynamics``."""
+
+    def accelerations(self, t: Any, x1: Any, x2: Any, u: Any, inflating: Any,
+                      high_pressure: Any, ops: Ops) -> Any:
+        return self.dynamics(inflating, high_pressure, ops)(t, x1, x2, u)
+
+    def dynamics(self, inflating: Any, high_pressure: Any, ops: Ops) -> Dynamics:
+        """See :meth:`Plant.dynamics`."""
+        if ops is SCALAR:
+            return _cached_branches(self, ops)[inflating, high_pressure]
+        return self._branch_dynamics(inflating, high_pressure, ops)
+
+    def _branch_dynamics(self, inflating: Any, high_pressure: Any, ops: Ops) -> Dynamics:
+        raise NotImplementedError
+
+
 @dataclass(frozen=True)
-class BenchmarkPlant:
+class BenchmarkPlant(_BranchedPlant):
     """The paper's benchmark: (2)/(3) with Fig. 2 parameters."""
 
     params: BenchmarkParameters = field(default_factory=BenchmarkParameters)
@@ -306,17 +326,8 @@ class BenchmarkPlant:
         p = self.params
         return p.a * x2 + p.b * x1 + p.c
 
-    def accelerations(self, t: Any, x1: Any, x2: Any, u: Any, inflating: Any,
-                      high_pressure: Any, ops: Ops) -> Any:
-        return self.dynamics(inflating, high_pressure, ops)(t, x1, x2, u)
-
-    def dynamics(self, inflating: Any, high_pressure: Any, ops: Ops) -> Dynamics:
-        """See :meth:`Plant.dynamics`: ``-K(t) x1 - B(t) x2 + (a x2 + b x1 + c) u [+ d]``."""
-        if ops is SCALAR:
-            return _cached_branches(self, ops)[inflating, high_pressure]
-        return self._branch_dynamics(inflating, high_pressure, ops)
-
     def _branch_dynamics(self, inflating: Any, high_pressure: Any, ops: Ops) -> Dynamics:
+        """``-K(t) x1 - B(t) x2 + (a x2 + b x1 + c) u [+ d]`` for one branch."""
         p = self.params
         b_mean, b_amp, k_mean, k_amp = self._branch_coefficients(inflating, high_pressure, ops)
         omega = 2.0 * math.pi * p.variation_frequency
@@ -346,7 +357,7 @@ def _cached_branches(plant: Any, ops: Ops) -> dict[tuple[bool, bool], Dynamics]:
 
 
 @dataclass(frozen=True)
-class PhysicalPlant:
+class PhysicalPlant(_BranchedPlant):
     """Model (1) integrated in (x_s, P), reported as x = x_s - x0, u = (P - P0) in kPa."""
 
     params: PhysicalParameters = field(default_factory=PhysicalParameters)
@@ -365,17 +376,8 @@ class PhysicalPlant:
         n = self.params.normalized(inflating)
         return n.a * x2 + n.b * x1 + n.c
 
-    def accelerations(self, t: Any, x1: Any, x2: Any, u: Any, inflating: Any,
-                      high_pressure: Any, ops: Ops) -> Any:
-        return self.dynamics(inflating, high_pressure, ops)(t, x1, x2, u)
-
-    def dynamics(self, inflating: Any, high_pressure: Any, ops: Ops) -> Dynamics:
-        """See :meth:`Plant.dynamics`: (1) with B, K, F at the held pressure, in x = x_s - x0."""
-        if ops is SCALAR:
-            return _cached_branches(self, ops)[inflating, high_pressure]
-        return self._branch_dynamics(inflating, high_pressure, ops)
-
     def _branch_dynamics(self, inflating: Any, high_pressure: Any, ops: Ops) -> Dynamics:
+        """(1) with B, K, F at the held pressure, in x = x_s - x0, for one branch."""
         p = self.params
         where = ops.where
         b1 = where(inflating, p.damping_inflation_slope, p.damping_deflation_slope)
