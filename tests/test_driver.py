@@ -29,8 +29,6 @@ with a fixed pressure) and watching ``sim_status``.
 from __future__ import annotations
 
 import csv
-import os
-import signal
 import subprocess
 import sys
 import time
@@ -49,7 +47,7 @@ from pm_description.interface import (PLANT_FAULT_LEVEL, PRESSURE, PRESSURE_COMM
                                       SIM_STATUS, STATE)
 from pm_description.ros_shell import msg_type, qos_profile, stamp_ns  # noqa: E402
 
-from node_processes import DT_NS, PARAMS, PYTHONPATH, Process, own_context  # noqa: E402
+from node_processes import DT_NS, PARAMS, Process, child_env, own_context  # noqa: E402
 
 pytestmark = pytest.mark.ros
 
@@ -57,49 +55,17 @@ P0 = 338536.0
 COMMAND_PA = P0 + 5000.0
 
 
-def env() -> dict[str, str]:
-    """The environment of a child process: this tree's sources first (as node_processes)."""
-    out = dict(os.environ, PYTHONUNBUFFERED="1")
-    out["PYTHONPATH"] = os.pathsep.join(filter(None, [PYTHONPATH, out.get("PYTHONPATH")]))
-    return out
+env = child_env
 
 
-class Emulator:
+class Emulator(Process):
     """``pm_board_emulator`` on a pty behind ``<tmp>/board``, fault commands on stdin."""
 
     def __init__(self, tmp_path: Path, *args: str) -> None:
         self.link = tmp_path / "board"
-        self.out_path = tmp_path / "board_emulator.out"
-        self._out = self.out_path.open("w")
-        self.proc = subprocess.Popen(
-            [sys.executable, "-m", "pm_sim_node.board_emulator", "--scenario", str(PARAMS),
-             "--set", "initial_state.mode=rest", "--link", str(self.link), *args],
-            stdin=subprocess.PIPE, stdout=self._out, stderr=subprocess.STDOUT, text=True,
-            env=env())
-
-    def output(self) -> str:
-        self._out.flush()
-        return self.out_path.read_text()
-
-    def send(self, line: str) -> None:
-        assert self.proc.stdin is not None
-        self.proc.stdin.write(line + "\n")
-        self.proc.stdin.flush()
-
-    def stop(self) -> None:
-        if self.proc.poll() is None:
-            self.proc.send_signal(signal.SIGINT)
-            try:
-                self.proc.wait(5.0)
-            except subprocess.TimeoutExpired:
-                self.proc.kill()
-                self.proc.wait(5.0)
-        if self.proc.stdin is not None:
-            try:
-                self.proc.stdin.close()
-            except BrokenPipeError:
-                pass
-        self._out.close()
+        super().__init__("pm_sim_node.board_emulator",
+                         ["--scenario", str(PARAMS), "--set", "initial_state.mode=rest",
+                          "--link", str(self.link), *args], tmp_path, stdin=True)
 
 
 context = pytest.fixture(scope="module")(own_context)
