@@ -6,8 +6,8 @@ packages are used from the source tree (``src/*``) unless ``PYTHONPATH``
 already provides them; node processes inherit the same path.
 
 ROS benchmarks start the node processes themselves (the bring-up's
-:class:`~pm_ilc_controller.bringup.NodeProcess` and
-:func:`~pm_ilc_controller.bringup.node_command`), so that each node's PID is
+:class:`~pm_bringup.bringup.NodeProcess` and
+:func:`~pm_bringup.bringup.node_command`), so that each node's PID is
 known and its CPU time can be read from ``/proc/<pid>/stat``.  Run them inside
 ``../shared/rosns`` on a shared machine (a loopback-only network namespace).
 """
@@ -27,18 +27,17 @@ from pathlib import Path
 from typing import Any, Iterable, Sequence
 
 ROOT = Path(__file__).resolve().parents[1]
-SRC_PACKAGES = ("pm_description", "pm_ilc_controller", "pm_sim_node", "pm_reference")
 
 
 def _ensure_path() -> None:
-    """Make the four packages importable here and in child processes."""
+    """Make the packages of src/ importable here and in child processes."""
     try:
         import pm_description  # noqa: F401
         import pm_ilc_controller  # noqa: F401
         return
     except ImportError:
         pass
-    paths = [str(ROOT / "src" / p) for p in SRC_PACKAGES]
+    paths = [str(p.parent) for p in sorted((ROOT / "src").glob("*/package.xml"))]
     sys.path[:0] = paths
     os.environ["PYTHONPATH"] = os.pathsep.join(
         filter(None, paths + [os.environ.get("PYTHONPATH", "")]))
@@ -228,9 +227,9 @@ def run_ros_trial(iterations: int, clock_mode: str = "lockstep", record: bool = 
     import rclpy
     from diagnostic_msgs.msg import DiagnosticArray
     from pm_description import interface as api
-    from pm_description.ros_shell import qos_profile
+    from pm_ros_common.qos import qos_profile
     from pm_description.scenario import load_scenario, paper_scenario_path, parse_overrides
-    from pm_ilc_controller.bringup import NodeProcess, node_command
+    from pm_bringup.bringup import NodeProcess, node_command
 
     overrides = dict(overrides or {})
     if clock_mode == "realtime":

@@ -9,7 +9,7 @@ process B answers each with a ``sensor_msgs/FluidPressure`` (as
 trip, as a lockstep sample of the plant and the controller, but with no law,
 no plant and no other subscriber.  The contract's loop QoS (reliable, keep
 last).  Both executors (``events``, ``single``), each node spun as
-:func:`pm_description.ros_shell.run_node` spins it.
+:func:`pm_ros_common.node_runner.run_node` spins it.
 """
 
 from __future__ import annotations
@@ -28,7 +28,8 @@ def _echo(executor_name: str) -> None:
     import rclpy
     from sensor_msgs.msg import FluidPressure, JointState
     from pm_description import interface as api
-    from pm_description.ros_shell import default_executor, qos_profile
+    from pm_ros_common.node_runner import default_executor
+    from pm_ros_common.qos import qos_profile
     os.environ["PM_ILC_EXECUTOR"] = executor_name
     rclpy.init()
     node = rclpy.create_node("pingpong_echo")
@@ -55,7 +56,8 @@ def _ping(executor_name: str, count: int) -> tuple[float, float, float]:
     import rclpy
     from sensor_msgs.msg import FluidPressure, JointState
     from pm_description import interface as api
-    from pm_description.ros_shell import default_executor, qos_profile
+    from pm_ros_common.node_runner import default_executor
+    from pm_ros_common.qos import qos_profile
     os.environ["PM_ILC_EXECUTOR"] = executor_name
     echo = subprocess.Popen([sys.executable, __file__, "--echo", executor_name],
                             env=dict(os.environ), stderr=subprocess.DEVNULL)

@@ -22,7 +22,7 @@ excluded:
 
 ``--priority N`` (default 10; 0 = off) starts the loop's nodes (pm_sim,
 pm_ilc_controller, pm_reference) with ``PM_ILC_RT_PRIORITY=N``: SCHED_FIFO N
-for every thread of those processes (:func:`pm_description.ros_shell.apply_realtime_priority`);
+for every thread of those processes (:func:`pm_ros_common.realtime.apply_realtime_priority`);
 the recorder stays on the normal scheduler.  The controller's barrier fault is
 off (``faults.barrier:=false``) so that a loop that misses samples still runs
 its whole duration and is measured; samples at a barrier are counted instead.

@@ -28,7 +28,7 @@ import time
 from pathlib import Path
 
 import common
-from common import ROOT, SRC_PACKAGES, Section, load_average, machine_info, markdown_table
+from common import ROOT, Section, load_average, machine_info, markdown_table
 
 import lockstep
 import offline
@@ -89,7 +89,7 @@ def measure(parts: list[str], quick: bool, log=sys.stderr) -> dict[str, list[Sec
 def sweep_section(quick: bool, folder: Path | None = None) -> list[Section]:
     """The user sweep command on a small k1 x k2 grid (its table and plot)."""
     from pm_description.scenario import load_scenario, paper_scenario_path
-    from pm_ilc_controller import sweep_cli
+    from pm_ilc_tools import sweep_cli
     axes = [sweep_cli.parse_axis("k2=30:70:3" if quick else "k2=30:70:5"),
             sweep_cli.parse_axis("k1=6:10:2" if quick else "k1=6:10:3")]
     iterations = 2 if quick else 20
@@ -168,7 +168,7 @@ def ros_profile(iterations: int = 6) -> Section | None:
 def run_before(before: Path, parts: list[str], quick: bool) -> dict[str, list[Section]]:
     """The same parts, in a child process importing the packages of ``before/src``."""
     env = dict(os.environ)
-    env["PYTHONPATH"] = os.pathsep.join(str(before / "src" / p) for p in SRC_PACKAGES)
+    env["PYTHONPATH"] = os.pathsep.join(str(p.parent) for p in sorted((before / "src").glob("*/package.xml")))
     out_json = before / "bench_before.json"
     cmd = [sys.executable, str(Path(__file__)), "--emit-json", str(out_json),
            "--parts", ",".join(parts)] + (["--quick"] if quick else [])

@@ -3,17 +3,12 @@
 <package format="3">
   <name>pm_description</name>
   <version>0.1.0</version>
-  <description>Core of pm-ilc: pneumatic-muscle plant models, reference trajectories, the scenario schema, the interface contract and the rig URDF, all pure Python; ros_shell holds the rclpy adapters the nodes share.</description>
+  <description>Pure core of pm-ilc (no rclpy): the pneumatic-muscle plant models (1) and (2), the valve, periodic reference trajectories and lead-ins, the scenario schema, the interface contract (topic names, types, units, QoS as data), the rig URDF and the shipped scenarios.</description>
   <maintainer email="pm-ilc@example.com">pm-ilc maintainers</maintainer>
   <license>Apache-2.0</license>
 
   <exec_depend>python3-numpy</exec_depend>
   <exec_depend>python3-yaml</exec_depend>
-  <!-- Only pm_description.ros_shell (the rclpy adapters the nodes share) uses these;
-       every other module of pm_description is pure Python and imports no rclpy. -->
-  <exec_depend>rclpy</exec_depend>
-  <exec_depend>rcl_interfaces</exec_depend>
-
   <test_depend>python3-pytest</test_depend>
 
   <export>

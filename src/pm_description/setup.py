@@ -16,14 +16,14 @@ setup(
     data_files=[
         ('share/ament_index/resource_index/packages', ['resource/' + package_name]),
         ('share/' + package_name, ['package.xml']),
-        (os.path.join('share', package_name, 'config'), glob('config/*.yaml')),
+        (os.path.join('share', package_name, 'config'), glob('config/*')),
         (os.path.join('share', package_name, 'urdf'), glob('urdf/*')),
     ],
     install_requires=['setuptools'],
     zip_safe=True,
     maintainer='pm-ilc maintainers',
     maintainer_email='pm-ilc@example.com',
-    description='Core of pm-ilc: plant models, trajectories, scenario schema, interface contract, rig URDF.',
+    description='Pure core of pm-ilc: plant models, trajectories, scenario schema, interface contract, rig URDF.',
     license='Apache-2.0',
     extras_require={'test': ['pytest']},
     entry_points={

@@ -1,6 +1,3 @@
-import os
-from glob import glob
-
 from setuptools import find_packages, setup
 
 package_name = 'pm_ilc_controller'
@@ -16,26 +13,17 @@ setup(
     data_files=[
         ('share/ament_index/resource_index/packages', ['resource/' + package_name]),
         ('share/' + package_name, ['package.xml']),
-        (os.path.join('share', package_name, 'config'), glob('config/*.yaml')),
     ],
     install_requires=['setuptools'],
     zip_safe=True,
     maintainer='pm-ilc maintainers',
     maintainer_email='pm-ilc@example.com',
-    description='Robust BLF-ILC controller of a pneumatic muscle (pure law, offline run, ROS 2 node).',
+    description='BLF-ILC controller: the pure law, baselines, buffers, safety, offline simulation and the controller node.',
     license='Apache-2.0',
     extras_require={'test': ['pytest']},
     entry_points={
         'console_scripts': [
-            'pm_ilc_offline = pm_ilc_controller.offline_cli:main',
             'pm_ilc_controller = pm_ilc_controller.controller_node:main',
-            'pm_recorder = pm_ilc_controller.recorder_node:main',
-            'pm_bringup = pm_ilc_controller.bringup:main',
-            'pm_ilc_analyze = pm_ilc_controller.analyze_cli:main',
-            'pm_ilc_compare = pm_ilc_controller.compare_cli:main',
-            'pm_ilc_sweep = pm_ilc_controller.sweep_cli:main',
-            'pm_replay = pm_ilc_controller.replay_node:main',
-            'pm_ilc_ctl = pm_ilc_controller.ctl_cli:main',
         ],
     },
 )

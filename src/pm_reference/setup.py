@@ -1,6 +1,3 @@
-import os
-from glob import glob
-
 from setuptools import find_packages, setup
 
 package_name = 'pm_reference'
@@ -16,13 +13,12 @@ setup(
     data_files=[
         ('share/ament_index/resource_index/packages', ['resource/' + package_name]),
         ('share/' + package_name, ['package.xml']),
-        (os.path.join('share', package_name, 'config'), glob('config/*.yaml')),
     ],
     install_requires=['setuptools'],
     zip_safe=True,
     maintainer='pm-ilc maintainers',
     maintainer_email='pm-ilc@example.com',
-    description='ROS 2 node that publishes the periodic reference trajectory.',
+    description='ROS 2 node publishing the periodic reference trajectory of a pm-ilc scenario.',
     license='Apache-2.0',
     extras_require={'test': ['pytest']},
     entry_points={

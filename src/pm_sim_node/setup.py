@@ -1,6 +1,3 @@
-import os
-from glob import glob
-
 from setuptools import find_packages, setup
 
 package_name = 'pm_sim_node'
@@ -16,20 +13,17 @@ setup(
     data_files=[
         ('share/ament_index/resource_index/packages', ['resource/' + package_name]),
         ('share/' + package_name, ['package.xml']),
-        (os.path.join('share', package_name, 'config'), glob('config/*.yaml')),
     ],
     install_requires=['setuptools'],
     zip_safe=True,
     maintainer='pm-ilc maintainers',
     maintainer_email='pm-ilc@example.com',
-    description='ROS 2 nodes for the pneumatic-muscle plant: the simulator and the rig driver.',
+    description='ROS 2 simulator node of the pneumatic-muscle plant and the plant-side loop it shares with a driver.',
     license='Apache-2.0',
     extras_require={'test': ['pytest']},
     entry_points={
         'console_scripts': [
             'pm_sim = pm_sim_node.sim_node:main',
-            'pm_rig_driver = pm_sim_node.driver_node:main',
-            'pm_board_emulator = pm_sim_node.board_emulator:main',
         ],
     },
 )

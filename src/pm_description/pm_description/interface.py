@@ -1,6 +1,6 @@
 """The interface contract of the stack: one source of truth, imported by every
 node, the hardware driver and every tool.  Pure data, no rclpy
-(:mod:`pm_description.ros_shell` turns it into rclpy objects).
+(:mod:`pm_ros_common` turns it into rclpy objects).
 
 Who publishes what (names are relative, so a namespace or remap moves them all)::
 

@@ -132,7 +132,7 @@ class ControllerSettings:
     pd_kd: float = 1.2e3
 
 
-_CONTROLLER_PARAMS: tuple[tuple[str, str, str, str], ...] = (
+CONTROLLER_PARAMETERS: tuple[tuple[str, str, str, str], ...] = (
     # (parameter name, ControllerSettings field, unit, description)
     ("gains.p", "p", "kPa s/m", "ILC gain p of the input learning law (5)"),
     ("gains.q", "q", "1/s", "ILC gain q of the parameter learning law (6)"),
@@ -237,7 +237,7 @@ def _build_schema() -> tuple[ParamSpec, ...]:
                                _PHYSICAL_UNITS.get(f.name, "SI"),
                                f"three-element model (1) / Section V: {f.name}"))
     defaults = ControllerSettings()
-    for name, attr, unit, desc in _CONTROLLER_PARAMS:
+    for name, attr, unit, desc in CONTROLLER_PARAMETERS:
         value = getattr(defaults, attr)
         if isinstance(value, tuple):
             value = [float(v) for v in value]
@@ -263,7 +263,7 @@ def _flatten(prefix: str, value: Any, out: dict[str, Any]) -> None:
         out[prefix] = value
 
 
-def _check_value(spec: ParamSpec, value: Any, where: str) -> Any:
+def check_value(spec: ParamSpec, value: Any, where: str) -> Any:
     expected = spec.type_name
     if expected == "double":
         if isinstance(value, bool) or not isinstance(value, float):
@@ -425,7 +425,7 @@ class Scenario:
 
     def controller(self) -> ControllerSettings:
         kwargs: dict[str, Any] = {}
-        for name, attr, _unit, _desc in _CONTROLLER_PARAMS:
+        for name, attr, _unit, _desc in CONTROLLER_PARAMETERS:
             value = self.get(name, CONTROLLER_NODE)
             kwargs[attr] = tuple(value) if isinstance(value, list) else value
         return ControllerSettings(**kwargs)
@@ -439,7 +439,7 @@ class Scenario:
             if len(matches) != 1:
                 raise ScenarioError(f"unknown parameter {name!r}")
             spec = _BY_KEY[matches[0]]
-            values[matches[0]] = _check_value(spec, value, "override ")
+            values[matches[0]] = check_value(spec, value, "override ")
         return replace(self, values=values)
 
     def to_yaml(self) -> str:
@@ -507,7 +507,7 @@ def parse_scenario(text: str, source_path: Path | None = None,
                     hint = f" (did you mean {close[0]!r}?)" if close else ""
                 raise ScenarioError(f"{where}unknown parameter {name!r} in section "
                                     f"{section!r}{hint}")
-            values[(section, name)] = _check_value(spec, value, f"{where}{section}: ")
+            values[(section, name)] = check_value(spec, value, f"{where}{section}: ")
     return Scenario(values, source_text=text, source_path=source_path)
 
 

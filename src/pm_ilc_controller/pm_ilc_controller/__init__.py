@@ -1,1 +1,1 @@
-"""Robust BLF-ILC controller of a pneumatic muscle: pure law, buffers, offline run, ROS 2 node."""
+"""Robust BLF-ILC controller of a pneumatic muscle: the pure law core and the controller node."""

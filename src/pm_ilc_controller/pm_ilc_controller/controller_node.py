@@ -89,12 +89,15 @@ from rclpy.parameter import Parameter
 from rclpy.serialization import deserialize_message
 
 from pm_description import interface as api
-from pm_description.cdr import CdrTemplate, find_double, joint_names_bytes, read_joint_state
-from pm_description.ros_shell import declare_extra, declare_scenario, msg_type, qos_profile, \
-    run_node, serialize_exact, set_stamp, srv_type, stamp_ns, with_liveliness
+from pm_ros_common.cdr import CdrTemplate, find_double, joint_names_bytes, read_joint_state
+from pm_ros_common.node_runner import run_node
+from pm_ros_common.parameters import declare_extra, declare_scenario
+from pm_ros_common.qos import msg_type, qos_profile, srv_type, with_liveliness
+from pm_ros_common.serialization import serialize_exact
+from pm_ros_common.stamps import set_stamp, stamp_ns
 from pm_description.scenario import CONTROLLER_NODE, ScenarioError
 from pm_description.trajectory import TrajectoryError, plan_lead_in
-from pm_reference.messages import message_to_trajectory
+from pm_ros_common.reference_codec import message_to_trajectory
 
 from .baselines import describe_law, make_law
 from .buffers import BufferFileError, LearningBuffers
@@ -156,7 +159,7 @@ class IlcControllerNode(Node):
         self._status_pub = self.create_publisher(
             DiagnosticArray, api.CONTROLLER_STATUS.name, qos_profile(api.CONTROLLER_STATUS))
 
-        # The loop's messages go out as CDR templates patched in place (pm_description.cdr:
+        # The loop's messages go out as CDR templates patched in place (pm_ros_common.cdr:
         # 4 us a publish instead of rclpy's 11-17 us conversion), and joint_states is
         # read from its bytes; the messages are the contract's types, byte for byte.
         command = msg_type(api.PRESSURE_COMMAND)()

@@ -23,7 +23,7 @@ from math import isfinite
 from typing import Any, Iterable, Mapping
 
 from pm_description.scenario import CONTROLLER_NODE, SCHEMA, Scenario, ScenarioError, \
-    _check_value
+    check_value
 
 from .law import check_preconditions
 
@@ -141,7 +141,7 @@ def runtime_change(scenario: Scenario, changes: Mapping[str, Any], reference: An
         spec = by_name[name]
         if spec.type_name == "double_array" and not isinstance(value, list):
             value = [float(v) for v in value]
-        values[(spec.section, name)] = _check_value(spec, value, "")
+        values[(spec.section, name)] = check_value(spec, value, "")
     changed = Scenario(values, scenario.source_text, scenario.source_path)
     check_preconditions(changed.controller(),
                         reference if reference is not None else changed.reference(),

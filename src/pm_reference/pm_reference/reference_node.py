@@ -6,7 +6,7 @@ Topics (names, types, QoS and units are those of :mod:`pm_description.interface`
 * pub ``reference_trajectory`` (:data:`~pm_description.interface.REFERENCE_TRAJECTORY`,
   latched, once): planned on the first state sample -- the lead-in onto the
   orbit (``time_from_start < 0``) and one period (``0 <= time_from_start < T``),
-  ``header.stamp = t0``; encoding in :mod:`pm_reference.messages`.
+  ``header.stamp = t0``; encoding in :mod:`pm_ros_common.reference_codec`.
 * pub ``reference`` (:data:`~pm_description.interface.REFERENCE`): for every
   state sample (the first included) one point, same stamp, ``time_from_start =
   t - t0`` (signed): learning sample ``n = (t - t0) / dt``; ``n >= 0`` gives the
@@ -47,13 +47,15 @@ from trajectory_msgs.msg import JointTrajectoryPoint
 
 from pm_description.interface import (JOINT_NAME, NANOSECONDS_PER_SECOND, REFERENCE,
                                       REFERENCE_TRAJECTORY, STATE, sample_period_ns)
-from pm_description.cdr import CdrTemplate, find_double, find_time, read_stamp
-from pm_description.ros_shell import (declare_extra, declare_scenario, msg_type, qos_profile,
-                                      run_node, serialize_exact, with_liveliness)
+from pm_ros_common.cdr import CdrTemplate, find_double, find_time, read_stamp
+from pm_ros_common.node_runner import run_node
+from pm_ros_common.parameters import declare_extra, declare_scenario
+from pm_ros_common.qos import msg_type, qos_profile, with_liveliness
+from pm_ros_common.serialization import serialize_exact
 from pm_description.scenario import REFERENCE_NODE, ScenarioError
 from pm_description.trajectory import PeriodicReference, TrajectoryError
 
-from .messages import reference_dt_ns, trajectory_to_message
+from pm_ros_common.reference_codec import reference_dt_ns, trajectory_to_message
 
 __all__ = ["PmReferenceNode", "main"]
 
@@ -87,7 +89,7 @@ class PmReferenceNode(Node):
 
         traj_type = msg_type(REFERENCE_TRAJECTORY)
         # The per-sample reference goes out as a CDR template patched in place
-        # (pm_description.cdr): a one-point JointTrajectory, marker values to find.
+        # (pm_ros_common.cdr): a one-point JointTrajectory, marker values to find.
         msg = traj_type()
         msg.joint_names = [JOINT_NAME]
         markers = (1.0e300, 1.1e300, 1.2e300)
@@ -174,7 +176,7 @@ class PmReferenceNode(Node):
 
     def _on_state(self, data: bytes) -> None:
         """Publish the reference point for this state's stamp (the state as CDR bytes:
-        only its stamp is needed per sample; pm_description.cdr)."""
+        only its stamp is needed per sample; pm_ros_common.cdr)."""
         t = read_stamp(data)
         if t is None or self._t0_ns is None:
             msg = deserialize_message(data, self._state_type)

@@ -15,10 +15,10 @@ from rclpy.exceptions import InvalidParameterTypeException, InvalidParameterValu
 from rclpy.node import Node
 
 from pm_description.interface import REFERENCE_TRAJECTORY
-from pm_description.ros_shell import declare_extra
+from pm_ros_common.parameters import declare_extra
 from pm_description.scenario import ScenarioError
 from pm_description.trajectory import TrajectoryError
-from pm_reference.messages import message_to_trajectory
+from pm_ros_common.reference_codec import message_to_trajectory
 
 __all__ = ["PlantStart", "declare_plant_start", "trial_end"]
 

@@ -91,10 +91,13 @@ from pm_description.interface import (CLOCK, JOINT_NAME, PA_PER_KPA,
                                       REFERENCE_TRAJECTORY, SIM_STATUS, STATE,
                                       command_to_pressure,
                                       LOOP_CONSUMER_QOS, sample_period_ns)
-from pm_description.cdr import CdrTemplate, find_double, read_fluid_pressure
+from pm_ros_common.cdr import CdrTemplate, find_double, read_fluid_pressure
 from pm_description.plant import PlantSimulator
-from pm_description.ros_shell import (declare_extra, declare_scenario, msg_type, qos_profile,
-                                      run_node, serialize_exact, set_stamp, stamp_ns)
+from pm_ros_common.node_runner import run_node
+from pm_ros_common.parameters import declare_extra, declare_scenario
+from pm_ros_common.qos import msg_type, qos_profile
+from pm_ros_common.serialization import serialize_exact
+from pm_ros_common.stamps import set_stamp, stamp_ns
 from pm_description.scenario import SIM_NODE, ScenarioError
 from pm_description.trajectory import TrajectoryError
 from .plant_side import declare_plant_start, trial_end
@@ -279,7 +282,7 @@ class PmSimNode(Node):
         self._thread: threading.Thread | None = None
         self._status_lock = threading.Lock()
 
-        # The per-sample messages as CDR templates patched in place (pm_description.cdr:
+        # The per-sample messages as CDR templates patched in place (pm_ros_common.cdr:
         # rclpy's conversion was most of a publish); the contract's types, byte for byte.
         js_type = msg_type(STATE)
         state = js_type()

@@ -1,0 +1,524 @@
+"""``pm_bringup``: run a recorded trial -- every node its own process (no launch).
+
+Starts the recorder, the controller, the reference and the simulator (in that
+order, so every subscriber is up before the first sample), shows progress per
+iteration, stops every process cleanly after N learning iterations, and prints
+where the bag and the summary are::
+
+    pm_bringup --case paper_case1 --iterations 20 --clock-mode lockstep
+
+Everything of a trial goes into ``bags/<trial>/``, which is the rosbag2 bag
+(``metadata.yaml`` + ``<trial>_0.mcap``; ``ros2 bag info bags/<trial>`` reads
+it) and also holds ``params.yaml`` (the full scenario as run),
+``summary.csv`` (the per-iteration table), ``buffers/`` (the learning buffers
+of every finished iteration) and ``logs/`` (each node's output).
+
+The nodes run on the sample stamps, not on ROS time, so none of them needs
+``use_sim_time``; in lockstep the simulator still publishes ``/clock`` for
+tools that do.  Run it inside ``../shared/rosns`` on a shared machine so that
+DDS stays on loopback.
+"""
+
+from __future__ import annotations
+
+import argparse
+import os
+import signal
+import subprocess
+import sys
+import time
+from dataclasses import dataclass, field
+from datetime import datetime
+from pathlib import Path
+from typing import Any, Sequence
+
+
+from pm_description.scenario import PAPER_CASES, Scenario, ScenarioError, load_scenario, \
+    paper_scenario_path, parse_overrides
+from pm_description.trajectory import TrajectoryError
+
+from pm_ilc_controller.law import check_preconditions
+from pm_ilc_controller.metrics import COLUMNS, Limits, format_table, write_csv
+
+__all__ = ["main", "TrialProcesses", "NodeProcess", "node_command"]
+
+NODE_MODULES = {
+    "pm_recorder": "pm_bag.recorder_node",
+    "pm_ilc_controller": "pm_ilc_controller.controller_node",
+    "pm_reference": "pm_reference.reference_node",
+    "pm_sim": "pm_sim_node.sim_node",
+    "pm_rig_driver": "pm_rig_driver.driver_node",
+}
+PLANTS = ("sim", "rig")   # --plant: the simulator, or the rig driver (docs/rig.md)
+_PLANT_NODES = ("pm_sim", "pm_rig_driver", "pm_board_emulator")
+#: Safety settings for lockstep trials: a simulated plant waits for its command, so a
+#: pause of the loop (a loaded machine) is no danger, and a short watchdog would
+#: only interrupt a deterministic trial; a dead peer is still noticed within 1 s.
+LOCKSTEP_SAFETY = {"pm_ilc_controller": {"watchdog.timeout": 1.0},
+                   "pm_reference": {"liveliness.lease": 1.0}}
+
+
+def node_command(node: str, params_file: Path, overrides: dict[str, Any]) -> list[str]:
+    """The command line that starts ``node`` with the params file and ``-p`` overrides."""
+    cmd = [sys.executable, "-m", NODE_MODULES[node], "--ros-args", "--params-file",
+           str(params_file)]
+    for name, value in overrides.items():
+        if isinstance(value, bool):
+            text = "true" if value else "false"
+        else:
+            text = str(value)
+        cmd += ["-p", f"{name}:={text}"]
+    return cmd
+
+
+@dataclass
+class NodeProcess:
+    name: str
+    command: list[str]
+    log_path: Path
+    process: subprocess.Popen[bytes] | None = None
+    _log: Any = None
+
+    def start(self, env: dict[str, str]) -> None:
+        self.log_path.parent.mkdir(parents=True, exist_ok=True)
+        self._log = self.log_path.open("wb")
+        self.process = subprocess.Popen(self.command, stdout=self._log, stderr=subprocess.STDOUT,
+                                        stdin=subprocess.DEVNULL, env=env)
+
+    def poll(self) -> int | None:
+        return None if self.process is None else self.process.poll()
+
+    def log_tail(self, lines: int = 15) -> str:
+        try:
+            text = self.log_path.read_text(errors="replace").splitlines()
+        except OSError:
+            return ""
+        return "\n".join(text[-lines:])
+
+    def stop(self, timeout: float = 5.0) -> int | None:
+        """SIGINT, then SIGTERM, then SIGKILL; returns the exit code."""
+        proc = self.process
+        if proc is None:
+            return None
+        for sig, wait in ((signal.SIGINT, timeout), (signal.SIGTERM, 1.0), (signal.SIGKILL, 2.0)):
+            if proc.poll() is not None:
+                break
+            proc.send_signal(sig)
+            try:
+                proc.wait(wait)
+            except subprocess.TimeoutExpired:
+                continue
+        if self._log is not None:
+            self._log.close()
+        return proc.poll()
+
+
+@dataclass
+class TrialProcesses:
+    """The node processes of one trial, stopped in reverse start order."""
+
+    nodes: list[NodeProcess] = field(default_factory=list)
+
+    def start(self, env: dict[str, str], rt_priority: int = 0) -> None:
+        """Start every node; with ``rt_priority`` the loop's nodes (not the recorder, which
+        has a 10 s history to catch up with) run under SCHED_FIFO (ros_shell.run_node)."""
+        for node in self.nodes:
+            node_env = env
+            if rt_priority and node.name != "pm_recorder":
+                node_env = {**env, "PM_ILC_RT_PRIORITY": str(rt_priority)}
+            node.start(node_env)
+
+    def exited(self) -> NodeProcess | None:
+        for node in self.nodes:
+            if node.poll() is not None:
+                return node
+        return None
+
+    def stop(self, plant_grace: float = 0.2, timeout: float = 3.0) -> dict[str, int | None]:
+        """Stop every process, within well under a second when they answer SIGINT.
+
+        The plant first (no more samples; ``plant_grace`` s for its last messages to be
+        recorded), then all the others at once; a process that has not exited after
+        ``timeout`` s gets SIGTERM, then SIGKILL (NodeProcess.stop).
+        """
+        plants = [n for n in self.nodes if n.name in _PLANT_NODES]
+        others = [n for n in self.nodes if n.name not in _PLANT_NODES]
+        for group, grace in ((plants, plant_grace), (others, timeout)):
+            for node in group:
+                if node.poll() is None and node.process is not None:
+                    node.process.send_signal(signal.SIGINT)
+            deadline = time.monotonic() + grace
+            while time.monotonic() < deadline and any(n.poll() is None for n in group):
+                time.sleep(0.01)
+        return {node.name: node.stop(timeout=0.0) for node in self.nodes}
+
+    def memory_kib(self) -> dict[str, int]:
+        """Resident memory (VmRSS) of each running node process, KiB (Linux /proc)."""
+        rss = {}
+        for node in self.nodes:
+            if node.process is None or node.poll() is not None:
+                continue
+            try:
+                for line in Path(f"/proc/{node.process.pid}/status").read_text().splitlines():
+                    if line.startswith("VmRSS:"):
+                        rss[node.name] = int(line.split()[1])
+            except OSError:
+                pass
+        return rss
+
+
+class _SummaryListener:
+    """A small rclpy node in the bring-up that follows ``iteration_summary``."""
+
+    def __init__(self) -> None:
+        import rclpy
+        from diagnostic_msgs.msg import DiagnosticArray
+
+        from pm_description import interface as api
+        from pm_ros_common.qos import qos_profile
+
+        from rclpy.signals import SignalHandlerOptions
+
+        # No rclpy signal handlers here: SIGINT must reach run_trial as KeyboardInterrupt
+        # (with rclpy's, spin_once raised ExternalShutdownException and the trial's
+        # nodes were left to the finally clause without the "interrupted" report).
+        rclpy.init(args=["--ros-args", "--disable-rosout-logs"],
+                   signal_handler_options=SignalHandlerOptions.NO)
+        self._rclpy = rclpy
+        self.node = rclpy.create_node("pm_bringup")
+        self.rows: dict[int, dict[str, Any]] = {}
+        self.sim_status: dict[str, str] = {}
+        self.node.create_subscription(DiagnosticArray, api.ITERATION_SUMMARY.name, self._on_summary,
+                                      qos_profile(api.ITERATION_SUMMARY))
+        self.node.create_subscription(DiagnosticArray, api.SIM_STATUS.name, self._on_sim_status,
+                                      qos_profile(api.SIM_STATUS))
+
+    def _on_summary(self, msg: Any) -> None:
+        for status in msg.status:
+            values = {kv.key: kv.value for kv in status.values}
+            if "iteration" not in values:
+                continue
+            row: dict[str, Any] = {"iteration": int(values["iteration"])}
+            for name, *_ in COLUMNS[1:]:
+                row[name] = float(values[name])
+            row["barrier_samples"] = int(values.get("barrier_samples", "0"))
+            self.rows[row["iteration"]] = row
+
+    def _on_sim_status(self, msg: Any) -> None:
+        for status in msg.status:
+            self.sim_status = {kv.key: kv.value for kv in status.values}
+
+    def spin_once(self, timeout: float) -> None:
+        self._rclpy.spin_once(self.node, timeout_sec=timeout)
+
+    def close(self) -> None:
+        self.node.destroy_node()
+        self._rclpy.try_shutdown()
+
+
+def _plant_nodes(plant: str, folder: Path, params: Path, overrides: dict[str, Any],
+                 clock_mode: str, rig: dict[str, Any]) -> list[NodeProcess]:
+    """The plant's processes: ``pm_sim``, or ``pm_rig_driver`` (+ the board emulator)."""
+    logs = folder / "logs"
+    if plant == "sim":
+        return [NodeProcess("pm_sim", node_command("pm_sim", params, {
+            "clock_mode": clock_mode, **overrides}), logs / "pm_sim.log")]
+    nodes = []
+    port = rig.get("port")
+    if rig.get("emulate"):
+        port = str(folder / "board.pty")   # the emulator's pty, as a symlink
+        nodes.append(NodeProcess("pm_board_emulator", [
+            sys.executable, "-m", "pm_rig_driver.board_emulator", "--scenario", str(params),
+            "--link", port], logs / "pm_board_emulator.log"))
+    if port:
+        overrides = {**overrides, "serial.port": port}
+    # Node-qualified, so that they win over the pm_rig_driver section of --rig-params.
+    command = node_command("pm_rig_driver", params,
+                           {f"pm_rig_driver:{name}": value for name, value in overrides.items()})
+    if rig.get("params"):     # the driver's own params file, after the scenario's
+        at = command.index("--params-file") + 2
+        command[at:at] = ["--params-file", str(rig["params"])]
+    nodes.append(NodeProcess("pm_rig_driver", command, logs / "pm_rig_driver.log"))
+    return nodes
+
+
+def _sigterm_as_interrupt(signum: int, frame: Any) -> None:
+    """SIGTERM stops a trial as Ctrl-C does: every node stopped, the bag closed."""
+    raise KeyboardInterrupt
+
+
+def _write_memory(memory: dict[int, dict[str, int]], path: Path, log: Any) -> None:
+    """memory.csv: each node's resident memory at each iteration end; print the first
+    and the last (and iteration 10 when there are more)."""
+    nodes = sorted({name for row in memory.values() for name in row})
+    lines = ["iteration," + ",".join(f"{name}_rss_kib" for name in nodes)]
+    for i in sorted(memory):
+        lines.append(f"{i}," + ",".join(str(memory[i].get(name, "")) for name in nodes))
+    path.write_text("\n".join(lines) + "\n")
+    shown = sorted({min(memory), max(memory)} | ({10} if 10 in memory else set()))
+    text = "; ".join(f"iteration {i}: " + ", ".join(f"{name} {memory[i][name] / 1024:.1f}"
+                                                     for name in nodes if name in memory[i])
+                     for i in shown)
+    print(f"[pm_bringup] resident memory (MiB): {text} ({path.name})", file=log)
+
+
+def run_trial(scenario: Scenario, scenario_path: Path, iterations: int, clock_mode: str,
+              bags: Path, trial: str, record: bool, timeout: float,
+              log: Any = sys.stderr, plant: str = "sim",
+              rig: dict[str, Any] | None = None,
+              node_params: dict[str, dict[str, Any]] | None = None,
+              rt_priority: int = 0) -> tuple[Path, list[dict[str, Any]]]:
+    """Run one trial; returns its folder and the per-iteration rows.
+
+    ``node_params`` (node name -> {parameter: value}) are passed as ``-p`` to that
+    node after bring-up's own settings (so they win); in lockstep
+    :data:`LOCKSTEP_SAFETY` comes first.
+    """
+    extra: dict[str, dict[str, Any]] = {}
+    for source in ((LOCKSTEP_SAFETY if clock_mode == "lockstep" else {}), node_params or {}):
+        for node, values in source.items():
+            extra.setdefault(node, {}).update(values)
+    folder = bags / trial
+    if folder.exists() and any(folder.iterdir()):
+        raise ScenarioError(f"trial folder '{folder}' exists and is not empty; choose another "
+                            "--trial name")
+    folder.mkdir(parents=True, exist_ok=True)
+    params = folder / "params.yaml"
+    params.write_text(f"# pm_bringup: scenario '{scenario.name}' from {scenario_path}\n"
+                      + scenario.to_yaml())
+    buffers = folder / "buffers"
+    subscribers = 2 + (1 if record else 0)  # controller, reference (+ recorder) on joint_states
+    nodes: list[NodeProcess] = []
+    if record:
+        nodes.append(NodeProcess("pm_recorder", node_command("pm_recorder", params, {
+            "bag.folder": str(folder), "bag.trial": trial, "scenario_file": str(params),
+            **extra.get("pm_recorder", {})}),
+            folder / "logs" / "pm_recorder.log"))
+    nodes.append(NodeProcess("pm_ilc_controller", node_command("pm_ilc_controller", params, {
+        "trial.iterations": iterations, "buffers.directory": str(buffers),
+        "start.min_command_subscribers": 1 + int(record),
+        "start.min_state_subscribers": int(record), **extra.get("pm_ilc_controller", {})}),
+        folder / "logs" / "pm_ilc_controller.log"))
+    nodes.append(NodeProcess("pm_reference", node_command("pm_reference", params, {
+        "start.min_reference_subscribers": int(record), **extra.get("pm_reference", {})}),
+        folder / "logs" / "pm_reference.log"))
+    nodes += _plant_nodes(plant, folder, params, {
+        "start.min_subscribers": subscribers,
+        "start.min_pressure_subscribers": int(record),
+        "start.min_command_publishers": 1,
+        "trial.iterations": iterations,
+        **extra.get("pm_sim" if plant == "sim" else "pm_rig_driver", {})}, clock_mode, rig or {})
+    processes = TrialProcesses(nodes)
+    listener = _SummaryListener()
+    env = dict(os.environ)
+    started = time.monotonic()
+    interrupted = False
+    failed: NodeProcess | None = None
+    shown = 0
+    finished_at: float | None = None
+    arrivals: dict[int, float] = {}
+    memory: dict[int, dict[str, int]] = {}
+    previous_sigterm = signal.signal(signal.SIGTERM, _sigterm_as_interrupt)
+    # Explicitly: a process started in the background by a non-interactive shell inherits
+    # SIGINT ignored, and rclpy's own handlers are off in this process (_SummaryListener).
+    previous_sigint = signal.signal(signal.SIGINT, signal.default_int_handler)
+    try:
+        processes.start(env, rt_priority)
+        print(f"[pm_bringup] trial '{trial}': {iterations} iterations of {scenario.name}, "
+              f"{clock_mode} clock, {'recording' if record else 'not recording'}"
+              + (f", plant: rig driver ({'emulated board' if (rig or {}).get('emulate') else 'board'})"
+                 if plant == "rig" else ""), file=log)
+        while True:
+            listener.spin_once(0.05)
+            rows = listener.rows
+            new = sorted(i for i in rows if i > shown)
+            for i in new:
+                r = rows[i]
+                arrivals[i] = time.monotonic()
+                memory[i] = processes.memory_kib()
+                print(f"[pm_bringup] iteration {i:3d}  rms e1 {r['rms_e1']:.3e} m  "
+                      f"max|gamma2| {r['max_gamma2']:.3e} m/s  "
+                      f"({time.monotonic() - started:.1f} s)", file=log, flush=True)
+                shown = i
+            complete = listener.sim_status.get("trial_complete") == "true"
+            if len(rows) >= iterations or complete:
+                # Wait briefly for the plant's final status (its late/missing counts), or
+                # for the last summary when the plant finished first (a fault can cost
+                # iterations: the plant ends on time, not on the learned count).
+                if finished_at is None:
+                    finished_at = time.monotonic()
+                if ((complete and len(rows) >= iterations)
+                        or time.monotonic() - finished_at > (2.0 if complete else 5.0)):
+                    break
+            failed = processes.exited()
+            if failed is not None:
+                break
+            if time.monotonic() - started > timeout:
+                raise TimeoutError(f"trial did not finish {iterations} iterations in {timeout:g} s")
+    except KeyboardInterrupt:
+        interrupted = True
+    finally:
+        codes = processes.stop()
+        listener.close()
+        signal.signal(signal.SIGTERM, previous_sigterm)
+        signal.signal(signal.SIGINT, previous_sigint)
+    rows = [listener.rows[i] for i in sorted(listener.rows)]
+    if rows:
+        write_csv(rows, folder / "summary.csv")
+    if memory:
+        _write_memory(memory, folder / "memory.csv", log)
+    done = sorted(arrivals)
+    plant_rate = listener.sim_status.get("loop_samples_per_s")
+    if plant_rate is not None:
+        # The plant's own figure (lockstep): arrival times of the summaries here can bunch
+        # up when this process is slow to discover a fast trial.
+        print(f"[pm_bringup] loop throughput: {plant_rate} samples/s over "
+              f"{listener.sim_status.get('loop_samples')} samples from iteration 2 on "
+              f"({clock_mode}, {'recording' if record else 'not recording'}, measured by the "
+              "plant)", file=log)
+    elif len(done) >= 2:
+        # Between the first and the last iteration end: start-up excluded.
+        span = arrivals[done[-1]] - arrivals[done[0]]
+        samples = (len(done) - 1) * scenario.reference().samples
+        print(f"[pm_bringup] loop throughput: {samples} samples in {span:.2f} s = "
+              f"{samples / span:.0f} samples/s ({clock_mode}, "
+              f"{'recording' if record else 'not recording'}, iterations "
+              f"{done[1]}-{done[-1]})", file=log)
+    status = listener.sim_status
+    if status:
+        print(f"[pm_bringup] plant: {status.get('samples_published', '?')} samples, late "
+              f"commands {status.get('late_commands', '?')}, missing commands "
+              f"{status.get('missing_commands', '?')} ({status.get('clock_mode', clock_mode)}); "
+              f"{status.get('samples_before_first_command', '0')} samples held before the "
+              f"first command, {status.get('tick_overruns', '0')} tick overruns", file=log)
+    if failed is not None:
+        raise RuntimeError(f"node {failed.name} exited with code {failed.poll()} during the "
+                           f"trial; its log ({failed.log_path}) ends:\n{failed.log_tail()}")
+    bad = {name: code for name, code in codes.items() if code not in (0, None, -2, 130)}
+    if bad:
+        print(f"[pm_bringup] warning: exit codes {bad}; see {folder / 'logs'}", file=log)
+    if interrupted:
+        print("[pm_bringup] interrupted: every node stopped", file=log)
+    return folder, rows
+
+
+def _build_parser() -> argparse.ArgumentParser:
+    parser = argparse.ArgumentParser(
+        prog="pm_bringup",
+        description="Run a BLF-ILC trial through ROS 2: simulator, reference, controller and "
+                    "recorder as separate processes; the trial is recorded to bags/<trial>/.")
+    parser.add_argument("--scenario", type=Path, help="scenario YAML (a ROS 2 params file)")
+    parser.add_argument("--case", choices=PAPER_CASES, default="paper_case1",
+                        help="shipped scenario when no --scenario (paper_case1)")
+    parser.add_argument("--iterations", type=int, default=20, help="learning iterations (20)")
+    parser.add_argument("--clock-mode", choices=("lockstep", "realtime"), default=None,
+                        help="lockstep (default; deterministic) or realtime (1 kHz wall clock; "
+                             "starts from rest with a lead-in unless --set initial_state.mode; "
+                             "the only mode, and the default, with --plant rig)")
+    parser.add_argument("--plant", choices=PLANTS, default="sim",
+                        help="sim: the simulator pm_sim (default); rig: the rig driver "
+                             "pm_rig_driver talking to the board (docs/rig.md)")
+    parser.add_argument("--port", help="rig: the board's serial port (else serial.port of "
+                                       "--rig-params, default /dev/ttyACM0)")
+    parser.add_argument("--rig-params", type=Path,
+                        help="rig: a ROS 2 params file with the pm_rig_driver section")
+    parser.add_argument("--emulate", action="store_true",
+                        help="rig: start pm_board_emulator (the scenario's plant behind a pty) "
+                             "and drive it instead of a board")
+    parser.add_argument("--bags", type=Path, default=Path("bags"), help="bag folder (bags)")
+    parser.add_argument("--trial", help="trial name (default: <scenario>_<mode>_<time>)")
+    parser.add_argument("--set", action="append", default=[], metavar="NAME=VALUE",
+                        help="override a scenario parameter; repeatable")
+    parser.add_argument("--param", action="append", default=[], metavar="NODE:NAME=VALUE",
+                        help="a node's own parameter (not a scenario one), e.g. "
+                             "pm_ilc_controller:watchdog.timeout=0.2; repeatable")
+    parser.add_argument("--rt-priority", type=int, default=0, metavar="N",
+                        help="run the loop's nodes (plant, controller, reference; not the "
+                             "recorder) under SCHED_FIFO priority N (1-99; needs CAP_SYS_NICE): "
+                             "what a realtime trial on a shared machine needs "
+                             "(docs/performance.md); 0 = normal scheduling (default)")
+    parser.add_argument("--no-record", action="store_true", help="run without recording a bag")
+    parser.add_argument("--timeout", type=float, default=None,
+                        help="wall-clock limit in s (default: generous for the mode)")
+    return parser
+
+
+def parse_node_params(items: Sequence[str]) -> dict[str, dict[str, Any]]:
+    """``--param NODE:NAME=VALUE`` items as {node: {name: value}} (values read as YAML)."""
+    out: dict[str, dict[str, Any]] = {}
+    for item in items:
+        node, sep, rest = item.partition(":")
+        if not sep or "=" not in rest or node not in NODE_MODULES:
+            raise ScenarioError(f"--param {item!r} must be NODE:NAME=VALUE with NODE one of "
+                                f"{', '.join(NODE_MODULES)}, e.g. "
+                                "pm_ilc_controller:watchdog.timeout=0.2")
+        for name, value in parse_overrides([rest]).items():
+            out.setdefault(node, {})[name.replace("__", ".")] = value
+    return out
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    args = _build_parser().parse_args(argv)
+    try:
+        if args.iterations < 1:
+            raise ScenarioError(f"--iterations {args.iterations} must be >= 1")
+        if not 0 <= args.rt_priority <= 99:
+            raise ScenarioError(f"--rt-priority {args.rt_priority} must be in 0..99 "
+                                "(0 = normal scheduling)")
+        if args.clock_mode is None:
+            args.clock_mode = "realtime" if args.plant == "rig" else "lockstep"
+        if args.plant == "rig" and args.clock_mode != "realtime":
+            raise ScenarioError("--plant rig runs in realtime only (the board is the clock); "
+                                f"drop --clock-mode {args.clock_mode}")
+        if args.plant == "sim" and (args.port or args.rig_params or args.emulate):
+            raise ScenarioError("--port, --rig-params and --emulate need --plant rig")
+        if args.rig_params is not None and not args.rig_params.is_file():
+            raise ScenarioError(f"--rig-params '{args.rig_params}' does not exist")
+        path = args.scenario if args.scenario is not None else paper_scenario_path(args.case)
+        overrides = parse_overrides(args.set)
+        node_params = parse_node_params(args.param)
+        if args.clock_mode == "realtime" and "initial_state__mode" not in overrides:
+            # A realtime trial starts from rest, as a rig does, and runs the lead-in: the
+            # paper's on-orbit start needs the plant moving at exactly t0, which only
+            # lockstep can arrange (a realtime controller takes over ~0.1 s late).
+            overrides["initial_state__mode"] = "rest"
+        scenario = load_scenario(path).with_values(**overrides)
+        reference = scenario.reference()
+        plant = scenario.plant()
+        lead = scenario.lead_in(reference)
+        check_preconditions(scenario.controller(), reference, scenario.position_limit,
+                            scenario.velocity_limit, plant,
+                            None if lead is not None else scenario.initial_state(reference),
+                            sample_period=reference.dt)
+        trial = args.trial or (f"{scenario.name}_{'rig' if args.plant == 'rig' else args.clock_mode}_"
+                               f"{datetime.now().strftime('%Y%m%d-%H%M%S')}")
+        seconds = args.iterations * reference.period + (lead.period if lead else 0.0)
+        timeout = args.timeout if args.timeout is not None else 60.0 + 10.0 * seconds
+        folder, rows = run_trial(scenario, Path(path), args.iterations, args.clock_mode,
+                                 args.bags, trial, not args.no_record, timeout,
+                                 plant=args.plant, rig={"port": args.port, "emulate": args.emulate,
+                                                        "params": args.rig_params},
+                                 node_params=node_params, rt_priority=args.rt_priority)
+    except (ScenarioError, TrajectoryError) as exc:
+        print(f"pm_bringup: error: {exc}", file=sys.stderr)
+        return 2
+    except (RuntimeError, TimeoutError) as exc:
+        print(f"pm_bringup: {exc}", file=sys.stderr)
+        return 1
+    settings = scenario.controller()
+    limits = Limits(float(settings.kb1), float(settings.kb2), scenario.position_limit,
+                    scenario.velocity_limit)
+    if rows:
+        print(format_table(rows, title=f"{trial}: {len(rows)} iterations "
+                                       f"(kb1 = {limits.kb1:g} m, kb2 = {limits.kb2:g} m/s)"))
+    print(f"\ntrial folder: {folder}/")
+    if not args.no_record:
+        print(f"  bag:       {folder}/  (rosbag2, MCAP storage: metadata.yaml + {trial}_0.mcap)")
+    print(f"  summary:   {folder / 'summary.csv'}")
+    print(f"  buffers:   {folder / 'buffers'}/")
+    print(f"  logs:      {folder / 'logs'}/")
+    return 0 if len(rows) >= args.iterations else 1
+
+
+if __name__ == "__main__":
+    sys.exit(main())

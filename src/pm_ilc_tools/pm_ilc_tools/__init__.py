@@ -1,0 +1,1 @@
+"""Offline tools of pm-ilc: the paper's reproduction, comparisons, sweeps, bag analysis and figures."""

@@ -1,0 +1,34 @@
+import os
+from glob import glob
+
+from setuptools import find_packages, setup
+
+package_name = 'pm_rig_driver'
+
+# ament_python layout (as ros2/demos demo_nodes_py).  Run-time dependencies are
+# declared in package.xml (rosdep keys) and pinned for pip in requirements.txt;
+# install_requires stays ROS-style so pip never looks the sibling packages up
+# on an index.  Paths are relative to this directory (pip and colcon run here).
+setup(
+    name=package_name,
+    version='0.1.0',
+    packages=find_packages(exclude=['test', 'test.*']),
+    data_files=[
+        ('share/ament_index/resource_index/packages', ['resource/' + package_name]),
+        ('share/' + package_name, ['package.xml']),
+        (os.path.join('share', package_name, 'config'), glob('config/*')),
+    ],
+    install_requires=['setuptools'],
+    zip_safe=True,
+    maintainer='pm-ilc maintainers',
+    maintainer_email='pm-ilc@example.com',
+    description='ROS 2 rig driver: serial protocol, device backends, driver node and board emulator.',
+    license='Apache-2.0',
+    extras_require={'test': ['pytest']},
+    entry_points={
+        'console_scripts': [
+            'pm_rig_driver = pm_rig_driver.driver_node:main',
+            'pm_board_emulator = pm_rig_driver.board_emulator:main',
+        ],
+    },
+)

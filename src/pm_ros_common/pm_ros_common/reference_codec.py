@@ -1,0 +1,141 @@
+"""The latched ``reference_trajectory`` message <-> the pure trajectory objects.
+
+Encoding (:data:`pm_description.interface.REFERENCE_TRAJECTORY`)::
+
+    header.stamp   = t0, the start of learning iteration 1 (integer ns)
+    joint_names    = [JOINT_NAME]
+    points[m]      m = 0 .. M-1: the lead-in, time_from_start = (m - M) dt  (< 0)
+    points[M + k]  k = 0 .. N-1: one period,  time_from_start = k dt        (>= 0)
+    each point     positions = [x1r], velocities = [x2r], accelerations = [x2r_dot]
+
+Negative ``time_from_start`` uses the floor convention of
+:func:`pm_ros_common.stamps.set_stamp`: ``sec`` negative, ``nanosec`` in
+``[0, 1e9)``, so ``-1 ms`` is ``sec = -1, nanosec = 999000000``.
+
+:func:`message_to_trajectory` is the one decoder (the controller and the
+simulator read the latched message with it).  It is exact: the sample arrays
+come back bit for bit (``float64`` both ways), ``dt`` is the point spacing in
+integer nanoseconds, ``period = N dt`` and the lead-in's ``period = M dt``
+(``count * dt_ns / 1e9``, the correctly rounded value -- what
+:func:`pm_description.trajectory.sinusoid` and
+:func:`~pm_description.trajectory.plan_lead_in` hold for a rate that divides a
+second).  The message does not carry the value at ``t = T``: the decoded
+reference is periodic by construction (it was checked closed by the
+publisher), so its ``end_state`` is its own first sample, and the lead-in's
+``end_state`` is that same first sample (the orbit's phase 0, as
+:func:`~pm_description.trajectory.plan_lead_in` sets it).  Descriptions are
+not carried.
+
+No rclpy API is used here (only message classes and the stamp helpers), so the
+conversion is testable without a ROS graph.
+"""
+
+from __future__ import annotations
+
+from array import array
+from typing import Sequence
+
+from trajectory_msgs.msg import JointTrajectory, JointTrajectoryPoint
+
+from pm_description.interface import JOINT_NAME, NANOSECONDS_PER_SECOND, sample_period_ns
+from pm_ros_common.stamps import set_stamp, stamp_ns
+from pm_description.trajectory import PeriodicReference, TrajectoryError
+
+__all__ = ["trajectory_to_message", "message_to_trajectory", "reference_dt_ns"]
+
+_DECODED = "from reference_trajectory"
+
+
+def reference_dt_ns(trajectory: PeriodicReference) -> int:
+    """The sample period of a trajectory in integer nanoseconds (``period / samples``)."""
+    return sample_period_ns(trajectory.samples / trajectory.period)
+
+
+def _point(x1: float, x2: float, acc: float, tfs_ns: int) -> JointTrajectoryPoint:
+    point = JointTrajectoryPoint()
+    point.positions = array("d", (x1,))
+    point.velocities = array("d", (x2,))
+    point.accelerations = array("d", (acc,))
+    set_stamp(point.time_from_start, tfs_ns)
+    return point
+
+
+def trajectory_to_message(lead_in: PeriodicReference | None, reference: PeriodicReference,
+                          t0_ns: int) -> JointTrajectory:
+    """The ``reference_trajectory`` message of a lead-in (or None) and one period.
+
+    ``t0_ns`` is the stamp of learning sample 0 (the first sample after the
+    lead-in).  Raises :class:`TrajectoryError` when the lead-in's sample period
+    differs from the reference's.
+    """
+    dt_ns = reference_dt_ns(reference)
+    msg = JointTrajectory()
+    set_stamp(msg.header.stamp, int(t0_ns))
+    msg.joint_names = [JOINT_NAME]
+    points: list[JointTrajectoryPoint] = []
+    if lead_in is not None:
+        lead_dt_ns = reference_dt_ns(lead_in)
+        if lead_dt_ns != dt_ns:
+            raise TrajectoryError(f"lead-in sample period {lead_dt_ns} ns differs from the "
+                                  f"reference's {dt_ns} ns")
+        m_total = lead_in.samples
+        for m, (x1, x2, acc) in enumerate(zip(lead_in.x1.tolist(), lead_in.x2.tolist(),
+                                              lead_in.x2_dot.tolist())):
+            points.append(_point(x1, x2, acc, (m - m_total) * dt_ns))
+    for k, (x1, x2, acc) in enumerate(zip(reference.x1.tolist(), reference.x2.tolist(),
+                                          reference.x2_dot.tolist())):
+        points.append(_point(x1, x2, acc, k * dt_ns))
+    msg.points = points
+    return msg
+
+
+def _scalar(values: Sequence[float], field: str, index: int) -> float:
+    if len(values) != 1:
+        raise TrajectoryError(f"reference_trajectory point {index}: {field} has {len(values)} "
+                              f"values; one joint ({JOINT_NAME!r}) needs exactly 1")
+    return float(values[0])
+
+
+def message_to_trajectory(msg: JointTrajectory
+                          ) -> tuple[PeriodicReference | None, PeriodicReference, int, int]:
+    """Decode ``reference_trajectory``: ``(lead_in or None, reference, t0_ns, dt_ns)``.
+
+    Exact inverse of :func:`trajectory_to_message` for the sample arrays (see
+    the module docstring for ``period`` and ``end_state``).  Refuses, with
+    :class:`TrajectoryError` naming the offending value, a message whose joint
+    is not :data:`JOINT_NAME`, whose points are not one value each, or whose
+    ``time_from_start`` are not the grid ``(m - M) dt`` / ``k dt`` in order.
+    """
+    if list(msg.joint_names) != [JOINT_NAME]:
+        raise TrajectoryError(f"reference_trajectory joint_names = {list(msg.joint_names)!r}; "
+                              f"expected [{JOINT_NAME!r}]")
+    points = msg.points
+    tfs = [stamp_ns(p.time_from_start) for p in points]
+    m_total = sum(1 for t in tfs if t < 0)
+    n_total = len(tfs) - m_total
+    if n_total < 2:
+        raise TrajectoryError(f"reference_trajectory has {n_total} points with "
+                              "time_from_start >= 0; a period needs at least 2")
+    dt_ns = tfs[m_total + 1]
+    if dt_ns <= 0:
+        raise TrajectoryError(f"reference_trajectory point {m_total + 1}: time_from_start = "
+                              f"{dt_ns} ns; the sample period must be > 0")
+    for i, t in enumerate(tfs):
+        expected = (i - m_total) * dt_ns
+        if t != expected:
+            raise TrajectoryError(
+                f"reference_trajectory point {i}: time_from_start = {t} ns, expected "
+                f"{expected} ns (({i} - {m_total} lead-in points) * dt = {dt_ns} ns)")
+    x1 = [_scalar(p.positions, "positions", i) for i, p in enumerate(points)]
+    x2 = [_scalar(p.velocities, "velocities", i) for i, p in enumerate(points)]
+    acc = [_scalar(p.accelerations, "accelerations", i) for i, p in enumerate(points)]
+    start = (x1[m_total], x2[m_total], acc[m_total])
+    reference = PeriodicReference(x1[m_total:], x2[m_total:], acc[m_total:],
+                                  n_total * dt_ns / NANOSECONDS_PER_SECOND, start,
+                                  description=_DECODED)
+    lead_in = None
+    if m_total:
+        lead_in = PeriodicReference(x1[:m_total], x2[:m_total], acc[:m_total],
+                                    m_total * dt_ns / NANOSECONDS_PER_SECOND, start,
+                                    description=f"lead-in {_DECODED}")
+    return lead_in, reference, stamp_ns(msg.header.stamp), dt_ns

@@ -1,0 +1,61 @@
+"""CDR bytes of rclpy messages, and message classes by rosidl name."""
+
+from __future__ import annotations
+
+import functools
+import importlib
+from typing import Any, Sequence
+
+from rclpy.serialization import deserialize_message, serialize_message
+
+from .cdr import CdrTemplate, find_double
+
+__all__ = ["serialize_exact", "message_class", "cdr_template"]
+
+
+def serialize_exact(msg: Any) -> bytes:
+    """Return ``msg`` as CDR bytes of exactly its length (for :class:`pm_ros_common.cdr.CdrTemplate`).
+
+    rclpy 7.1's ``serialize_message`` can return its buffer with stale bytes after the
+    message (a JointState with empty trailing arrays: 8 of them); published raw, they
+    would go on the wire, and strict readers (rosbags) refuse the message.  The exact
+    length is the shortest prefix rclpy deserializes.
+    """
+    data = serialize_message(msg)
+    kind = type(msg)
+    cut = len(data)
+    while cut > 4:
+        try:
+            deserialize_message(data[:cut - 1], kind)
+        except Exception:  # noqa: BLE001 - rclpy raises RMWError (too short)
+            break
+        cut -= 1
+    return data[:cut]
+
+
+def cdr_template(msg: Any, markers: Sequence[float]) -> CdrTemplate:
+    """Return the CDR template of ``msg`` whose patched fields hold the ``markers``.
+
+    Set each field that changes per sample to a distinct marker value (a double
+    that occurs nowhere else in the message), then call this once at start-up:
+    the template's :meth:`~pm_ros_common.cdr.CdrTemplate.pack` writes the stamp
+    and the values at the markers' offsets, in the order given.
+    """
+    data = serialize_exact(msg)
+    return CdrTemplate(data, [find_double(data, marker) for marker in markers])
+
+
+@functools.lru_cache(maxsize=None)
+def message_class(type_name: str) -> Any:
+    """Return the Python class of a rosidl type name (``pkg/msg/Type``, ``pkg/srv/Type``).
+
+    Raises :class:`LookupError` naming the type when its package is not installed.
+    """
+    parts = type_name.split("/")
+    if len(parts) != 3 or not all(parts):
+        raise LookupError(f"{type_name!r} is not a rosidl type name of the form pkg/msg/Type")
+    package, namespace, name = parts
+    try:
+        return getattr(importlib.import_module(f"{package}.{namespace}"), name)
+    except (ImportError, AttributeError) as err:
+        raise LookupError(f"no Python message class for {type_name!r}: {err}") from err

@@ -1,0 +1,103 @@
+"""Analysing a recorded trial without a ROS graph: labels, refusals, the docs' table.
+
+The checks on a real recorded trial are in tests/ros/test_analysis_trial.py.
+"""
+
+from __future__ import annotations
+
+import csv
+import struct
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from pm_description import interface as api
+from pm_description.scenario import load_scenario, paper_scenario_path
+from pm_ilc_tools import analyze_cli
+from pm_ilc_tools.analysis import (SCENARIO_METADATA, SIGNAL_OF_LABEL, TRIAL_METADATA,
+                                        BagAnalysisError, load_trial)
+from pm_ilc_controller.metrics import COLUMNS, Limits, trial_table
+from pm_bag.rosbag2_mcap import Rosbag2Writer
+from pm_ilc_controller.simulation import simulate
+
+ITERATIONS = 3
+TRIAL = "lockstep3"
+FIGURES = ("fig_errors.png", "fig_control_first.png", "fig_control_last.png", "fig_states.png")
+ROOT = Path(__file__).resolve().parents[2]
+
+
+
+def assert_rows_close(rows, expected, rtol: float = 1e-9) -> None:
+    assert [r["iteration"] for r in rows] == [r["iteration"] for r in expected]
+    for row, want in zip(rows, expected):
+        for name, *_ in COLUMNS[1:]:
+            np.testing.assert_allclose(row[name], want[name], rtol=rtol, atol=0.0,
+                                       err_msg=f"iteration {row['iteration']}, {name}")
+
+
+def run_cli(capsys, *args: str) -> tuple[int, str, str]:
+    code = analyze_cli.main([str(a) for a in args])
+    out = capsys.readouterr()
+    return code, out.out, out.err
+
+
+# --- pure checks ----------------------------------------------------------------------------
+
+def test_every_controller_state_label_is_read_by_name():
+    labels = {label for label, *_ in api.CONTROLLER_STATE_FIELDS}
+    assert set(SIGNAL_OF_LABEL) | {"iteration", "sample"} == labels
+
+
+def test_metadata_record_names_are_the_recorders():
+    recorder = pytest.importorskip("pm_bag.recorder_node")
+    assert (SCENARIO_METADATA, TRIAL_METADATA) == (recorder.SCENARIO_METADATA,
+                                                   recorder.TRIAL_METADATA)
+
+
+def test_paths_that_are_no_bag_are_refused_with_exit_code_2(tmp_path, capsys):
+    text_file = tmp_path / "notes.txt"
+    text_file.write_text("not a bag at all\n")
+    empty = tmp_path / "empty"
+    empty.mkdir()
+    for path, words in ((tmp_path / "missing", "no such file"), (text_file, "not an MCAP"),
+                        (empty, "not a bag")):
+        code, out, err = run_cli(capsys, path, "--out", tmp_path / "out")
+        assert code == 2, err
+        assert str(path) in err and words in err, err
+        assert "nothing to analyse" in err
+
+
+def test_a_foreign_bag_is_refused_naming_what_it_lacks(tmp_path, capsys):
+    data = "hello".encode() + b"\0"
+    cdr = b"\x00\x01\x00\x00" + struct.pack("<I", len(data)) + data
+    with Rosbag2Writer(tmp_path / "foreign", close_at_exit=False) as writer:
+        channel = writer.add_topic("/chatter", "std_msgs/msg/String",
+                                   message_definition_text="string data", type_hash="")
+        writer.write_channel(channel, cdr, 1_000_000_000)
+    with pytest.raises(BagAnalysisError) as caught:
+        load_trial(tmp_path / "foreign")
+    message = str(caught.value)
+    for missing in (SCENARIO_METADATA, "/controller_state", "/joint_states", "/reference"):
+        assert missing in message, message
+    assert "/chatter (std_msgs/msg/String, 1)" in message
+    code, _, err = run_cli(capsys, tmp_path / "foreign", "--out", tmp_path / "out")
+    assert code == 2 and "not a pm-ilc trial bag" in err
+
+
+def test_docs_analysis_table_is_the_offline_table_of_its_scenario():
+    """docs/analysis/iterations.csv (``pm_ilc_analyze bags/example --out docs/analysis`` on a
+    20-iteration lockstep bag of paper_case1) is the offline run's table."""
+    rows = list(csv.DictReader((ROOT / "docs" / "analysis" / "iterations.csv").open()))
+    scenario = load_scenario(paper_scenario_path("paper_case1"))
+    settings = scenario.controller()
+    fresh = trial_table(simulate(scenario, len(rows)).signals,
+                        Limits(settings.kb1, settings.kb2, scenario.position_limit,
+                               scenario.velocity_limit))
+    header = {name: f"{name}_{unit.replace('/', 'p')}" if unit else name
+              for name, _, unit, _ in COLUMNS}
+    stored = [{name: float(row[header[name]]) for name, *_ in COLUMNS} for row in rows]
+    for row in stored:
+        row["iteration"] = int(row["iteration"])
+    assert len(rows) == 20
+    assert_rows_close(stored, fresh)

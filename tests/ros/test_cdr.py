@@ -1,0 +1,184 @@
+"""pm_ros_common.cdr against rclpy's own CDR serializer (the reference implementation)."""
+
+from __future__ import annotations
+
+import array
+import math
+import random
+
+import pytest
+
+pytest.importorskip("rclpy")
+
+from rclpy.serialization import deserialize_message, serialize_message  # noqa: E402
+from sensor_msgs.msg import FluidPressure, JointState  # noqa: E402
+
+from pm_ros_common.cdr import CdrTemplate, find_double, joint_names_bytes, \
+    read_joint_state  # noqa: E402
+from pm_description.interface import JOINT_NAME  # noqa: E402
+
+NAMES = joint_names_bytes([JOINT_NAME])
+
+
+def joint_state(stamp_ns: int, x1: float, x2: float, frame_id: str = "",
+                names: list[str] | None = None, effort: list[float] | None = None) -> JointState:
+    msg = JointState()
+    msg.header.stamp.sec, msg.header.stamp.nanosec = divmod(stamp_ns, 1_000_000_000)
+    msg.header.frame_id = frame_id
+    msg.name = [JOINT_NAME] if names is None else names
+    msg.position = [x1]
+    msg.velocity = [x2]
+    if effort is not None:
+        msg.effort = effort
+    return msg
+
+
+@pytest.mark.parametrize("frame_id", ["", "a", "ab", "abc", "abcd", "base_link_frame"])
+def test_read_joint_state_equals_rclpy_for_every_frame_id_padding(frame_id):
+    rng = random.Random(len(frame_id))
+    for _ in range(50):
+        stamp = rng.randrange(0, 2**31) * 1_000_000_000 + rng.randrange(0, 10**9)
+        x1, x2 = rng.uniform(-1, 1), rng.uniform(-1, 1)
+        data = serialize_message(joint_state(stamp, x1, x2, frame_id))
+        assert read_joint_state(data, NAMES) == (stamp, x1, x2)
+
+
+def test_special_values_come_through_bit_for_bit():
+    for x1 in (math.nan, math.inf, -math.inf, -0.0, 5e-324):
+        t, y1, y2 = read_joint_state(serialize_message(joint_state(7, x1, 1.0)), NAMES)
+        assert t == 7 and y2 == 1.0
+        assert repr(y1) == repr(x1)
+
+
+@pytest.mark.parametrize("msg", [
+    joint_state(1, 0.0, 0.0, names=["other_joint"]),
+    joint_state(1, 0.0, 0.0, names=[JOINT_NAME, "second"]),
+    joint_state(1, 0.0, 0.0, names=[]),
+])
+def test_other_joint_names_take_the_slow_path(msg):
+    assert read_joint_state(serialize_message(msg), NAMES) is None
+
+
+def test_other_array_lengths_and_truncation_take_the_slow_path():
+    msg = joint_state(1, 0.0, 0.0)
+    msg.position = [0.0, 1.0]
+    assert read_joint_state(serialize_message(msg), NAMES) is None
+    msg = joint_state(1, 0.0, 0.0)
+    msg.velocity = []
+    assert read_joint_state(serialize_message(msg), NAMES) is None
+    data = serialize_message(joint_state(1, 0.0, 0.0))
+    for cut in (3, 10, 20, len(data) - 9):
+        assert read_joint_state(data[:cut], NAMES) is None
+    assert read_joint_state(b"\x00\x00" + data[2:], NAMES) is None       # big-endian
+
+
+def test_effort_does_not_matter():
+    data = serialize_message(joint_state(3, 0.25, -0.5, effort=[9.0]))
+    assert read_joint_state(data, NAMES) == (3, 0.25, -0.5)
+
+
+def test_a_fluid_pressure_template_serializes_as_rclpy_does():
+    msg = FluidPressure()
+    msg.header.frame_id = "pm_muscle_link"
+    msg.fluid_pressure = 123456.789
+    template = CdrTemplate(serialize_message(msg), [find_double(serialize_message(msg),
+                                                                123456.789)])
+    for stamp, pressure in ((0, 0.0), (1_797_000_000_123_456_789, 338536.0), (5, -1.5)):
+        expected = FluidPressure()
+        expected.header.frame_id = "pm_muscle_link"
+        expected.header.stamp.sec, expected.header.stamp.nanosec = divmod(stamp, 10**9)
+        expected.fluid_pressure = pressure
+        assert template.pack1(stamp, pressure) == serialize_message(expected)
+        back = deserialize_message(template.pack([stamp][0], [pressure]), FluidPressure)
+        assert back.fluid_pressure == pressure
+
+
+def test_a_labelled_joint_state_template_packs_all_values():
+    labels = [f"label_{i}" for i in range(14)]
+    markers = [1e300 + i * 1e285 for i in range(14)]
+    msg = JointState()
+    msg.name = labels
+    msg.position = array.array("d", markers)
+    data = serialize_message(msg)
+    template = CdrTemplate(data, [find_double(data, m) for m in markers])
+    values = [float(i) / 7.0 for i in range(14)]
+    back = deserialize_message(template.pack(42_000_000_001, values), JointState)
+    assert list(back.position) == values and list(back.name) == labels
+    assert (back.header.stamp.sec, back.header.stamp.nanosec) == (42, 1)
+
+
+def test_a_marker_that_is_not_unique_is_refused():
+    with pytest.raises(ValueError, match="exactly once"):
+        find_double(serialize_message(FluidPressure()), 0.0)
+
+
+def test_templates_are_exact_so_that_strict_readers_accept_them():
+    """rclpy's serialize_message leaves stale bytes after a JointState; serialize_exact
+    trims them, and rosbags (which checks the size) reads the patched template."""
+    from rosbags.typesys import Stores, get_typestore
+
+    from pm_ros_common.serialization import serialize_exact
+
+    store = get_typestore(Stores.ROS2_JAZZY)
+    msg = JointState()
+    msg.name = [f"label_{i}" for i in range(14)]
+    markers = [1e300 + i * 1e285 for i in range(14)]
+    msg.position = array.array("d", markers)
+    data = serialize_exact(msg)
+    assert len(data) < len(serialize_message(msg))     # the stale tail is gone
+    template = CdrTemplate(data, [find_double(data, m) for m in markers])
+    decoded = store.deserialize_cdr(template.pack(5, [0.5] * 14), "sensor_msgs/msg/JointState")
+    assert list(decoded.position) == [0.5] * 14 and decoded.header.stamp.nanosec == 5
+    pressure = FluidPressure()
+    pressure.fluid_pressure = 1e300
+    data = serialize_exact(pressure)
+    decoded = store.deserialize_cdr(CdrTemplate(data, [find_double(data, 1e300)]).pack1(9, 2.0),
+                                    "sensor_msgs/msg/FluidPressure")
+    assert decoded.fluid_pressure == 2.0
+
+
+@pytest.mark.parametrize("tfs_ns", [0, 1_500_000, -1_000_000, -2_999_000_000, 7_000_000_000])
+def test_a_one_point_trajectory_template_with_a_negative_time_from_start(tfs_ns):
+    from builtin_interfaces.msg import Duration
+    from trajectory_msgs.msg import JointTrajectory, JointTrajectoryPoint
+
+    from pm_ros_common.cdr import find_time
+    from pm_ros_common.serialization import serialize_exact
+
+    msg = JointTrajectory()
+    msg.joint_names = [JOINT_NAME]
+    point = JointTrajectoryPoint(positions=[1e300], velocities=[1.1e300], accelerations=[1.2e300],
+                                 time_from_start=Duration(sec=123456789, nanosec=987654321))
+    msg.points = [point]
+    data = serialize_exact(msg)
+    template = CdrTemplate(data, [find_double(data, m) for m in (1e300, 1.1e300, 1.2e300)],
+                           duration_offset=find_time(data, 123456789, 987654321))
+    back = deserialize_message(template.pack_with_duration(11_000_000_123, [0.1, 0.2, 0.3],
+                                                           tfs_ns), JointTrajectory)
+    (p,) = back.points
+    assert (list(p.positions), list(p.velocities), list(p.accelerations)) == ([0.1], [0.2], [0.3])
+    assert p.time_from_start.sec * 10**9 + p.time_from_start.nanosec == tfs_ns
+    assert (back.header.stamp.sec, back.header.stamp.nanosec) == (11, 123)
+    assert list(back.joint_names) == [JOINT_NAME]
+
+
+def test_read_stamp():
+    from pm_ros_common.cdr import read_stamp
+
+    assert read_stamp(serialize_message(joint_state(12_000_000_345, 0.0, 0.0))) == 12_000_000_345
+    assert read_stamp(b"\x00\x00" + bytes(20)) is None
+
+
+@pytest.mark.parametrize("frame_id", ["", "pm_muscle_link", "abc", "abcdefg"])
+def test_read_fluid_pressure_equals_rclpy(frame_id):
+    from pm_ros_common.cdr import read_fluid_pressure
+
+    msg = FluidPressure()
+    msg.header.frame_id = frame_id
+    msg.header.stamp.sec, msg.header.stamp.nanosec = 1_797_000_000, 999_999_999
+    for pressure in (0.0, 338536.0, -1.0e-300, math.inf):
+        msg.fluid_pressure = pressure
+        msg.variance = 7.0
+        assert read_fluid_pressure(serialize_message(msg)) == \
+            (1_797_000_000_999_999_999, pressure)
+    assert read_fluid_pressure(serialize_message(msg)[:14]) is None

@@ -1,0 +1,123 @@
+"""Whole trials through ROS: every node a separate process, recorded to a bag.
+
+* A lockstep trial of 5 iterations reproduces the offline simulation of the
+  same scenario sample for sample (u, x1, x2 within 1e-9), with exactly
+  5 x 1000 state, reference and command samples of the learning iterations.
+* The same from rest: the lead-in is recorded, labelled iteration 0
+  (``controller_state``) and negative ``time_from_start`` (``reference``),
+  and matches the offline lead-in too.
+* The bag reads back with ``rosbags`` (an independent implementation) and
+  with ``mcap``; topic types, counts and time range match metadata.yaml.
+* A realtime trial of 2 iterations completes and reports its late-command count.
+"""
+
+from __future__ import annotations
+
+import re
+
+import numpy as np
+import pytest
+import yaml
+
+from pm_description import interface as api
+from pm_description.scenario import load_scenario, paper_scenario_path
+from pm_bag.rosbag2_mcap import bag_info
+from pm_ilc_controller.simulation import simulate
+from support.trials import check_against_offline, decode, run_bringup
+
+pytestmark = pytest.mark.ros
+
+ITERATIONS = 5
+
+
+@pytest.fixture(scope="module")
+def lockstep_trial(tmp_path_factory):
+    bags = tmp_path_factory.mktemp("bags")
+    proc = run_bringup(bags, "lockstep5", "--iterations", str(ITERATIONS))
+    return bags / "lockstep5", proc
+
+
+def test_lockstep_trial_reproduces_the_offline_run_sample_for_sample(lockstep_trial):
+    bag, proc = lockstep_trial
+    scenario = load_scenario(paper_scenario_path("paper_case1"))
+    offline = simulate(scenario, ITERATIONS)
+    topics = decode(bag)
+    dt_ns = api.sample_period_ns(scenario.sample_rate)
+    check_against_offline(topics, offline, dt_ns, scenario.nominal_pressure / 1000.0, 0)
+    summaries = topics["/" + api.ITERATION_SUMMARY.name]
+    assert len(summaries) == ITERATIONS
+    # the printed table is the offline table, to the printed digits
+    first = re.search(r"^\s+1\s+(\S+)", proc.stdout, re.M)
+    assert first is not None and float(first.group(1)) == pytest.approx(
+        np.sqrt(np.mean(offline.signals["e1"][0] ** 2)), rel=1e-3)
+    assert "trial folder:" in proc.stdout and str(bag) in proc.stdout
+
+
+def test_lockstep_trial_from_rest_records_the_labelled_lead_in(tmp_path):
+    scenario = load_scenario(paper_scenario_path("paper_case1")).with_values(
+        initial_state__mode="rest")
+    run_bringup(tmp_path, "rest", "--iterations", str(ITERATIONS),
+                "--set", "initial_state.mode=rest")
+    offline = simulate(scenario, ITERATIONS)
+    lead_samples = offline.lead_in["x1"].shape[0]
+    assert lead_samples == 3000  # 0.75 s dwell + 1.5 s quintic + 0.75 s of orbit: whole periods
+    topics = decode(tmp_path / "rest")
+    check_against_offline(topics, offline, api.sample_period_ns(scenario.sample_rate),
+                          scenario.nominal_pressure / 1000.0, lead_samples)
+
+
+def test_bag_reads_back_with_rosbags_and_matches_metadata(lockstep_trial):
+    from rosbags.rosbag2 import Reader
+    from rosbags.typesys import Stores, get_typestore
+
+    bag, _ = lockstep_trial
+    meta = yaml.safe_load((bag / "metadata.yaml").read_text())["rosbag2_bagfile_information"]
+    assert meta["storage_identifier"] == "mcap"
+    declared = {t["topic_metadata"]["name"]: (t["topic_metadata"]["type"], t["message_count"])
+                for t in meta["topics_with_message_count"]}
+    expected = {"/" + spec.name: spec.type_name for spec in api.TOPICS if spec is not api.CLOCK}
+    assert {name: kind for name, (kind, _) in declared.items()} == expected
+    store = get_typestore(Stores.ROS2_JAZZY)
+    counts: dict[str, int] = {}
+    first = last = None
+    with Reader(bag) as reader:
+        for conn in reader.connections:
+            assert conn.msgtype == declared[conn.topic][0]
+        for conn, stamp, raw in reader.messages():
+            counts[conn.topic] = counts.get(conn.topic, 0) + 1
+            first = stamp if first is None else min(first, stamp)
+            last = stamp if last is None else max(last, stamp)
+            if conn.topic == "/" + api.STATE.name and counts[conn.topic] == 1:
+                msg = store.deserialize_cdr(raw, conn.msgtype)
+                assert list(msg.name) == [api.JOINT_NAME]
+    assert counts == {name: count for name, (_, count) in declared.items()}
+    assert first == meta["starting_time"]["nanoseconds_since_epoch"]
+    assert last - first == meta["duration"]["nanoseconds"]
+    info = bag_info(bag)  # the mcap reader's view
+    assert info["complete"]
+    assert {t: v["message_count"] for t, v in info["topics"].items()} == counts
+    assert info["start_time_ns"] == first and info["end_time_ns"] == last
+    # 5 x 1000 loop samples of each kind
+    for spec in api.LOOP_TOPICS:
+        assert counts["/" + spec.name] == ITERATIONS * 1000
+    scenario_record = info["metadata"]["pm_ilc.scenario"]
+    assert "paper_case1" in scenario_record["yaml"]
+
+
+def test_realtime_trial_completes_and_reports_late_commands(tmp_path):
+    # This test is about realtime timing and its accounting.  On a loaded 2-core machine
+    # a late loop can reach the barrier, and the controller's barrier fault would then
+    # (rightly) stop the trial: tests/test_faults.py tests that; here it is off, and the
+    # loop runs as docs/rig.md advises for a shared machine (SCHED_FIFO; without the
+    # privilege the nodes say so and run normally).
+    proc = run_bringup(tmp_path, "rt", "--iterations", "2", "--clock-mode", "realtime",
+                       "--param", "pm_ilc_controller:faults.barrier=false",
+                       "--rt-priority", "10")
+    match = re.search(r"late commands (\d+), missing commands (\d+) \(realtime\)", proc.stderr)
+    assert match, proc.stderr[-2000:]
+    topics = decode(tmp_path / "rt")
+    status = topics["/" + api.SIM_STATUS.name][-1].status[0]
+    values = {kv.key: kv.value for kv in status.values}
+    assert values["clock_mode"] == "realtime"
+    assert int(values["late_commands"]) == int(match.group(1))
+    assert len(topics["/" + api.ITERATION_SUMMARY.name]) == 2

@@ -1,0 +1,1 @@
+"""Helpers the test modules share (tests import no other test module)."""
