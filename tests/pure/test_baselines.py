@@ -26,8 +26,8 @@ from pm_ilc_tools import compare_cli
 from pm_ilc_controller.baselines import (LAW_CLASSES, PdFeedbackLaw, PTypeIlcLaw, describe_law,
                                          make_law)
 from pm_ilc_controller.buffers import LearningBuffers
-from pm_ilc_controller.law import (BlfIlcLaw, IterativeLaw, check_preconditions,
-                                   settings_from_arrays)
+from pm_ilc_controller.law import BlfIlcLaw, IterativeLaw, settings_from_arrays
+from pm_ilc_controller.preconditions import check_preconditions
 from pm_ilc_controller.simulation import simulate
 from support.scenarios import case
 

@@ -16,7 +16,8 @@ from pm_description.plant import BenchmarkPlant, Friction, PhysicalPlant
 from pm_description.scenario import (CONTROLLER_NODE, SHARED, SIM_NODE, ControllerSettings,
                                      ScenarioError, load_scenario, parse_scenario)
 from pm_description.trajectory import sinusoid
-from pm_ilc_controller.law import check_preconditions, settings_from_arrays, suggest_bounds
+from pm_ilc_controller.law import settings_from_arrays
+from pm_ilc_controller.preconditions import check_preconditions, suggest_bounds
 
 CONFIG = Path(__file__).resolve().parents[2] / "src" / "pm_description" / "config"
 CASES = {"paper_case1": (0.0048, 0.006), "paper_case2": (0.0038, 0.0045)}

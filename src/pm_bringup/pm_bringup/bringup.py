@@ -37,7 +37,7 @@ from pm_description.scenario import PAPER_CASES, Scenario, ScenarioError, load_s
     paper_scenario_path, parse_overrides
 from pm_description.trajectory import TrajectoryError
 
-from pm_ilc_controller.law import check_preconditions
+from pm_ilc_controller.preconditions import check_preconditions
 from pm_ilc_controller.metrics import COLUMNS, Limits, format_table, write_csv
 
 __all__ = ["main", "TrialProcesses", "NodeProcess", "node_command"]

@@ -101,7 +101,7 @@ class ControllerSettings:
     ``g_min``, ``alpha``, ``beta``, ``u_ilc_bound`` and ``theta_bound`` are not
     given numerically in the paper (READING_NOTES item 3); the shipped values
     are derived from the benchmark model, see ``README.md`` ("Bounds the paper
-    leaves open") and :func:`pm_ilc_controller.law.suggest_bounds`.
+    leaves open") and :func:`pm_ilc_controller.preconditions.suggest_bounds`.
 
     ``law`` selects the controller (:data:`LAWS`; the paper's ``blf_ilc`` by
     default).  The baselines' own gains are ``p_ilc_gain`` (P-type ILC) and

@@ -113,16 +113,14 @@ from typing import Any
 
 import numpy as np
 
-from pm_description.plant import BenchmarkPlant, PhysicalPlant
 from pm_description.scenario import LAWS, ControllerSettings, ScenarioError
-from pm_description.trajectory import PeriodicReference
 
 from .buffers import LearningBuffers
-from .law import (BlfIlcLaw, IterativeLaw, LawSample, barrier_terms, check_report_settings,
-                  report_barriers, require, require_finite, require_positive, suggest_bounds)
+from .law import BlfIlcLaw, IterativeLaw, LawSample, barrier_terms, report_barriers, require_finite
+from .settings_check import pd_settings_problems, p_ilc_settings_problems
 
 __all__ = ["PTypeIlcLaw", "PdFeedbackLaw", "LAW_CLASSES", "make_law", "describe_law",
-           "check_baseline_preconditions", "p_ilc_gain_limit", "damping_lower_bound"]
+           "unknown_law"]
 
 
 class _BaselineLaw(IterativeLaw):
@@ -169,7 +167,7 @@ class PTypeIlcLaw(_BaselineLaw):
 
     @staticmethod
     def _check(settings: ControllerSettings) -> None:
-        problems = _p_ilc_problems(settings)
+        problems = p_ilc_settings_problems(settings)
         if problems:
             raise ScenarioError("controller settings refused: " + "; ".join(problems))
 
@@ -237,7 +235,7 @@ class PdFeedbackLaw(_BaselineLaw):
 
     @staticmethod
     def _check(settings: ControllerSettings) -> None:
-        problems = _pd_problems(settings)
+        problems = pd_settings_problems(settings)
         if problems:
             raise ScenarioError("controller settings refused: " + "; ".join(problems))
 
@@ -274,7 +272,8 @@ LAW_CLASSES: dict[str, type[IterativeLaw]] = {
 assert tuple(LAW_CLASSES) == LAWS, "scenario.LAWS and LAW_CLASSES must list the same laws"
 
 
-def _unknown_law(law: Any) -> ScenarioError:
+def unknown_law(law: Any) -> ScenarioError:
+    """Return the refusal of a ``controller.law`` that names no law."""
     return ScenarioError(f"controller.law = {law!r} must be one of {', '.join(LAWS)}")
 
 
@@ -283,7 +282,7 @@ def make_law(settings: ControllerSettings, samples: int, batch_shape: tuple[int,
     """The law ``settings.law`` names (``blf_ilc``, ``p_ilc`` or ``pd``), ready to run."""
     cls = LAW_CLASSES.get(settings.law)
     if cls is None:
-        raise _unknown_law(settings.law)
+        raise unknown_law(settings.law)
     return cls(settings, samples, batch_shape, initial_buffers=initial_buffers)
 
 
@@ -301,76 +300,4 @@ def describe_law(settings: ControllerSettings) -> str:
     if s.law == PdFeedbackLaw.name:
         return (f"PD feedback law (baseline, no learning): u = -(kp e1 + kd e2), "
                 f"kp={s.pd_kp:g} kPa/m, kd={s.pd_kd:g} kPa s/m; {report}")
-    raise _unknown_law(s.law)
-
-
-# -- preconditions ----------------------------------------------------------
-
-def _p_ilc_problems(s: ControllerSettings) -> list[str]:
-    problems: list[str] = []
-    require_positive(problems, ("p_ilc.gain", s.p_ilc_gain),
-                     ("projection.u_ilc_bound", s.u_ilc_bound))
-    check_report_settings(s, problems)
-    return problems
-
-
-def _pd_problems(s: ControllerSettings) -> list[str]:
-    problems: list[str] = []
-    require_positive(problems, ("pd.kp", s.pd_kp), ("pd.kd", s.pd_kd))
-    check_report_settings(s, problems)
-    return problems
-
-
-def damping_lower_bound(plant: BenchmarkPlant | PhysicalPlant) -> float:
-    """Smallest damping B (1/s) of the plant over its inflation/deflation branches."""
-    if isinstance(plant, BenchmarkPlant):
-        p = plant.params
-        return min(p.damping_inflation_mean - abs(p.damping_inflation_amplitude),
-                   p.damping_deflation_mean - abs(p.damping_deflation_amplitude))
-    return min(plant.params.normalized(True).B, plant.params.normalized(False).B)
-
-
-def p_ilc_gain_limit(plant: BenchmarkPlant | PhysicalPlant, reference: PeriodicReference,
-                     position_limit: float, velocity_limit: float) -> float:
-    """``2 B_min / g_sup``: below it every frequency of the learned input contracts
-    (``rho(w) < 1``, module docstring) for every branch of B and every g in the
-    constraint box."""
-    g_sup = suggest_bounds(plant, reference, position_limit, velocity_limit)["g_sup"]
-    return 2.0 * damping_lower_bound(plant) / g_sup
-
-
-def check_baseline_preconditions(settings: ControllerSettings, reference: PeriodicReference,
-                                 position_limit: float, velocity_limit: float,
-                                 plant: BenchmarkPlant | PhysicalPlant | None = None) -> None:
-    """What applies to a baseline (called by :func:`pm_ilc_controller.law.check_preconditions`).
-
-    Both: their gains positive; ``k1``, ``kb1``, ``kb2`` positive and the clamp
-    ratio in (0, 1) (they report sigma, gamma2 and the margins).  P-type ILC,
-    with the plant known: ``u_bar >= sup|u_r|`` (the projection must leave the
-    desired input reachable) and ``L < 2 B_min / g_sup`` (:func:`p_ilc_gain_limit`).
-    Remark 2 and the barrier's domain at the first sample are the BLF law's
-    and are not checked.
-    """
-    s = settings
-    if s.law == PTypeIlcLaw.name:
-        problems = _p_ilc_problems(s)
-        if plant is not None and not problems:
-            sup_u = suggest_bounds(plant, reference, position_limit,
-                                   velocity_limit)["u_ilc_bound_at_least"]
-            require(problems, "projection.u_ilc_bound", s.u_ilc_bound,
-                    np.asarray(s.u_ilc_bound, dtype=float) >= sup_u,
-                    f">= {sup_u:.6g}, sup|u_r(t)|, the desired input along the reference "
-                    "(the projection must leave it reachable)")
-            limit = p_ilc_gain_limit(plant, reference, position_limit, velocity_limit)
-            require(problems, "p_ilc.gain", s.p_ilc_gain,
-                    np.asarray(s.p_ilc_gain, dtype=float) < limit,
-                    f"< 2 B_min / g_sup = 2 x {damping_lower_bound(plant):.6g} / "
-                    f"{2.0 * damping_lower_bound(plant) / limit:.6g} = {limit:.6g} kPa s/m, "
-                    "below which every frequency of the learned input converges "
-                    "(pm_ilc_controller.baselines)")
-    elif s.law == PdFeedbackLaw.name:
-        problems = _pd_problems(s)
-    else:
-        raise _unknown_law(s.law)
-    if problems:
-        raise ScenarioError("scenario refused: " + "; ".join(problems))
+    raise unknown_law(s.law)

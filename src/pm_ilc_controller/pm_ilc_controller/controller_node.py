@@ -101,7 +101,8 @@ from pm_ros_common.reference_codec import message_to_trajectory
 
 from .baselines import describe_law, make_law
 from .buffers import BufferFileError, LearningBuffers
-from .law import IterativeLaw, check_preconditions
+from .law import IterativeLaw
+from .preconditions import check_preconditions
 from .metrics import COLUMNS, Limits, iteration_metrics
 from .safety import REJECTION_RULES, RejectionCounter, SafetyLimits, check_state, \
     check_values, describe_changes, runtime_change

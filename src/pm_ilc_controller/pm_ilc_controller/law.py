@@ -48,21 +48,20 @@ formulas are written once against :mod:`pm_description.numerics`.
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass, fields, replace
+from dataclasses import fields, replace
 from typing import Any, Sequence
 
 import numpy as np
 
 from pm_description.numerics import ARRAY, SCALAR, Ops
-from pm_description.plant import BenchmarkPlant, PhysicalPlant
-from pm_description.scenario import ControllerSettings, ScenarioError
-from pm_description.trajectory import PeriodicReference
+from pm_description.scenario import ControllerSettings
 
 from .buffers import LearningBuffers
+from .settings_check import check_settings
 
-__all__ = ["BlfIlcLaw", "IterativeLaw", "LawSample", "check_preconditions", "suggest_bounds",
-           "stabilizing_function", "stabilizing_function_derivative", "tangent_blf",
-           "desired_input", "desired_input_profile"]
+__all__ = ["BlfIlcLaw", "IterativeLaw", "LawSample", "stabilizing_function",
+           "stabilizing_function_derivative", "sigma_terms", "tangent_blf", "barrier_terms", "report_barriers",
+           "require_finite", "settings_from_arrays"]
 
 HALF_PI = 0.5 * math.pi
 PI = math.pi
@@ -81,16 +80,40 @@ def tangent_blf(gamma: Any, kb: Any) -> Any:
     return np.where(ratio_sq < 1.0, value, np.inf)
 
 
+def sigma_terms(ops: Ops, e1: Any, e2: Any, x2r: Any, x2r_dot: Any, k1: Any, r1_sq: Any,
+                inside1: Any) -> tuple[Any, Any, Any]:
+    """Return sigma, sigma' and ``cos^2(phi1)`` at the squared ratio ``r1_sq = (e1/kb1)^2``.
+
+    The stabilizing function (Section II-B) ``sigma = x2r - cos^2(phi1) k1 e1``
+    with ``phi1 = pi r1_sq / 2``, and its time derivative, derived (not the
+    paper's (7); module docstring)::
+
+        sigma' = x2r' - k1 e2 [cos^2(phi1) - pi r1_sq sin(2 phi1)]
+
+    Where ``inside1`` is False the ratio was clamped (``r1_sq`` is the clamp):
+    ``cos^2(phi1)`` is held constant there, so its derivative term is 0.
+    The one place these formulas are written; :func:`barrier_terms` (the law)
+    and :func:`stabilizing_function` (checks and tests) both use it.
+    """
+    phi1 = HALF_PI * r1_sq
+    c1 = ops.cos(phi1)
+    c1 = c1 * c1
+    sigma = x2r - c1 * k1 * e1
+    sigma_dot = x2r_dot - k1 * e2 * (c1 - ops.where(inside1, PI * r1_sq * ops.sin(2.0 * phi1),
+                                                     0.0))
+    return sigma, sigma_dot, c1
+
+
 def stabilizing_function(e1: Any, x2r: Any, k1: Any, kb1: Any) -> Any:
-    """sigma = x1r' - cos^2(pi e1^2 / (2 kb1^2)) k1 e1 (Section II-B), inside the barrier."""
-    return x2r - np.cos(HALF_PI * (e1 / kb1) ** 2) ** 2 * k1 * e1
+    """Return sigma = x1r' - cos^2(pi e1^2 / (2 kb1^2)) k1 e1 (Section II-B), inside the barrier."""
+    e1 = np.asarray(e1, dtype=float)
+    return sigma_terms(ARRAY, e1, 0.0, x2r, 0.0, k1, (e1 / kb1) ** 2, True)[0]
 
 
 def stabilizing_function_derivative(e1: Any, e2: Any, x2r_dot: Any, k1: Any, kb1: Any) -> Any:
-    """d sigma / dt, derived (replaces the paper's (7), see the module docstring)."""
-    r_sq = (e1 / kb1) ** 2
-    phi = HALF_PI * r_sq
-    return x2r_dot - k1 * e2 * (np.cos(phi) ** 2 - math.pi * r_sq * np.sin(2.0 * phi))
+    """Return d sigma / dt, derived (replaces the paper's (7), see the module docstring)."""
+    e1 = np.asarray(e1, dtype=float)
+    return sigma_terms(ARRAY, e1, e2, 0.0, x2r_dot, k1, (e1 / kb1) ** 2, True)[1]
 
 
 class LawSample:
@@ -153,12 +176,7 @@ def barrier_terms(ops: Ops, e1: Any, e2: Any, x2: Any, x2r: Any, x2r_dot: Any, k
     r1_sq = ratio1 * ratio1
     inside1 = r1_sq < clamp_sq
     r1c_sq = where(inside1, r1_sq, clamp_sq)
-    phi1 = HALF_PI * r1c_sq
-    c1 = cos(phi1)
-    c1 = c1 * c1
-    sigma = x2r - c1 * k1 * e1
-    # Where clamped, cos^2(phi1) is held constant, so its derivative term is 0.
-    sigma_dot = x2r_dot - k1 * e2 * (c1 - where(inside1, PI * r1c_sq * ops.sin(2.0 * phi1), 0.0))
+    sigma, sigma_dot, c1 = sigma_terms(ops, e1, e2, x2r, x2r_dot, k1, r1c_sq, inside1)
     gamma2 = x2 - sigma
     ratio2 = gamma2 / kb2
     r2_sq = ratio2 * ratio2
@@ -495,269 +513,6 @@ class BlfIlcLaw(IterativeLaw):
         out.theta_hat_2 = th2
         report_barriers(out, ops, e1, gamma2, kb1, kb2, inside1, inside2)
         return out
-
-
-
-# -- preconditions ----------------------------------------------------------
-
-def _positions(v: Any) -> str:
-    arr = np.atleast_1d(np.asarray(v))
-    if arr.size == 1:
-        return ""
-    return f" (parameter set {int(np.flatnonzero(arr)[0])})"
-
-
-def _fmt(v: Any) -> str:
-    arr = np.asarray(v, dtype=float)
-    if arr.size == 1:
-        return f"{float(arr.reshape(-1)[0]):.6g}"
-    return np.array2string(arr, precision=6)
-
-
-def require(problems: list[str], name: str, value: Any, ok: Any, rule: str) -> None:
-    """Append ``"<name> = <value> must be <rule>"`` to ``problems`` where ``ok`` fails
-    or ``value`` is not finite (the first failing parameter set of a sweep is named)."""
-    bad = ~np.asarray(ok)
-    if np.any(bad) or not np.all(np.isfinite(np.asarray(value, dtype=float))):
-        first = np.flatnonzero(np.atleast_1d(bad | ~np.isfinite(np.asarray(value, float))))
-        idx = int(first[0]) if first.size else 0
-        flat = np.atleast_1d(np.asarray(value, dtype=float)).reshape(-1)
-        shown = flat[idx] if flat.size > 1 else flat[0]
-        where = f" (parameter set {idx})" if flat.size > 1 else ""
-        problems.append(f"{name} = {shown:.6g}{where} must be {rule}")
-
-
-def require_positive(problems: list[str], *named: tuple[str, Any]) -> None:
-    """:func:`require` ``> 0`` for each ``(parameter name, value)``."""
-    for name, value in named:
-        require(problems, name, value, np.asarray(value, dtype=float) > 0.0, "> 0")
-
-
-def check_report_settings(s: ControllerSettings, problems: list[str]) -> None:
-    """The settings every law needs to compute sigma, gamma2 and the barrier margins:
-    ``k1``, ``kb1``, ``kb2`` positive and ``barrier.clamp_ratio`` in (0, 1)."""
-    require_positive(problems, ("gains.k1", s.k1), ("bounds.kb1", s.kb1), ("bounds.kb2", s.kb2))
-    clamp = np.asarray(s.barrier_clamp_ratio, dtype=float)
-    require(problems, "barrier.clamp_ratio", clamp, (clamp > 0.0) & (clamp < 1.0), "in (0, 1)")
-
-
-def check_settings(s: ControllerSettings) -> None:
-    """Refuse gains and bounds that no scenario can make valid (signs, ranges, modes)."""
-    problems: list[str] = []
-
-    def need(name: str, value: Any, ok: Any, rule: str) -> None:
-        require(problems, name, value, ok, rule)
-
-    require_positive(problems, ("gains.p", s.p), ("gains.q", s.q), ("gains.k1", s.k1),
-                     ("gains.k2", s.k2), ("bounds.kb1", s.kb1), ("bounds.kb2", s.kb2),
-                     ("robust.g_min", s.g_min), ("projection.u_ilc_bound", s.u_ilc_bound),
-                     ("projection.theta_bound[0]", s.theta_bound[0]),
-                     ("projection.theta_bound[1]", s.theta_bound[1]))
-    for name, value in (("robust.alpha", s.alpha), ("robust.beta", s.beta)):
-        need(name, value, np.asarray(value, dtype=float) >= 0.0, ">= 0")
-    clamp = np.asarray(s.barrier_clamp_ratio, dtype=float)
-    need("barrier.clamp_ratio", clamp, (clamp > 0.0) & (clamp < 1.0), "in (0, 1)")
-    if s.switching not in ("sign", "boundary_layer"):
-        problems.append(f"robust.switching = {s.switching!r} must be 'sign' or 'boundary_layer'")
-    elif s.switching == "boundary_layer":
-        need("robust.boundary_layer_width", s.boundary_layer_width,
-             np.asarray(s.boundary_layer_width, dtype=float) > 0.0, "> 0 with a boundary layer")
-    if problems:
-        raise ScenarioError("controller settings refused: " + "; ".join(problems))
-
-
-def _desired_input_on_branch(plant: BenchmarkPlant | PhysicalPlant, reference: PeriodicReference,
-                             inflating: bool, high_pressure: bool) -> np.ndarray:
-    """u_r(t) of (9) on one branch: ``x2r' = theta^T f_r + g(x_r) u_r + d(x_r)`` solved for u_r."""
-    t = reference.times
-    zero = np.zeros_like(t)
-    unforced = plant.accelerations(t, reference.x1, reference.x2, zero,
-                                   np.full(t.shape, inflating), np.full(t.shape, high_pressure),
-                                   ARRAY)
-    return (reference.x2_dot - unforced) / plant.gain(reference.x1, reference.x2, inflating)
-
-
-def desired_input(plant: BenchmarkPlant | PhysicalPlant, reference: PeriodicReference) -> np.ndarray:
-    """``max |u_r(t)|`` over the inflation/deflation and pressure branches, shape (N,), kPa.
-
-    u_r is the input of (9) that holds the reference exactly; this worst case
-    is what the projection bound must cover (Section III-A).
-    """
-    return np.max([np.abs(_desired_input_on_branch(plant, reference, inflating, high))
-                   for inflating in (True, False) for high in (True, False)], axis=0)
-
-
-def desired_input_profile(plant: BenchmarkPlant | PhysicalPlant,
-                          reference: PeriodicReference) -> np.ndarray:
-    """Signed u_r(t) (the paper's u_d of Fig. 6) on the branches it selects itself.
-
-    The pressure branch is the one u_r puts P in; the inflation branch follows
-    the sign of u_r's own change from the previous sample (the plant's rule).
-    """
-    by_inflation = []
-    for inflating in (True, False):
-        high = _desired_input_on_branch(plant, reference, inflating, True)
-        low = _desired_input_on_branch(plant, reference, inflating, False)
-        by_inflation.append(np.where(plant.is_high_pressure(high, ARRAY), high, low))
-    rising = by_inflation[0] - np.roll(by_inflation[0], 1) > 0.0
-    return np.where(rising, by_inflation[0], by_inflation[1])
-
-
-def suggest_bounds(plant: BenchmarkPlant | PhysicalPlant, reference: PeriodicReference,
-                   position_limit: float, velocity_limit: float) -> dict[str, float]:
-    """The model-derived limits on the bounds the paper leaves open (READING_NOTES item 3).
-
-    For ``g = a x2 + b x1 + c`` over ``|x1| < ks1``, ``|x2| < ks2``:
-    ``g >= c - |a| ks2 - |b| ks1`` (Property 2) and
-    ``|g(x) - g(x_r)| = |a e2 + b e1| <= sqrt(a^2 + b^2) ||e||`` (Assumption 1);
-    ``beta`` is the friction's Lipschitz bound; ``u_bar >= sup |u_r|`` and
-    ``theta_bar_j >= sup |theta_j|`` (Section III-A).
-    """
-    if isinstance(plant, BenchmarkPlant):
-        branches = [(plant.params.a, plant.params.b, plant.params.c)]
-        sup_k, sup_b = plant.params.sup_stiffness(), plant.params.sup_damping()
-    else:  # a = -B1/M differs between inflation and deflation: take the worse branch
-        n_in, n_de = plant.params.normalized(True), plant.params.normalized(False)
-        branches = [(n.a, n.b, n.c) for n in (n_in, n_de)]
-        sup_k, sup_b = abs(n_in.K), max(abs(n_in.B), abs(n_de.B))
-    g_inf = min(c - abs(a) * velocity_limit - abs(b) * position_limit for a, b, c in branches)
-    g_sup = max(c + abs(a) * velocity_limit + abs(b) * position_limit for a, b, c in branches)
-    alpha = max(math.hypot(a, b) for a, b, _ in branches)
-    return {
-        "g_min_at_most": g_inf,
-        "g_sup": g_sup,
-        "alpha_at_least": alpha,
-        "beta_at_least": plant.friction.lipschitz_bound(),
-        "u_ilc_bound_at_least": float(np.max(desired_input(plant, reference))),
-        "theta_bound_stiffness_at_least": sup_k,
-        "theta_bound_damping_at_least": sup_b,
-    }
-
-
-def max_stable_clamp_ratio(sample_period: float, gain: Any, p: Any) -> Any:
-    """Largest ``barrier.clamp_ratio`` for which the clamped learning step does not overshoot.
-
-    Where ``|gamma2|/kb2`` is clamped at ``rho``, the current-iteration term of (5)
-    is linear in gamma2 with slope ``p / cos^2(pi rho^2 / 2)``; one sample of it
-    changes gamma2 by about ``-dt g p / cos^2(...)`` times itself.  That stays
-    below 1 (no overshoot, let alone the divergence past 2) for
-    ``rho <= sqrt((2/pi) arccos(sqrt(dt g p)))``.
-    """
-    step = np.asarray(sample_period * gain * p, dtype=float)
-    with np.errstate(invalid="ignore"):
-        ratio = np.sqrt(np.arccos(np.sqrt(np.minimum(step, 1.0))) / HALF_PI)
-    return ratio
-
-
-def check_preconditions(settings: ControllerSettings, reference: PeriodicReference,
-                        position_limit: float, velocity_limit: float,
-                        plant: BenchmarkPlant | PhysicalPlant | None = None,
-                        initial_state: tuple[float, float] | None = None,
-                        sample_period: float | None = None) -> None:
-    """Refuse a scenario that breaks Remark 2 or another precondition of Theorem 1.
-
-    Checks, each reported with its numbers:
-
-    * every gain and bound positive (:func:`check_settings`);
-    * Remark 2: ``kb1 < ks1 - sup|x1r|`` and ``kb2 < ks2 - sup|x2r| - k1 kb1``;
-    * with the plant known: ``g_min <= inf g``, ``alpha``, ``beta`` at least
-      the Lipschitz bounds, ``u_bar >= sup|u_r|``, ``theta_bar >= sup|theta|``;
-    * with the initial state known: ``|e1(0)| < kb1`` and ``|gamma2(0)| < kb2``
-      (the barrier's domain, (8) and (19));
-    * with the sample period known: ``barrier.clamp_ratio`` at most
-      :func:`max_stable_clamp_ratio` (the sampled law near the barrier,
-      READING_NOTES item 7), using ``sup g`` of the plant if known, else g_min.
-
-    ``settings`` may hold arrays (a sweep); the first failing set is named.
-
-    All of this is about the BLF law.  For a baseline (``settings.law`` other
-    than ``blf_ilc``) only what applies to it is checked, by
-    :func:`pm_ilc_controller.baselines.check_baseline_preconditions`.
-    """
-    if settings.law != BlfIlcLaw.name:
-        from .baselines import check_baseline_preconditions  # the baselines build on this module
-        check_baseline_preconditions(settings, reference, position_limit, velocity_limit, plant)
-        return
-    check_settings(settings)
-    problems: list[str] = []
-    kb1 = np.asarray(settings.kb1, dtype=float)
-    kb2 = np.asarray(settings.kb2, dtype=float)
-    k1 = np.asarray(settings.k1, dtype=float)
-    sup1, sup2 = reference.sup_position, reference.sup_velocity
-    limit1 = position_limit - sup1
-    bad = kb1 >= limit1
-    if np.any(bad):
-        problems.append(
-            f"Remark 2 requires kb1 < ks1 - sup|x1r|: kb1 = {_fmt(kb1[bad] if kb1.ndim else kb1)}"
-            f"{_positions(bad)} but ks1 - sup|x1r| = {position_limit:.6g} - {sup1:.6g} = "
-            f"{limit1:.6g} m")
-    limit2 = velocity_limit - sup2 - k1 * kb1
-    bad = kb2 >= limit2
-    if np.any(bad):
-        i = int(np.flatnonzero(np.atleast_1d(bad))[0])
-        pick = (lambda v: np.atleast_1d(v)[i] if np.size(v) > 1 else float(v))
-        problems.append(
-            f"Remark 2 requires kb2 < ks2 - sup|x2r| - k1 kb1: kb2 = {pick(kb2):.6g}"
-            f"{_positions(bad)} but {velocity_limit:.6g} - {sup2:.6g} - {pick(k1):.6g} x "
-            f"{pick(kb1):.6g} = {pick(limit2):.6g} m/s")
-    if plant is not None:
-        lim = suggest_bounds(plant, reference, position_limit, velocity_limit)
-        checks = (
-            ("robust.g_min", settings.g_min, lambda v: v <= lim["g_min_at_most"], "<=",
-             lim["g_min_at_most"], "inf g(x) = c - |a| ks2 - |b| ks1 (Property 2)"),
-            ("robust.alpha", settings.alpha, lambda v: v >= lim["alpha_at_least"], ">=",
-             lim["alpha_at_least"], "sqrt(a^2 + b^2), the Lipschitz bound of g (Assumption 1)"),
-            ("robust.beta", settings.beta, lambda v: v >= lim["beta_at_least"] * (1 - 1e-12), ">=",
-             lim["beta_at_least"], "the friction's Lipschitz bound (Assumption 1)"),
-            ("projection.u_ilc_bound", settings.u_ilc_bound,
-             lambda v: v >= lim["u_ilc_bound_at_least"], ">=", lim["u_ilc_bound_at_least"],
-             "sup|u_r(t)|, the desired input along the reference (Section III-A)"),
-            ("projection.theta_bound[0]", settings.theta_bound[0],
-             lambda v: v >= lim["theta_bound_stiffness_at_least"], ">=",
-             lim["theta_bound_stiffness_at_least"], "sup|K(t)|"),
-            ("projection.theta_bound[1]", settings.theta_bound[1],
-             lambda v: v >= lim["theta_bound_damping_at_least"], ">=",
-             lim["theta_bound_damping_at_least"], "sup|B(t)|"),
-        )
-        for name, value, ok, op, limit, why in checks:
-            arr = np.asarray(value, dtype=float)
-            good = ok(arr)
-            if not np.all(good):
-                i = int(np.flatnonzero(~np.atleast_1d(good))[0])
-                shown = np.atleast_1d(arr)[i] if arr.size > 1 else float(arr)
-                problems.append(f"{name} = {shown:.6g}{_positions(~np.atleast_1d(good))} must "
-                                f"be {op} {limit:.6g}, {why}")
-    if sample_period is not None:
-        gain = (suggest_bounds(plant, reference, position_limit, velocity_limit)["g_sup"]
-                if plant is not None else settings.g_min)
-        limit = max_stable_clamp_ratio(sample_period, gain, settings.p)
-        clamp = np.asarray(settings.barrier_clamp_ratio, dtype=float)
-        bad = ~(clamp <= limit)
-        if np.any(bad):
-            i = int(np.flatnonzero(np.atleast_1d(bad))[0])
-            pick = (lambda v: np.atleast_1d(v)[i] if np.size(v) > 1 else float(v))
-            step = sample_period * pick(gain) * pick(settings.p) / np.cos(
-                HALF_PI * pick(clamp) ** 2) ** 2
-            problems.append(
-                f"barrier.clamp_ratio = {pick(clamp):.6g}{_positions(bad)} makes the clamped "
-                f"learning step dt g p / cos^2(pi rho^2 / 2) = {step:.3g}, which must be < 1 "
-                f"at dt = {sample_period:g} s (else the sampled law overshoots near the barrier, "
-                f"READING_NOTES item 7); use clamp_ratio <= {pick(limit):.4f} for these gains")
-    if initial_state is not None:
-        x1, x2 = initial_state
-        e1 = x1 - float(reference.x1[0])
-        sigma = stabilizing_function(e1, float(reference.x2[0]), k1, kb1)
-        gamma2 = x2 - sigma
-        bad1 = np.abs(e1) >= kb1
-        bad2 = np.abs(gamma2) >= kb2
-        if np.any(bad1) or np.any(bad2):
-            problems.append(
-                f"the barrier needs |e1(0)| < kb1 and |gamma2(0)| < kb2 at the first sample, but "
-                f"x(0) = ({x1:.6g} m, {x2:.6g} m/s) gives |e1(0)| = {_fmt(np.abs(e1))} m "
-                f"(kb1 = {_fmt(kb1)}) and |gamma2(0)| = {_fmt(np.abs(gamma2))} m/s "
-                f"(kb2 = {_fmt(kb2)}); start on the orbit or use a lead-in (READING_NOTES item 6)")
-    if problems:
-        raise ScenarioError("scenario refused: " + "; ".join(problems))
 
 
 def settings_from_arrays(base: ControllerSettings, **arrays: Sequence[float]) -> ControllerSettings:

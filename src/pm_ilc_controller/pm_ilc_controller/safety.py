@@ -25,7 +25,7 @@ from typing import Any, Iterable, Mapping
 from pm_description.scenario import CONTROLLER_NODE, SCHEMA, Scenario, ScenarioError, \
     check_value
 
-from .law import check_preconditions
+from .preconditions import check_preconditions
 
 __all__ = ["REJECTION_RULES", "FAULT_KINDS", "SafetyLimits", "RejectionCounter",
            "check_state", "check_values", "runtime_change", "RUNTIME_PARAMETERS", "describe_changes"]

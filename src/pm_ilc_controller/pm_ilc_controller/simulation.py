@@ -25,7 +25,7 @@ from pm_description.trajectory import PeriodicReference
 
 from .baselines import make_law
 from .buffers import LearningBuffers
-from .law import check_preconditions
+from .preconditions import check_preconditions
 
 __all__ = ["TrialRecord", "simulate", "RECORDED_SIGNALS"]
 

@@ -58,7 +58,7 @@ from pm_description.scenario import Scenario, ScenarioError, parse_scenario
 from pm_description.trajectory import TrajectoryError
 
 from pm_ilc_controller.baselines import make_law
-from pm_ilc_controller.law import desired_input_profile
+from pm_ilc_controller.preconditions import desired_input_profile
 from pm_ilc_controller.metrics import COLUMNS, Limits, iteration_metrics, write_csv
 from pm_bag.rosbag2_mcap import bag_info, iter_decoded
 

@@ -29,7 +29,7 @@ from pm_description.trajectory import TrajectoryError
 
 from . import figures
 from pm_ilc_controller.buffers import BufferFileError
-from pm_ilc_controller.law import desired_input_profile
+from pm_ilc_controller.preconditions import desired_input_profile
 from pm_ilc_controller.metrics import Limits, format_table, iteration_metrics, write_csv
 from pm_ilc_controller.simulation import TrialRecord, simulate
 
