@@ -69,6 +69,13 @@ for pkg in sys.argv[1:]:
         if not (scripts / ep.name).is_file():
             raise SystemExit(f"console script {ep.name} of {pkg} missing from {scripts}")
         print(f"  console script: {scripts / ep.name}")
+    marker = Path(sys.prefix) / "share" / "ament_index" / "resource_index" / "packages" / pkg
+    if not marker.is_file():
+        raise SystemExit(f"{pkg} is not in the ament index of {sys.prefix}")
+    for ep in dist.entry_points.select(group="console_scripts"):
+        if not (Path(sys.prefix) / "lib" / pkg / ep.name).is_file():
+            raise SystemExit(f"{ep.name} of {pkg} missing from {sys.prefix}/lib/{pkg}")
+print(f"  ament index: {len(sys.argv) - 1} packages in {sys.prefix}")
 for case in PAPER_CASES:
     print(f"  scenario {case}: {paper_scenario_path(case)}")
 print(f"  rig URDF: {urdf_path()}")
@@ -97,7 +104,66 @@ log="$VENV/pm-ilc-editable-install.log"
 "$PY" -m pip install --quiet --no-deps "${editable[@]}" >"$log" 2>&1 \
   || { cat "$log"; say "error: installing the packages failed (log: $log)"; exit 1; }
 
+# --- 5. the ament index ---------------------------------------------------------
+# pip's editable installs carry no data_files, so nothing would tell ROS 2 tools
+# (ros2 run, ros2 pkg, ament_index_python) that the packages are here.  Register
+# each the way colcon's install tree does: the index marker, share/<pkg>/ with
+# package.xml and its data folders, and lib/<pkg>/<executable> (where `ros2 run`
+# looks), linked into the sources and the venv's console scripts.  A ROS tool
+# finds them with AMENT_PREFIX_PATH=$VENV (`source .venv/bin/activate` sets it).
+register_ament_index() {
+  "$PY" - "$ROOT" "${PACKAGES[@]}" <<'EOF_PY'
+import importlib.metadata as md
+import os
+import sys
+import sysconfig
+from pathlib import Path
+
+root, packages = Path(sys.argv[1]), sys.argv[2:]
+prefix, scripts = Path(sys.prefix), Path(sysconfig.get_path("scripts"))
+index = prefix / "share" / "ament_index" / "resource_index" / "packages"
+index.mkdir(parents=True, exist_ok=True)
+
+
+def link(target: Path, name: Path) -> None:
+    if name.is_symlink() or name.exists():
+        name.unlink()
+    name.symlink_to(target)
+
+
+for pkg in packages:
+    source = root / "src" / pkg
+    (index / pkg).write_text("")
+    share = prefix / "share" / pkg
+    share.mkdir(parents=True, exist_ok=True)
+    link(source / "package.xml", share / "package.xml")
+    for folder in ("config", "urdf"):
+        if (source / folder).is_dir():
+            link(source / folder, share / folder)
+    lib = prefix / "lib" / pkg
+    lib.mkdir(parents=True, exist_ok=True)
+    for ep in md.distribution(pkg).entry_points.select(group="console_scripts"):
+        link(scripts / ep.name, lib / ep.name)
+EOF_PY
+  # `source .venv/bin/activate` puts the venv on the ament prefix path as well
+  grep -q AMENT_PREFIX_PATH "$VENV/bin/activate" || cat >>"$VENV/bin/activate" <<'EOF_SH'
+# pm-ilc (scripts/setup.sh): ROS 2 tools find this venv's packages in its ament index
+export AMENT_PREFIX_PATH="$VIRTUAL_ENV${AMENT_PREFIX_PATH:+:$AMENT_PREFIX_PATH}"
+EOF_SH
+}
+
+say "registering ${PACKAGES[*]} in the venv's ament index"
+register_ament_index
+
 say "checking the installation"
-verify
+if ! verify; then
+  # An upgrade that moved console scripts between packages: pip removed the old
+  # package's scripts after writing the new one's.  Installing again restores them.
+  say "reinstalling the packages once (console scripts moved between packages)"
+  "$PY" -m pip install --quiet --no-deps --force-reinstall "${editable[@]}" >"$log" 2>&1 \
+    || { cat "$log"; say "error: installing the packages failed (log: $log)"; exit 1; }
+  register_ament_index
+  verify
+fi
 inputs_hash >"$STAMP"
 say "done: run the tests with  .venv/bin/python -m pytest tests"

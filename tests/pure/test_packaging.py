@@ -204,6 +204,52 @@ def test_pip_install_puts_console_scripts_on_the_venv_path():
         assert (scripts / name).is_file(), f"{name} not in {scripts}"
 
 
+_AMENT_PROBE = """
+import json, os, sys
+from ament_index_python.packages import (get_package_prefix, get_package_share_directory,
+                                         get_packages_with_prefixes)
+found = get_packages_with_prefixes()
+out = {}
+for pkg in sys.argv[1:]:
+    prefix = get_package_prefix(pkg)          # what `ros2 run` and `ros2 pkg prefix` ask
+    lib = os.path.join(prefix, "lib", pkg)    # where `ros2 run PKG EXE` looks for EXE
+    out[pkg] = {"indexed": pkg in found, "prefix": prefix,
+                "share": get_package_share_directory(pkg),
+                "executables": sorted(n for n in os.listdir(lib)
+                                      if os.access(os.path.join(lib, n), os.X_OK))
+                               if os.path.isdir(lib) else []}
+print(json.dumps(out))
+"""
+
+
+def ament_index_view(prefixes: list[Path], env: dict[str, str] | None = None) -> dict:
+    """What ament_index_python (and so ``ros2 run``/``ros2 pkg``) sees of our packages."""
+    import json
+
+    run_env = dict(env or os.environ, AMENT_PREFIX_PATH=os.pathsep.join(map(str, prefixes)))
+    probe = subprocess.run([sys.executable, "-c", _AMENT_PROBE, *PACKAGES], env=run_env,
+                           capture_output=True, text=True, timeout=60)
+    assert probe.returncode == 0, probe.stderr
+    return json.loads(probe.stdout)
+
+
+def _console_scripts(pkg: str) -> list[str]:
+    return sorted(ep.name for ep in md.distribution(pkg).entry_points
+                  if ep.group == "console_scripts")
+
+
+def test_setup_sh_registers_every_package_in_the_venv_ament_index():
+    """After scripts/setup.sh, ``ros2 run PKG EXE`` finds every executable (AMENT_PREFIX_PATH=venv)."""
+    view = ament_index_view([Path(sys.prefix)])
+    for pkg in PACKAGES:
+        entry = view[pkg]
+        assert entry["indexed"] and Path(entry["prefix"]) == Path(sys.prefix), entry
+        assert (Path(entry["share"]) / "package.xml").read_bytes() == \
+            (SRC / pkg / "package.xml").read_bytes()
+        assert entry["executables"] == _console_scripts(pkg), (pkg, entry)
+    assert "pm_bringup" in view["pm_bringup"]["executables"]
+
+
 # --- colcon build -----------------------------------------------------------------------
 
 def _source_files() -> set[tuple[Path, int]]:
@@ -278,6 +324,13 @@ def test_colcon_build_installs_every_package(tmp_path):
     assert Path(urdf).read_bytes() == URDF.read_bytes()
     assert Path(scenario).read_bytes() == (SRC / "pm_description" / "config"
                                            / "paper_case1.yaml").read_bytes()
+    # The ament index of the install tree: every package, its executables where ros2 run looks.
+    view = ament_index_view([install / p for p in PACKAGES], run_env)
+    for pkg in PACKAGES:
+        entry = view[pkg]
+        assert entry["indexed"] and Path(entry["prefix"]) == install / pkg, entry
+        assert (Path(entry["share"]) / "package.xml").is_file()
+        assert entry["executables"] == _console_scripts(pkg), (pkg, entry)
     offline = subprocess.run([str(install / "pm_ilc_tools" / "lib" / "pm_ilc_tools"
                                   / "pm_ilc_offline"), "--help"],
                              env=run_env, capture_output=True, text=True, timeout=60)
