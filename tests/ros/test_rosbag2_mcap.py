@@ -29,20 +29,21 @@ from rosbags.typesys import Stores, get_types_from_msg, get_typestore
 
 from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus, KeyValue
 from geometry_msgs.msg import WrenchStamped
-from pm_bag import rosbag2_mcap
-from pm_bag.rosbag2_mcap import (
+import pm_bag
+from pm_bag import rclpy_decode, schema
+from pm_bag import (
     BAG_METADATA_VERSION,
     BagClosedError,
     QosProfile,
     Rosbag2Writer,
     UnknownTopicError,
     bag_info,
-    iter_decoded,
     message_definition,
     msg_dependencies,
     read_bag,
     recover,
 )
+from pm_bag.rclpy_decode import iter_decoded
 from sensor_msgs.msg import JointState
 from std_msgs.msg import Float64MultiArray, MultiArrayDimension
 
@@ -201,7 +202,7 @@ def test_mcap_profile_schemas_channels_and_metadata(reference_bag):
         summary = reader.get_summary()
         metadata = {m.name: m.metadata for m in reader.iter_metadata()}
     assert header.profile == "ros2"
-    assert header.library.startswith("pm_bag.rosbag2_mcap/")
+    assert header.library.startswith("pm_bag/")
     assert summary.statistics.message_count == 397
     assert summary.statistics.chunk_count >= 1
     schemas = {s.name: s for s in summary.schemas.values()}
@@ -297,11 +298,9 @@ def synthetic_interfaces(tmp_path, monkeypatch):
     (msg_dir / "Alpha.idl").write_text(
         "module zz_msgs { module msg { struct Alpha { int32 x; }; }; };\n")
     monkeypatch.setenv("AMENT_PREFIX_PATH", str(tmp_path / "prefix"))
-    for cached in (rosbag2_mcap._definition_file, rosbag2_mcap.message_definition):
-        cached.cache_clear()
+    schema.clear_caches()
     yield files
-    for cached in (rosbag2_mcap._definition_file, rosbag2_mcap.message_definition):
-        cached.cache_clear()
+    schema.clear_caches()
 
 
 def test_dependencies_are_emitted_depth_first_sorted_once(synthetic_interfaces):
@@ -415,15 +414,15 @@ def test_read_bag_and_bag_info_and_decoding(reference_bag):
     rosbags_decoded = list(iter_decoded(folder, ["/diagnostics"], backend="rosbags"))
     assert rosbags_decoded[3].message.status[0].message == "trial 3"
     expected = deserialize_message(written["/load/wrench"][7][1], WrenchStamped)
-    decoded = rosbag2_mcap.deserialize_cdr(written["/load/wrench"][7][1],
+    decoded = rclpy_decode.deserialize_cdr(written["/load/wrench"][7][1],
                                            "geometry_msgs/msg/WrenchStamped")
     assert decoded == expected
 
 
 def test_module_imports_no_rclpy():
-    code = ("import sys; import pm_bag.rosbag2_mcap as m; "
+    code = ("import sys; import pm_bag, pm_bag.cli; "
             "assert 'rclpy' not in sys.modules, 'rclpy imported'; print('ok')")
-    env = dict(os.environ, PYTHONPATH=str(Path(rosbag2_mcap.__file__).parents[1]))
+    env = dict(os.environ, PYTHONPATH=str(Path(pm_bag.__file__).parents[1]))
     result = subprocess.run([sys.executable, "-c", code], env=env, capture_output=True,
                             text=True, timeout=60)
     assert result.returncode == 0, result.stderr
@@ -525,7 +524,7 @@ def test_truncated_chunk_without_crc_yields_no_partial_message(tmp_path):
 CHILD = textwrap.dedent("""\
     import sys, time
     from pathlib import Path
-    from pm_bag.rosbag2_mcap import Rosbag2Writer
+    from pm_bag import Rosbag2Writer
     writer = Rosbag2Writer(Path(sys.argv[1]), chunk_size=4096)
     writer.add_topic("/counter", "std_msgs/msg/UInt32")
     writer.add_metadata("scenario", {"yaml": "name: killed\\n"})
@@ -542,7 +541,7 @@ CHILD = textwrap.dedent("""\
 def test_sigkilled_writer_leaves_a_recoverable_bag(tmp_path):
     folder = tmp_path / "trial_killed"
     count = 2000
-    env = dict(os.environ, PYTHONPATH=str(Path(rosbag2_mcap.__file__).parents[1]))
+    env = dict(os.environ, PYTHONPATH=str(Path(pm_bag.__file__).parents[1]))
     child = subprocess.Popen([sys.executable, "-c", CHILD, str(folder), str(count)], env=env,
                              stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
     try:
@@ -778,7 +777,7 @@ def test_sigint_inside_a_write_closes_the_bag_after_that_write(tmp_path):
 SIGTERM_CHILD = textwrap.dedent("""\
     import sys
     from pathlib import Path
-    from pm_bag.rosbag2_mcap import Rosbag2Writer
+    from pm_bag import Rosbag2Writer
     writer = Rosbag2Writer(Path(sys.argv[1]), chunk_size=4096)
     writer.install_signal_handlers()
     writer.add_topic("/counter", "std_msgs/msg/UInt32")
@@ -794,7 +793,7 @@ SIGTERM_CHILD = textwrap.dedent("""\
 
 def test_sigterm_with_installed_handlers_leaves_a_complete_bag(tmp_path):
     folder = tmp_path / "trial_term"
-    env = dict(os.environ, PYTHONPATH=str(Path(rosbag2_mcap.__file__).parents[1]))
+    env = dict(os.environ, PYTHONPATH=str(Path(pm_bag.__file__).parents[1]))
     child = subprocess.Popen([sys.executable, "-c", SIGTERM_CHILD, str(folder)], env=env,
                              stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
     try:

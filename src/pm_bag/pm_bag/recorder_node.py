@@ -1,9 +1,9 @@
-"""``pm_recorder`` node: records every topic of the contract to a rosbag2 MCAP bag.
+r"""``pm_recorder`` node: records every topic of the contract to a rosbag2 MCAP bag.
 
 Subscribes to every topic of :data:`pm_description.interface.TOPICS` with its
 contract QoS and ``raw=True``, so what is written is exactly what went over
 the wire (CDR bytes, never deserialized), through
-:class:`pm_bag.rosbag2_mcap.Rosbag2Writer`.  The scenario file is
+:class:`pm_bag.Rosbag2Writer`.  The scenario file is
 stored in the bag as an MCAP metadata record ``pm_ilc.scenario`` (and in
 ``metadata.yaml``'s ``custom_data``), with the trial's name and clock mode.
 
@@ -17,7 +17,7 @@ newest sample time seen.  ``publish_time`` is the recorder's receive time
 
 The bag is closed on every stop (SIGINT, SIGTERM, shutdown); a recorder killed
 with SIGKILL leaves a file readable up to its last complete chunk, and
-``python -m pm_bag.rosbag2_mcap recover <bag>`` rebuilds it.
+``python -m pm_bag recover <bag>`` rebuilds it.
 
 Start alone::
 
@@ -31,7 +31,7 @@ import struct
 import sys
 import time
 from pathlib import Path
-from typing import Any, Callable
+from typing import Callable
 
 from rclpy.node import Node
 
@@ -41,7 +41,7 @@ from pm_ros_common.parameters import declare_extra
 from pm_ros_common.qos import msg_type, qos_profile
 from pm_description.scenario import ScenarioError
 
-from .rosbag2_mcap import Rosbag2Writer
+from .writer import DEFAULT_CHUNK_SIZE, Rosbag2Writer
 
 __all__ = ["RecorderNode", "main", "SCENARIO_METADATA", "TRIAL_METADATA"]
 
@@ -69,7 +69,7 @@ class RecorderNode(Node):
                                           "scenario YAML to store in the bag"))
         record_clock = bool(declare_extra(self, "record.clock", False,
                                           "also record /clock (redundant with the stamps)"))
-        chunk_size = int(declare_extra(self, "bag.chunk_size", 256 * 1024,
+        chunk_size = int(declare_extra(self, "bag.chunk_size", DEFAULT_CHUNK_SIZE,
                                        "MCAP chunk size in bytes (what SIGKILL can lose)"))
         if not folder:
             raise ScenarioError("pm_recorder needs -p bag.folder:=<folder>")

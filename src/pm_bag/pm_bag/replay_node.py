@@ -55,11 +55,10 @@ from pm_description import interface as api
 from pm_ros_common.node_runner import run_node
 from pm_ros_common.parameters import declare_extra
 from pm_ros_common.qos import qos_profile
+from pm_ros_common.serialization import message_class
 from pm_description.scenario import ScenarioError
 
-# The type-name -> rclpy message class lookup the bag decoder uses (lazy, cached).
-from .rosbag2_mcap import _rclpy_message_class as message_class
-from .rosbag2_mcap import bag_info, read_bag
+from .reader import bag_info, read_bag
 
 __all__ = ["ReplayNode", "main", "NODE_NAME"]
 
@@ -78,7 +77,7 @@ def _clock_cdr(log_time_ns: int) -> bytes:
 
 
 def recorded_qos(profiles: Sequence[dict[str, Any]]) -> tuple[QoSProfile, str]:
-    """The rclpy QoS to republish with, from a channel's offered profiles (rosbag2 dicts).
+    """Return the rclpy QoS to republish with, from a channel's offered profiles (rosbag2 dicts).
 
     The first recorded profile, as a contract :class:`~pm_description.interface.QosSpec`;
     policies the contract has no name for (``system_default``, ``best_available``)
@@ -187,7 +186,7 @@ class ReplayNode(Node):
     # -- start-up: everything per message is done here ---------------------------------
     def _schedule(self, names: list[str], latched: set[str], info: dict[str, Any]
                   ) -> tuple[list[_Group], int]:
-        """The replayed messages grouped by log time, with their publish functions."""
+        """Return the replayed messages grouped by log time, with their publish functions."""
         first = info["start_time_ns"] or 0
         start = first + int(round(self.start_offset * api.NANOSECONDS_PER_SECOND))
         publish = {name: pub.publish for name, pub in self._replay_publishers.items()}
@@ -218,7 +217,7 @@ class ReplayNode(Node):
         return groups, sum(len(v) for v in by_time.values())
 
     def _wait_for_subscribers(self) -> bool:
-        """True once every replayed topic has its subscribers (False: stopped or timed out)."""
+        """Wait until every replayed topic has its subscribers; False if stopped or timed out."""
         if self.min_subscribers <= 0:
             return True
         deadline = time.monotonic() + self.start_timeout if self.start_timeout > 0 else None

@@ -1,0 +1,190 @@
+"""The QoS profiles a rosbag2 bag stores for each topic (``offered_qos_profiles``).
+
+rosbag2 writes a topic's offered profiles twice: in the MCAP channel metadata
+as a YAML *string* (``serialize_rclcpp_qos_vector``) and in metadata.yaml
+(version 9) as a YAML *sequence*; in both, policies are rmw names
+(``keep_last``, ``reliable``, ``volatile``, ``automatic``, ...) and durations
+``{sec, nsec}``.  :class:`QosProfile` is one such profile; it reads rosbag2
+dicts, rmw integers and rclpy ``QoSProfile`` objects (by attribute, without
+importing rclpy).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from collections.abc import Mapping, Sequence
+from typing import Any
+
+import yaml
+
+from .yaml_style import dump_yaml
+
+__all__ = ["INFINITE_DURATION_NS", "QosProfile", "parse_qos_yaml", "qos_profiles", "qos_yaml"]
+
+#: ``RMW_DURATION_INFINITE`` (2**63 - 1 ns), as rmw reports unset deadlines and lifespans.
+INFINITE_DURATION_NS = 2**63 - 1
+
+# rmw enum values -> the names rmw_qos_*_policy_to_str gives (rosbag2 writes the names).
+_HISTORY_NAMES = {0: "system_default", 1: "keep_last", 2: "keep_all", 3: "unknown"}
+_RELIABILITY_NAMES = {0: "system_default", 1: "reliable", 2: "best_effort", 3: "unknown",
+                      4: "best_available"}
+_DURABILITY_NAMES = {0: "system_default", 1: "transient_local", 2: "volatile", 3: "unknown",
+                     4: "best_available"}
+_LIVELINESS_NAMES = {0: "system_default", 1: "automatic", 2: "manual_by_node",
+                     3: "manual_by_topic", 4: "unknown", 5: "best_available"}
+_POLICY_NAMES = {
+    "history": _HISTORY_NAMES,
+    "reliability": _RELIABILITY_NAMES,
+    "durability": _DURABILITY_NAMES,
+    "liveliness": _LIVELINESS_NAMES,
+}
+_DURATION_FIELDS = ("deadline", "lifespan", "liveliness_lease_duration")
+
+
+def _policy_name(field: str, value: Any) -> str:
+    """Return the rosbag2 (rmw) name of a QoS policy given as name, rmw integer or enum member."""
+    names = _POLICY_NAMES[field]
+    if isinstance(value, bool):
+        raise ValueError(f"QoS {field} must be a policy name or rmw integer, got {value!r}")
+    if isinstance(value, int):  # also rclpy's IntEnum members
+        if value not in names:
+            raise ValueError(f"QoS {field} integer {value!r} is not an rmw value {sorted(names)}")
+        return names[int(value)]
+    text = getattr(value, "name", value)  # a plain Enum member
+    if isinstance(text, str):
+        name = text.strip().lower()
+        if name in names.values():
+            return name
+    raise ValueError(
+        f"QoS {field} {value!r} is not one of {sorted(set(names.values()))} or their rmw integers")
+
+
+def _duration_ns(field: str, value: Any) -> int:
+    """Return the nanoseconds of a duration: int ns, ``{sec, nsec}`` or ``.nanoseconds``."""
+    if isinstance(value, Mapping):
+        try:
+            total = int(value["sec"]) * 1_000_000_000 + int(value["nsec"])
+        except (KeyError, TypeError, ValueError) as err:
+            raise ValueError(f"QoS {field} {value!r} is not a {{sec, nsec}} mapping") from err
+    elif hasattr(value, "nanoseconds"):  # rclpy.duration.Duration
+        total = int(value.nanoseconds)
+    elif isinstance(value, int) and not isinstance(value, bool):
+        total = value
+    else:
+        raise ValueError(f"QoS {field} {value!r} is not a duration (int ns, {{sec, nsec}})")
+    if total < 0:
+        raise ValueError(f"QoS {field} {value!r} is negative")
+    return total
+
+
+@dataclasses.dataclass(frozen=True)
+class QosProfile:
+    """One offered QoS profile, as rosbag2 stores it (policy names, durations in ns).
+
+    The defaults describe a default rclpy/rclcpp publisher with depth 10 the way
+    rmw reports it to a recorder: reliable, volatile, automatic liveliness and
+    infinite (2**63 - 1 ns) deadline, lifespan and lease duration.
+    """
+
+    history: str = "keep_last"
+    depth: int = 10
+    reliability: str = "reliable"
+    durability: str = "volatile"
+    deadline_ns: int = INFINITE_DURATION_NS
+    lifespan_ns: int = INFINITE_DURATION_NS
+    liveliness: str = "automatic"
+    liveliness_lease_duration_ns: int = INFINITE_DURATION_NS
+    avoid_ros_namespace_conventions: bool = False
+
+    def __post_init__(self) -> None:
+        for field in _POLICY_NAMES:
+            object.__setattr__(self, field, _policy_name(field, getattr(self, field)))
+        for field in _DURATION_FIELDS:
+            attr = field + "_ns"
+            object.__setattr__(self, attr, _duration_ns(field, getattr(self, attr)))
+        if isinstance(self.depth, bool) or not isinstance(self.depth, int) or self.depth < 0:
+            raise ValueError(f"QoS depth must be a non-negative int, got {self.depth!r}")
+        if not isinstance(self.avoid_ros_namespace_conventions, bool):
+            raise ValueError("QoS avoid_ros_namespace_conventions must be a bool, got "
+                             f"{self.avoid_ros_namespace_conventions!r}")
+
+    @classmethod
+    def from_any(cls, value: Any) -> QosProfile:
+        """Return a profile from a ``QosProfile``, a rosbag2 dict or an rclpy ``QoSProfile``.
+
+        Dicts use rosbag2's keys (``history``, ``depth``, ``reliability``,
+        ``durability``, ``deadline``, ``lifespan``, ``liveliness``,
+        ``liveliness_lease_duration``, ``avoid_ros_namespace_conventions``);
+        missing keys take the defaults; policies may be names or rmw integers;
+        durations ``{sec, nsec}`` or int nanoseconds.
+        """
+        if isinstance(value, cls):
+            return value
+        if isinstance(value, Mapping):
+            known = set(_POLICY_NAMES) | set(_DURATION_FIELDS) | {
+                "depth", "avoid_ros_namespace_conventions"}
+            unknown = sorted(set(value) - known)
+            if unknown:
+                raise ValueError(f"QoS profile has unknown keys {unknown}; known: {sorted(known)}")
+            get = value.get
+        elif hasattr(value, "reliability") and hasattr(value, "durability"):  # rclpy QoSProfile
+            def get(key: str, default: Any = None) -> Any:
+                return getattr(value, key, default)
+        else:
+            raise TypeError(f"cannot read a QoS profile from {value!r}")
+        defaults = cls()
+        kwargs: dict[str, Any] = {}
+        for field in _POLICY_NAMES:
+            kwargs[field] = get(field, getattr(defaults, field))
+        for field in _DURATION_FIELDS:
+            kwargs[field + "_ns"] = get(field, getattr(defaults, field + "_ns"))
+        kwargs["depth"] = int(get("depth", defaults.depth))
+        kwargs["avoid_ros_namespace_conventions"] = bool(
+            get("avoid_ros_namespace_conventions", defaults.avoid_ros_namespace_conventions))
+        return cls(**kwargs)
+
+    def to_rosbag2_dict(self) -> dict[str, Any]:
+        """Return the profile as rosbag2 (metadata version 9) serialises it, keys in its order."""
+        def duration(ns: int) -> dict[str, int]:
+            return {"sec": ns // 1_000_000_000, "nsec": ns % 1_000_000_000}
+
+        return {
+            "history": self.history,
+            "depth": self.depth,
+            "reliability": self.reliability,
+            "durability": self.durability,
+            "deadline": duration(self.deadline_ns),
+            "lifespan": duration(self.lifespan_ns),
+            "liveliness": self.liveliness,
+            "liveliness_lease_duration": duration(self.liveliness_lease_duration_ns),
+            "avoid_ros_namespace_conventions": self.avoid_ros_namespace_conventions,
+        }
+
+
+def qos_profiles(qos: Any) -> tuple[QosProfile, ...]:
+    """Return ``add_topic``'s ``qos`` argument (None, one profile or a sequence) as profiles."""
+    if qos is None:
+        return (QosProfile(),)
+    if isinstance(qos, (QosProfile, Mapping)) or hasattr(qos, "reliability"):
+        return (QosProfile.from_any(qos),)
+    if isinstance(qos, (str, bytes)):
+        raise TypeError(f"qos must be profiles (dicts, QosProfile, rclpy QoSProfile), got {qos!r}")
+    return tuple(QosProfile.from_any(item) for item in qos)
+
+
+def qos_yaml(profiles: Sequence[QosProfile]) -> str:
+    """Return the channel metadata string ``offered_qos_profiles`` (as rosbag2 writes it)."""
+    if not profiles:
+        return ""
+    return dump_yaml([p.to_rosbag2_dict() for p in profiles]).rstrip("\n")
+
+
+def parse_qos_yaml(text: str) -> list[dict[str, Any]]:
+    """Return the profiles (rosbag2 dicts) in an ``offered_qos_profiles`` string, [] if bad."""
+    if not text:
+        return []
+    try:
+        items = yaml.safe_load(text)
+        return [QosProfile.from_any(item).to_rosbag2_dict() for item in items or []]
+    except (yaml.YAMLError, TypeError, ValueError):
+        return []
