@@ -452,8 +452,8 @@ def test_pure_modules_import_no_rclpy_not_even_inside_a_function():
 
 
 def test_module_imports_no_rclpy():
-    names = ["pm_bag" if p.stem == "__init__" else f"pm_bag.{p.stem}" for p in _pure_modules()
-             if p.stem != "__main__"]
+    names = ["pm_bag" if p.stem == "__init__" else f"pm_bag.{p.stem}" for p in _pure_modules()]
+    assert "pm_bag.__main__" in names  # importing it must not run the command line
     code = ("import importlib, sys\n"
             f"for name in {names!r}: importlib.import_module(name)\n"
             "assert 'rclpy' not in sys.modules, 'rclpy imported'; print('ok')")
