@@ -21,7 +21,7 @@ with SIGKILL leaves a file readable up to its last complete chunk, and
 
 Start alone::
 
-    python -m pm_bag.recorder_node --ros-args -p bag.folder:=bags/my_trial \\
+    python -m pm_bag.recorder_node --ros-args -p bag.folder:=bags/my_trial \
         -p scenario_file:=src/pm_description/config/paper_case1.yaml
 """
 
