@@ -18,7 +18,7 @@ from pm_ilc_tools import analyze_cli
 from pm_ilc_tools.analysis import (SCENARIO_METADATA, SIGNAL_OF_LABEL, TRIAL_METADATA,
                                         BagAnalysisError, load_trial)
 from pm_ilc_controller.metrics import COLUMNS, Limits, trial_table
-from pm_bag.rosbag2_mcap import Rosbag2Writer
+from pm_bag import Rosbag2Writer
 from pm_ilc_controller.simulation import simulate
 
 ITERATIONS = 3

@@ -37,7 +37,7 @@ ROSDEP_KEY = {
 }
 # Imports a package may make without an <exec_depend>: lazy, optional back-ends only.
 OPTIONAL_IMPORTS = {
-    "pm_bag": {"rosbags"},  # rosbag2_mcap's optional decoder (requirements.txt: tests)
+    "pm_bag": {"rosbags"},  # pm_bag.decode's optional decoder (requirements.txt: tests)
 }
 ROS_RUNTIME = re.compile(r"^(rclpy|rosidl_.*|.*_msgs|.*_srvs|.*_interfaces)$")
 # The thin ROS shell: the only modules that may import rclpy or message packages.  Every
@@ -48,7 +48,7 @@ ROS_MODULES = {
     "pm_reference.reference_node", "pm_ilc_controller.controller_node", "pm_sim_node.sim_node",
     "pm_sim_node.plant_side", "pm_rig_driver.driver_node", "pm_bag.recorder_node",
     "pm_bag.replay_node", "pm_bringup.bringup", "pm_bringup.ctl_cli",
-    "pm_bag.rosbag2_mcap",  # its optional rclpy decoder; to leave when the bag layer is split
+    "pm_bag.rclpy_decode",  # decoding into rclpy message classes
 }
 
 

@@ -37,7 +37,7 @@ from pm_description.scenario import load_scenario, paper_scenario_path
 from pm_ilc_tools import analyze_cli
 from pm_ilc_tools.analysis import (BagAnalysisError, load_trial, rerun)
 from pm_ilc_controller.metrics import COLUMNS, Limits, trial_table
-from pm_bag.rosbag2_mcap import Rosbag2Writer, bag_info, read_bag
+from pm_bag import Rosbag2Writer, bag_info, read_bag
 from pm_ilc_controller.simulation import simulate
 
 ITERATIONS = 3

@@ -36,7 +36,7 @@ from pm_ros_common.qos import msg_type, qos_profile  # noqa: E402
 from pm_ros_common.stamps import stamp_ns  # noqa: E402
 from pm_description.scenario import load_scenario  # noqa: E402
 from pm_ilc_controller.buffers import LearningBuffers  # noqa: E402
-from pm_bag.rosbag2_mcap import bag_info, read_bag, recover  # noqa: E402
+from pm_bag import bag_info, read_bag, recover  # noqa: E402
 from pm_ilc_controller.simulation import simulate  # noqa: E402
 
 from support.node_processes import DT_NS, PARAMS, PYTHONPATH, Process  # noqa: E402

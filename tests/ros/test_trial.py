@@ -21,7 +21,7 @@ import yaml
 
 from pm_description import interface as api
 from pm_description.scenario import load_scenario, paper_scenario_path
-from pm_bag.rosbag2_mcap import bag_info
+from pm_bag import bag_info
 from pm_ilc_controller.simulation import simulate
 from support.trials import check_against_offline, decode, run_bringup
 

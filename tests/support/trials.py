@@ -10,7 +10,7 @@ import numpy as np
 import pytest
 
 from pm_description import interface as api
-from pm_bag.rosbag2_mcap import iter_decoded
+from pm_bag.rclpy_decode import iter_decoded
 
 ROOT = Path(__file__).resolve().parents[2]
 

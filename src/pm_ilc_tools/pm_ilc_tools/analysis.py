@@ -38,7 +38,7 @@ the stored scenario) on the recorded states and reference, sample by sample as
 over samples it never answered), and compares with the recorded ``u``,
 ``u_ilc`` and ``u_r``: a check of the recorded trial against the code.
 
-No rclpy: decoding uses rosbags' type store (:func:`rosbag2_mcap.iter_decoded`
+No rclpy: decoding uses rosbags' type store (:func:`pm_bag.iter_decoded`
 with ``backend="rosbags"``), so a bag can be analysed without ROS installed.
 """
 
@@ -60,7 +60,7 @@ from pm_description.trajectory import TrajectoryError
 from pm_ilc_controller.baselines import make_law
 from pm_ilc_controller.preconditions import desired_input_profile
 from pm_ilc_controller.metrics import COLUMNS, Limits, iteration_metrics, write_csv
-from pm_bag.rosbag2_mcap import bag_info, iter_decoded
+from pm_bag import bag_info, iter_decoded
 
 __all__ = ["BagAnalysisError", "RecordedTrial", "RerunReport", "load_trial", "rerun",
            "format_rerun", "bag_label", "combined_csv", "draw_trial_figures",
@@ -432,7 +432,7 @@ def _check_trial_bag(bag: Path, info: Mapping[str, Any], topics: Mapping[str, st
                      f"read with the streaming reader up to byte {info.get('valid_bytes')}, "
                      f"{info['message_count']} messages")
     if bag.is_dir() and not (bag / "metadata.yaml").is_file():
-        notes.append("metadata.yaml is missing (`python -m pm_bag.rosbag2_mcap "
+        notes.append("metadata.yaml is missing (`python -m pm_bag "
                      f"recover {bag}` rebuilds the bag)")
     consequences = {
         STATE_TOPIC: "x1, x2 derived as x1r + e1, x2r + e2; no --rerun",
