@@ -1,5 +1,6 @@
-"""The interface contract of the stack: one source of truth, imported by every
-node, the hardware driver and every tool.  Pure data, no rclpy
+"""The interface contract of the stack, as pure data: one source of truth.
+
+Imported by every node, the hardware driver and every tool.  No rclpy
 (:mod:`pm_ros_common` turns it into rclpy objects).
 
 Who publishes what (names are relative, so a namespace or remap moves them all)::
@@ -218,7 +219,7 @@ CONTROLLER_STATE_FIELDS: tuple[tuple[str, str, str], ...] = (
 
 
 def sample_period_ns(sample_rate: float) -> int:
-    """dt in integer nanoseconds, refusing a rate that does not divide a second evenly."""
+    """Return dt in integer nanoseconds, refusing a rate that does not divide a second evenly."""
     dt_ns = NANOSECONDS_PER_SECOND / sample_rate
     if abs(dt_ns - round(dt_ns)) > 1e-6:
         raise ValueError(f"sample_rate = {sample_rate} Hz gives dt = {dt_ns} ns; stamps need "
@@ -227,12 +228,12 @@ def sample_period_ns(sample_rate: float) -> int:
 
 
 def command_to_pressure(u_kpa: float, nominal_pressure_kpa: float) -> float:
-    """Absolute pressure in Pa for the law's u = P - P0 in kPa."""
+    """Return the absolute pressure in Pa for the law's u = P - P0 in kPa."""
     return (nominal_pressure_kpa + u_kpa) * PA_PER_KPA
 
 
 def pressure_to_command(pressure_pa: float, nominal_pressure_kpa: float) -> float:
-    """u = P - P0 in kPa for an absolute pressure in Pa."""
+    """Return u = P - P0 in kPa for an absolute pressure in Pa."""
     return pressure_pa / PA_PER_KPA - nominal_pressure_kpa
 
 
@@ -242,7 +243,7 @@ def _qos_text(q: QosSpec) -> str:
 
 
 def markdown() -> str:
-    """The contract as a Markdown page (``docs/interface.md`` is this output)."""
+    """Return the contract as a Markdown page (``docs/interface.md`` is this output)."""
     lines = [
         "# Interface contract",
         "",

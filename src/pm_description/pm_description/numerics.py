@@ -58,8 +58,11 @@ def _array_all_finite(*values: Any) -> bool:
 
 
 def _array_clip(x: Any, lo: Any, hi: Any) -> Any:
-    """``np.clip`` as ``minimum(maximum(x, lo), hi)``: the same values (NaN propagates,
-    ``hi`` wins where ``lo > hi``), without np.clip's per-call overhead."""
+    """Clip ``x`` to ``[lo, hi]`` as ``minimum(maximum(x, lo), hi)``.
+
+    The same values as ``np.clip`` (NaN propagates, ``hi`` wins where ``lo > hi``),
+    without np.clip's per-call overhead.
+    """
     return np.minimum(np.maximum(x, lo), hi)
 
 
@@ -106,5 +109,5 @@ ARRAY = Ops(
 
 
 def ops_for(batch_shape: tuple[int, ...]) -> Ops:
-    """The scalar backend for a single system, the array backend for a batch."""
+    """Return the scalar backend for a single system, the array backend for a batch."""
     return SCALAR if batch_shape == () else ARRAY

@@ -93,7 +93,8 @@ class BenchmarkParameters:
         return self.stiffness_switch_pressure_kpa - self.nominal_pressure_kpa
 
     def sup_stiffness(self) -> float:
-        return max(abs(self.stiffness_low_pressure_mean) + abs(self.stiffness_low_pressure_amplitude),
+        return max(abs(self.stiffness_low_pressure_mean)
+                   + abs(self.stiffness_low_pressure_amplitude),
                    abs(self.stiffness_high_pressure_mean)
                    + abs(self.stiffness_high_pressure_amplitude))
 
@@ -216,7 +217,7 @@ class SensorNoise:
         return self.position_std > 0.0 or self.velocity_std > 0.0
 
     def source(self, batch_shape: tuple[int, ...] = ()) -> Callable[[], tuple[Any, Any]]:
-        """A function drawing one sample's (position, velocity) noise.
+        """Return a function drawing one sample's (position, velocity) noise.
 
         The offline run and the simulator node both draw through this, from a
         generator seeded with ``seed`` and in the same order, so the same
@@ -254,16 +255,21 @@ class Plant(Protocol):
         """dx2/dt of (3) under command u held on the given branches."""
 
     def dynamics(self, inflating: Any, high_pressure: Any, ops: Ops) -> Dynamics:
-        """``f(t, x1, x2, u)`` = dx2/dt of (3) on the given branches, with everything
-        that depends on the branches only selected once (on floats, once per plant).
-        ``accelerations`` is ``dynamics(inflating, high_pressure, ops)(t, x1, x2, u)``."""
+        """Return ``f(t, x1, x2, u)`` = dx2/dt of (3) on the given branches.
+
+        Everything that depends on the branches is selected only once (on floats, once
+        per plant).  ``accelerations`` is
+        ``dynamics(inflating, high_pressure, ops)(t, x1, x2, u)``.
+        """
 
     def is_high_pressure(self, u: Any, ops: Ops) -> Any:
-        """True where the held command puts P above the K switch pressure."""
+        """Return True where the held command puts P above the K switch pressure."""
 
     def gain(self, x1: Any, x2: Any, inflating: bool = True) -> Any:
-        """The input gain g(x) of (3) on an inflation branch (for bounds and checks;
-        not used to simulate)."""
+        """Return the input gain g(x) of (3) on an inflation branch.
+
+        For bounds and checks; not used to simulate.
+        """
 
 
 def _friction_acceleration(friction: Friction, x2: Any, ops: Ops) -> Any:
@@ -271,10 +277,12 @@ def _friction_acceleration(friction: Friction, x2: Any, ops: Ops) -> Any:
 
 
 class _BranchedPlant:
-    """What both plant models share: the dynamics of a sample come from one of four
-    branches (inflating or not, above or below the pressure threshold), built once per
-    plant for floats (:func:`_cached_branches`) and per call for arrays; each model
-    writes its ``_branch_dynamics``."""
+    """What both plant models share: a sample's dynamics come from one of four branches.
+
+    The branches are inflating or not, above or below the pressure threshold; they are
+    built once per plant for floats (:func:`_cached_branches`) and per call for arrays;
+    each model writes its ``_branch_dynamics``.
+    """
 
     def accelerations(self, t: Any, x1: Any, x2: Any, u: Any, inflating: Any,
                       high_pressure: Any, ops: Ops) -> Any:
@@ -337,7 +345,8 @@ class BenchmarkPlant(_BranchedPlant):
 
         def f(t: Any, x1: Any, x2: Any, u: Any) -> Any:
             s = sin(omega * t)
-            accel = -(k_mean + k_amp * s) * x1 - (b_mean + b_amp * s) * x2 + (a * x2 + b * x1 + c) * u
+            accel = (-(k_mean + k_amp * s) * x1 - (b_mean + b_amp * s) * x2
+                     + (a * x2 + b * x1 + c) * u)
             if friction is not None:
                 accel = accel + _friction_acceleration(friction, x2, ops)
             return accel
@@ -345,8 +354,10 @@ class BenchmarkPlant(_BranchedPlant):
 
 
 def _cached_branches(plant: Any, ops: Ops) -> dict[tuple[bool, bool], Dynamics]:
-    """The plant's four float-backend branch functions, built once (a cache on the frozen
-    instance, not a field: ``replace`` and ``==`` ignore it)."""
+    """Return the plant's four float-backend branch functions, built once.
+
+    They are a cache on the frozen instance, not a field: ``replace`` and ``==`` ignore it.
+    """
     try:
         return plant.__dict__["_scalar_dynamics"]
     except KeyError:
@@ -520,7 +531,7 @@ class Valve:
                 f"P0 = {self.nominal_pressure} Pa strictly inside, with min >= 0")
 
     def applied_command(self, pressure_pa: float) -> float:
-        """u in kPa that the plant receives for a commanded absolute pressure in Pa."""
+        """Return the u (kPa) that the plant receives for a commanded absolute pressure in Pa."""
         if pressure_pa < self.min_pressure:
             pressure_pa = self.min_pressure
         elif pressure_pa > self.max_pressure:
@@ -528,7 +539,7 @@ class Valve:
         return pressure_pa / PA_PER_KPA - self.nominal_pressure / PA_PER_KPA
 
     def command_through_valve(self, u_kpa: Any, ops: Ops = SCALAR) -> Any:
-        """What the plant receives for a law output ``u`` sent over the interface.
+        """Return what the plant receives for a law output ``u`` sent over the interface.
 
         The same arithmetic as the controller's ``(P0 + u) * 1000`` followed by
         :meth:`applied_command`; ``ops`` is the backend (floats or arrays).
@@ -539,5 +550,5 @@ class Valve:
 
 
 def with_friction(plant: Any, friction: Friction) -> Any:
-    """A copy of ``plant`` with the given friction model."""
+    """Return a copy of ``plant`` with the given friction model."""
     return replace(plant, friction=friction)

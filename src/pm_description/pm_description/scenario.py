@@ -34,7 +34,7 @@ import difflib
 import math
 import re
 import sys
-from dataclasses import dataclass, field, fields, replace
+from dataclasses import dataclass, fields, replace
 from pathlib import Path
 from typing import Any, Iterable, Mapping
 
@@ -44,8 +44,8 @@ from .plant import (BenchmarkParameters, BenchmarkPlant, Friction, PhysicalParam
                     PhysicalPlant, SensorNoise, Valve)
 from .trajectory import PeriodicReference, TrajectoryError, from_file, plan_lead_in, sinusoid
 
-__all__ = ["ScenarioError", "ParamSpec", "SCHEMA", "parse_overrides", "SHARED", "SIM_NODE", "REFERENCE_NODE",
-           "CONTROLLER_NODE", "ControllerSettings", "Scenario", "load_scenario",
+__all__ = ["ScenarioError", "ParamSpec", "SCHEMA", "parse_overrides", "SHARED", "SIM_NODE",
+           "REFERENCE_NODE", "CONTROLLER_NODE", "ControllerSettings", "Scenario", "load_scenario",
            "parse_scenario", "specs_for", "paper_scenario_path", "PAPER_CASES", "LAWS"]
 
 SHARED = "/**"
@@ -251,7 +251,7 @@ _BY_KEY: dict[tuple[str, str], ParamSpec] = {(s.section, s.name): s for s in SCH
 
 
 def specs_for(node_name: str) -> list[ParamSpec]:
-    """The parameters a node declares: the shared ones and its own section's."""
+    """Return the parameters a node declares: the shared ones and its own section's."""
     return [s for s in SCHEMA if s.section in (SHARED, node_name)]
 
 
@@ -328,7 +328,7 @@ class Scenario:
         return p0
 
     def valve(self) -> Valve:
-        """The valve model: command range and the Pa encoding of the interface."""
+        """Return the valve model: command range and the Pa encoding of the interface."""
         try:
             return Valve(self.nominal_pressure, float(self.get("valve.min_pressure")),
                          float(self.get("valve.max_pressure")))
@@ -344,7 +344,7 @@ class Scenario:
         return float(self.get("constraints.velocity_limit"))
 
     def reference(self) -> PeriodicReference:
-        """The periodic reference, checked against Property 1 and the constraints."""
+        """Return the periodic reference, checked against Property 1 and the constraints."""
         kind = self.get("trajectory.kind")
         if kind == "sinusoid":
             ref = sinusoid(float(self.get("trajectory.amplitude")),
@@ -408,7 +408,7 @@ class Scenario:
         return float(self.get("initial_state.position")), float(self.get("initial_state.velocity"))
 
     def lead_in(self, reference: PeriodicReference | None = None) -> PeriodicReference | None:
-        """The lead-in from the initial state onto the orbit, or None when it starts on it."""
+        """Return the lead-in from the initial state onto the orbit (None when it starts on it)."""
         ref = reference if reference is not None else self.reference()
         x1, x2 = self.initial_state(ref)
         try:
@@ -431,7 +431,10 @@ class Scenario:
         return ControllerSettings(**kwargs)
 
     def with_values(self, **overrides: Any) -> Scenario:
-        """A copy with parameters replaced, keyed by dotted name (``gains__p`` for ``gains.p``)."""
+        """Return a copy with parameters replaced.
+
+        The overrides are keyed by dotted name, written with ``__`` (``gains__p`` for ``gains.p``).
+        """
         values = dict(self.values)
         for key, value in overrides.items():
             name = key.replace("__", ".")
@@ -443,7 +446,7 @@ class Scenario:
         return replace(self, values=values)
 
     def to_yaml(self) -> str:
-        """The full scenario, every parameter explicit, as a params-file YAML."""
+        """Return the full scenario, every parameter explicit, as a params-file YAML."""
         doc: dict[str, Any] = {}
         for (section, name), value in self.values.items():
             node = doc.setdefault(section, {"ros__parameters": {}})["ros__parameters"]
@@ -523,7 +526,8 @@ def parse_overrides(items: Iterable[str]) -> dict[str, Any]:
         if "=" not in item:
             raise ScenarioError(f"--set {item!r} must be NAME=VALUE, e.g. --set gains.p=50.0")
         name, text = item.split("=", 1)
-        out[name.strip().replace(".", "__")] = yaml.load(text, Loader=_RosParamsLoader)  # noqa: S506
+        out[name.strip().replace(".", "__")] = yaml.load(  # noqa: S506 - a SafeLoader subclass
+            text, Loader=_RosParamsLoader)
     return out
 
 

@@ -175,7 +175,8 @@ def from_file(path: str | Path, sample_rate: float) -> PeriodicReference:
                 raise TrajectoryError(f"{path}:{line_no}: not a number in {row}") from None
     data = np.array(rows, dtype=float)
     if data.shape[0] < 3:
-        raise TrajectoryError(f"trajectory.file = '{path}' needs at least 3 rows, has {data.shape[0]}")
+        raise TrajectoryError(
+            f"trajectory.file = '{path}' needs at least 3 rows, has {data.shape[0]}")
     dt = 1.0 / sample_rate
     t = data[:, 0]
     expected_t = t[0] + np.arange(len(t)) * dt
@@ -193,8 +194,10 @@ def from_file(path: str | Path, sample_rate: float) -> PeriodicReference:
 
 def lead_in(start_position: float, start_velocity: float, target: tuple[float, float, float],
             duration: float, sample_rate: float) -> PeriodicReference:
-    """Quintic lead-in from a state at ``(start_position, start_velocity)`` with zero
-    acceleration to ``target = (x1r(0), x2r(0), x2r_dot(0))`` in ``duration`` seconds.
+    """Return a quintic lead-in from ``(start_position, start_velocity)`` to ``target``.
+
+    The quintic starts from that state with zero acceleration and reaches
+    ``target = (x1r(0), x2r(0), x2r_dot(0))`` in ``duration`` seconds.
 
     Returned as a (non-periodic) :class:`PeriodicReference` whose ``end_state``
     is the target; its samples are ``t_k = k dt`` for ``k = 0 .. M-1``.
@@ -226,7 +229,7 @@ def lead_in(start_position: float, start_velocity: float, target: tuple[float, f
 def plan_lead_in(reference: PeriodicReference, position: float, velocity: float,
                  duration: float, sample_rate: float, position_tolerance: float,
                  velocity_tolerance: float, dwell: float = 0.0) -> PeriodicReference | None:
-    """The lead-in from a measured state onto the orbit, or None if the state is on it.
+    """Return the lead-in from a measured state onto the orbit, or None if the state is on it.
 
     "On the orbit" means within the tolerances of ``(x1r(0), x2r(0))``.
     Otherwise the lead-in is a quintic of at least ``duration`` seconds to the
@@ -239,7 +242,8 @@ def plan_lead_in(reference: PeriodicReference, position: float, velocity: float,
     ``dwell`` seconds where it is: a controller that takes over a little after
     the state the lead-in was planned from (a realtime start) meets a reference
     that has not moved yet (with the scenario default 0.75 s and the paper's
-    sinusoid: 0.75 s dwell + 1.5 s quintic + 0.75 s of orbit, 3 periods).  Entering at the slowest point keeps the quintic from overshooting
+    sinusoid: 0.75 s dwell + 1.5 s quintic + 0.75 s of orbit, 3 periods).
+    Entering at the slowest point keeps the quintic from overshooting
     (a quintic from rest straight to ``x2r(0) = 0.03 pi`` must swing 37 mm
     the other way first).  The offline run and the reference node both plan
     with this function, so they run the same lead-in.
