@@ -18,8 +18,8 @@ from __future__ import annotations
 import struct
 from typing import Sequence
 
-__all__ = ["CdrTemplate", "read_joint_state", "read_fluid_pressure", "read_stamp", "joint_names_bytes", "find_double",
-           "find_time"]
+__all__ = ["CdrTemplate", "read_joint_state", "read_fluid_pressure", "read_stamp",
+           "joint_names_bytes", "find_double", "find_time"]
 
 _ORIGIN = 4                       # CDR alignment is relative to the end of the encapsulation
 _LITTLE_ENDIAN = b"\x00\x01"
@@ -33,7 +33,7 @@ def _align(offset: int, size: int) -> int:
 
 
 def find_double(data: bytes, marker: float) -> int:
-    """The offset of the one little-endian double equal to ``marker`` in ``data``."""
+    """Return the offset of the one little-endian double equal to ``marker`` in ``data``."""
     packed = _F64.pack(marker)
     at = data.find(packed)
     if at < 0 or data.find(packed, at + 1) >= 0:
@@ -42,7 +42,10 @@ def find_double(data: bytes, marker: float) -> int:
 
 
 def find_time(data: bytes, sec: int, nanosec: int) -> int:
-    """The offset of the one builtin_interfaces Time/Duration ``(sec, nanosec)`` in ``data``."""
+    """Return the offset of the one Time/Duration ``(sec, nanosec)`` in ``data``.
+
+    Time and Duration are the builtin_interfaces messages.
+    """
     packed = _I32_U32.pack(sec, nanosec)
     at = data.find(packed)
     if at < 0 or data.find(packed, at + 1) >= 0:
@@ -52,7 +55,7 @@ def find_time(data: bytes, sec: int, nanosec: int) -> int:
 
 
 def read_stamp(data: bytes) -> int | None:
-    """The header stamp (ns) of a little-endian CDR message with a std_msgs/Header first."""
+    """Return the header stamp (ns) of a little-endian CDR message with a std_msgs/Header first."""
     if data[:2] != _LITTLE_ENDIAN or len(data) < 12:
         return None
     sec, nanosec = _I32_U32.unpack_from(data, 4)
@@ -80,7 +83,7 @@ class CdrTemplate:
         self._block = struct.Struct(f"<{len(self._offsets)}d") if contiguous and offsets else None
 
     def pack(self, stamp_ns: int, values: Sequence[float]) -> bytes:
-        """The message with this stamp and these values (in ``offsets`` order), as bytes."""
+        """Return the message with this stamp and these values (in ``offsets`` order), as bytes."""
         buffer = self._buffer
         sec, nanosec = divmod(stamp_ns, 1_000_000_000)
         _I32_U32.pack_into(buffer, 4, sec, nanosec)
@@ -93,15 +96,18 @@ class CdrTemplate:
 
     def pack_with_duration(self, stamp_ns: int, values: Sequence[float], duration_ns: int
                            ) -> bytes:
-        """:meth:`pack`, and the Duration at ``duration_offset`` (``sec`` may be negative;
-        ``nanosec`` in [0, 1e9), as builtin_interfaces/Duration has it)."""
+        """Pack as :meth:`pack` does, and the Duration at ``duration_offset`` too.
+
+        ``sec`` may be negative; ``nanosec`` is in [0, 1e9), as builtin_interfaces/Duration
+        has it.
+        """
         assert self._duration_offset is not None
         _I32_U32.pack_into(self._buffer, self._duration_offset,
                            *divmod(duration_ns, 1_000_000_000))
         return self.pack(stamp_ns, values)
 
     def pack1(self, stamp_ns: int, value: float) -> bytes:
-        """:meth:`pack` for a template with one double (no sequence to unpack)."""
+        """Pack as :meth:`pack` does, for a template with one double (no sequence to unpack)."""
         buffer = self._buffer
         sec, nanosec = divmod(stamp_ns, 1_000_000_000)
         _I32_U32.pack_into(buffer, 4, sec, nanosec)
@@ -110,8 +116,10 @@ class CdrTemplate:
 
 
 def joint_names_bytes(names: Sequence[str]) -> bytes:
-    """The CDR of a one-element ``string[]`` up to its terminating NUL (no padding:
-    writers leave padding bytes undefined, Fast DDS among them)."""
+    """Return the CDR of a one-element ``string[]`` up to its terminating NUL.
+
+    No padding: writers leave padding bytes undefined, Fast DDS among them.
+    """
     if len(names) != 1:
         raise ValueError(f"joint_names_bytes takes one name, got {list(names)!r}")
     raw = names[0].encode() + b"\x00"
@@ -119,7 +127,7 @@ def joint_names_bytes(names: Sequence[str]) -> bytes:
 
 
 def read_joint_state(data: bytes, names: bytes) -> tuple[int, float, float] | None:
-    """``(stamp_ns, position[0], velocity[0])`` of a one-joint sensor_msgs/JointState.
+    """Return ``(stamp_ns, position[0], velocity[0])`` of a one-joint sensor_msgs/JointState.
 
     ``names`` is :func:`joint_names_bytes` of the expected joint name.  None when
     the bytes are not that shape exactly (big-endian, other names, not one
@@ -150,8 +158,10 @@ def read_joint_state(data: bytes, names: bytes) -> tuple[int, float, float] | No
 
 
 def read_fluid_pressure(data: bytes) -> tuple[int, float] | None:
-    """``(stamp_ns, fluid_pressure)`` of a little-endian sensor_msgs/FluidPressure, or None
-    (then decode with rclpy)."""
+    """Return ``(stamp_ns, fluid_pressure)`` of a little-endian sensor_msgs/FluidPressure.
+
+    None when the bytes are not that shape (then decode with rclpy).
+    """
     try:
         if data[:2] != _LITTLE_ENDIAN:
             return None

@@ -47,7 +47,7 @@ _DECODED = "from reference_trajectory"
 
 
 def reference_dt_ns(trajectory: PeriodicReference) -> int:
-    """The sample period of a trajectory in integer nanoseconds (``period / samples``)."""
+    """Return the sample period of a trajectory in integer nanoseconds (``period / samples``)."""
     return sample_period_ns(trajectory.samples / trajectory.period)
 
 
@@ -62,7 +62,7 @@ def _point(x1: float, x2: float, acc: float, tfs_ns: int) -> JointTrajectoryPoin
 
 def trajectory_to_message(lead_in: PeriodicReference | None, reference: PeriodicReference,
                           t0_ns: int) -> JointTrajectory:
-    """The ``reference_trajectory`` message of a lead-in (or None) and one period.
+    """Build the ``reference_trajectory`` message of a lead-in (or None) and one period.
 
     ``t0_ns`` is the stamp of learning sample 0 (the first sample after the
     lead-in).  Raises :class:`TrajectoryError` when the lead-in's sample period

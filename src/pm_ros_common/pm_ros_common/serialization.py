@@ -14,7 +14,9 @@ __all__ = ["serialize_exact", "message_class", "cdr_template"]
 
 
 def serialize_exact(msg: Any) -> bytes:
-    """Return ``msg`` as CDR bytes of exactly its length (for :class:`pm_ros_common.cdr.CdrTemplate`).
+    """Return ``msg`` as CDR bytes of exactly its length.
+
+    :class:`pm_ros_common.cdr.CdrTemplate` is built from these bytes.
 
     rclpy 7.1's ``serialize_message`` can return its buffer with stale bytes after the
     message (a JointState with empty trailing arrays: 8 of them); published raw, they
