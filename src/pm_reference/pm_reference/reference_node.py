@@ -1,4 +1,4 @@
-"""pm_reference: the scenario's periodic reference and lead-in as a ROS 2 node.
+r"""pm_reference: the scenario's periodic reference and lead-in as a ROS 2 node.
 
 Topics (names, types, QoS and units are those of :mod:`pm_description.interface`):
 
@@ -28,7 +28,7 @@ with code 2 and a message naming the values.
 
 Start it alone::
 
-    python -m pm_reference.reference_node --ros-args \\
+    python -m pm_reference.reference_node --ros-args \
         --params-file src/pm_description/config/paper_case1.yaml
 """
 
@@ -175,8 +175,11 @@ class PmReferenceNode(Node):
         self._on_state(pending)
 
     def _on_state(self, data: bytes) -> None:
-        """Publish the reference point for this state's stamp (the state as CDR bytes:
-        only its stamp is needed per sample; pm_ros_common.cdr)."""
+        """Publish the reference point for this state's stamp.
+
+        The state arrives as CDR bytes: only its stamp is needed per sample
+        (pm_ros_common.cdr).
+        """
         t = read_stamp(data)
         if t is None or self._t0_ns is None:
             msg = deserialize_message(data, self._state_type)
@@ -223,7 +226,7 @@ class PmReferenceNode(Node):
 
 
 def main(args: list[str] | None = None) -> None:
-    """``python -m pm_reference.reference_node --ros-args ...``"""
+    """Run the node: ``python -m pm_reference.reference_node --ros-args ...``."""
     sys.exit(run_node(PmReferenceNode, args))
 
 
