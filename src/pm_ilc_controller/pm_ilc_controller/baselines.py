@@ -211,7 +211,7 @@ class PTypeIlcLaw(_BaselineLaw):
                                                self._u_bar)
 
     def alignment_step(self, x1: Any, x2: Any, x1r: Any, x2r: Any, x2r_dot: Any) -> LawSample:
-        """The law from zero learned terms, storing nothing: ``u = 0``.
+        """Return the law from zero learned terms, storing nothing: ``u = 0``.
 
         Pure P-type ILC has no feedback, so during a lead-in the plant gets P0
         and stays where it is; learning iteration 1 starts from there.
@@ -262,7 +262,7 @@ class PdFeedbackLaw(_BaselineLaw):
         self._current_th2[j] = self._prev_th2[j]
 
     def alignment_step(self, x1: Any, x2: Any, x1r: Any, x2r: Any, x2r_dot: Any) -> LawSample:
-        """The same feedback, storing nothing (a PD tracks the lead-in as any reference)."""
+        """Return the same feedback, storing nothing (a PD tracks the lead-in as any reference)."""
         return self._feedback(x1, x2, x1r, x2r, x2r_dot)
 
 
@@ -279,7 +279,7 @@ def unknown_law(law: Any) -> ScenarioError:
 
 def make_law(settings: ControllerSettings, samples: int, batch_shape: tuple[int, ...] = (),
              initial_buffers: LearningBuffers | None = None) -> IterativeLaw:
-    """The law ``settings.law`` names (``blf_ilc``, ``p_ilc`` or ``pd``), ready to run."""
+    """Build the law ``settings.law`` names (``blf_ilc``, ``p_ilc`` or ``pd``), ready to run."""
     cls = LAW_CLASSES.get(settings.law)
     if cls is None:
         raise unknown_law(settings.law)

@@ -88,7 +88,10 @@ class LearningBuffers:
 
     # -- files --------------------------------------------------------------
     def sha256(self) -> str:
-        """The SHA-256 a saved file stores: of the values bit for bit, iteration and scenario."""
+        """Return the SHA-256 a saved file stores.
+
+        It covers the values bit for bit, the iteration and the scenario.
+        """
         return self._digest()
 
     def _digest(self) -> str:

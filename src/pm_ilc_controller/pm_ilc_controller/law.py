@@ -60,8 +60,8 @@ from .buffers import LearningBuffers
 from .settings_check import check_settings
 
 __all__ = ["BlfIlcLaw", "IterativeLaw", "LawSample", "stabilizing_function",
-           "stabilizing_function_derivative", "sigma_terms", "tangent_blf", "barrier_terms", "report_barriers",
-           "require_finite", "settings_from_arrays"]
+           "stabilizing_function_derivative", "sigma_terms", "tangent_blf", "barrier_terms",
+           "report_barriers", "require_finite", "settings_from_arrays"]
 
 HALF_PI = 0.5 * math.pi
 PI = math.pi
@@ -99,8 +99,8 @@ def sigma_terms(ops: Ops, e1: Any, e2: Any, x2r: Any, x2r_dot: Any, k1: Any, r1_
     c1 = ops.cos(phi1)
     c1 = c1 * c1
     sigma = x2r - c1 * k1 * e1
-    sigma_dot = x2r_dot - k1 * e2 * (c1 - ops.where(inside1, PI * r1_sq * ops.sin(2.0 * phi1),
-                                                     0.0))
+    sigma_dot = x2r_dot - k1 * e2 * (
+        c1 - ops.where(inside1, PI * r1_sq * ops.sin(2.0 * phi1), 0.0))
     return sigma, sigma_dot, c1
 
 
@@ -268,17 +268,23 @@ class IterativeLaw:
         raise NotImplementedError
 
     def _begin(self) -> None:
-        """Called by :meth:`start_iteration` once the current buffers are zeroed."""
+        """Do a subclass's part of :meth:`start_iteration`.
+
+        Called once the current buffers are zeroed.
+        """
 
     def _complete(self) -> None:
-        """Called by :meth:`finish_iteration` before the current buffers are packed."""
+        """Do a subclass's part of :meth:`finish_iteration`.
+
+        Called before the current buffers are packed.
+        """
 
     def alignment_step(self, x1: Any, x2: Any, x1r: Any, x2r: Any, x2r_dot: Any) -> LawSample:
         raise NotImplementedError
 
     # -- settings ---------------------------------------------------------
     def _conv(self, value: Any) -> Any:
-        """A setting as a float (one system) or an array of ``batch_shape`` (a batch)."""
+        """Return a setting as a float (one system) or an array of ``batch_shape`` (a batch)."""
         if self.batch_shape == ():
             return float(value)
         return np.broadcast_to(np.asarray(value, dtype=float), self.batch_shape).copy()
@@ -350,7 +356,7 @@ class IterativeLaw:
 
     # -- samples ------------------------------------------------------------
     def step(self, k: int, x1: Any, x2: Any, x1r: Any, x2r: Any, x2r_dot: Any) -> LawSample:
-        """The law for sample ``k`` of the current iteration (see the law's class)."""
+        """Run the law for sample ``k`` of the current iteration (see the law's class)."""
         if not self.in_iteration:
             raise RuntimeError("step() outside an iteration: call start_iteration() first")
         if k != self._visited:
@@ -361,9 +367,11 @@ class IterativeLaw:
         return out
 
     def hold_until(self, k: int) -> int:
-        """Samples ``visited .. k-1`` of this iteration were never measured: nothing is
-        learned there (the law's ``_hold`` keeps the previous iteration's values).
-        Returns how many samples were held."""
+        """Hold samples ``visited .. k-1`` of this iteration, which were never measured.
+
+        Nothing is learned there (the law's ``_hold`` keeps the previous iteration's
+        values).  Returns how many samples were held.
+        """
         if not self.in_iteration:
             raise RuntimeError("hold_until() outside an iteration")
         if not self._visited <= k <= self.samples:
@@ -444,9 +452,11 @@ class BlfIlcLaw(IterativeLaw):
         return out
 
     def hold_until(self, k: int) -> int:
-        """Samples ``visited .. k-1`` of this iteration were never measured: keep
-        ``proj(u_ilc_{i-1})`` and ``proj(theta_hat_{i-1})`` for them (nothing is
-        learned there).  Returns how many samples were held."""
+        """Hold samples ``visited .. k-1`` of this iteration, which were never measured.
+
+        Keep ``proj(u_ilc_{i-1})`` and ``proj(theta_hat_{i-1})`` for them (nothing is
+        learned there).  Returns how many samples were held.
+        """
         return super().hold_until(k)
 
     def _hold(self, j: int) -> None:
@@ -516,7 +526,7 @@ class BlfIlcLaw(IterativeLaw):
 
 
 def settings_from_arrays(base: ControllerSettings, **arrays: Sequence[float]) -> ControllerSettings:
-    """``base`` with some numeric fields replaced by arrays, for a sweep."""
+    """Return ``base`` with some numeric fields replaced by arrays, for a sweep."""
     names = {f.name for f in fields(ControllerSettings)}
     for key in arrays:
         if key not in names:

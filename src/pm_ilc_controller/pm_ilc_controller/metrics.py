@@ -57,7 +57,7 @@ def _max_abs(a: np.ndarray) -> np.ndarray:
 
 def iteration_metrics(signals: Mapping[str, Any], limits: Limits,
                       iteration: int) -> dict[str, Any]:
-    """The table row of one iteration; each signal has shape (N,) or (N, S)."""
+    """Return the table row of one iteration; each signal has shape (N,) or (N, S)."""
     e1 = np.asarray(signals["e1"], dtype=float)
     e2 = np.asarray(signals["e2"], dtype=float)
     g2 = np.asarray(signals["gamma2"], dtype=float)

@@ -43,7 +43,8 @@ def _desired_input_on_branch(plant: BenchmarkPlant | PhysicalPlant, reference: P
     return (reference.x2_dot - unforced) / plant.gain(reference.x1, reference.x2, inflating)
 
 
-def desired_input(plant: BenchmarkPlant | PhysicalPlant, reference: PeriodicReference) -> np.ndarray:
+def desired_input(plant: BenchmarkPlant | PhysicalPlant,
+                  reference: PeriodicReference) -> np.ndarray:
     """``max |u_r(t)|`` over the inflation/deflation and pressure branches, shape (N,), kPa.
 
     u_r is the input of (9) that holds the reference exactly; this worst case
@@ -71,7 +72,7 @@ def desired_input_profile(plant: BenchmarkPlant | PhysicalPlant,
 
 def suggest_bounds(plant: BenchmarkPlant | PhysicalPlant, reference: PeriodicReference,
                    position_limit: float, velocity_limit: float) -> dict[str, float]:
-    """The model-derived limits on the bounds the paper leaves open (READING_NOTES item 3).
+    """Return the model-derived limits on the bounds the paper leaves open (READING_NOTES item 3).
 
     For ``g = a x2 + b x1 + c`` over ``|x1| < ks1``, ``|x2| < ks2``:
     ``g >= c - |a| ks2 - |b| ks1`` (Property 2) and
@@ -153,7 +154,8 @@ def check_preconditions(settings: ControllerSettings, reference: PeriodicReferen
     bad = kb1 >= limit1
     if np.any(bad):
         problems.append(
-            f"Remark 2 requires kb1 < ks1 - sup|x1r|: kb1 = {format_values(kb1[bad] if kb1.ndim else kb1)}"
+            f"Remark 2 requires kb1 < ks1 - sup|x1r|: "
+            f"kb1 = {format_values(kb1[bad] if kb1.ndim else kb1)}"
             f"{failing_set(bad)} but ks1 - sup|x1r| = {position_limit:.6g} - {sup1:.6g} = "
             f"{limit1:.6g} m")
     limit2 = velocity_limit - sup2 - k1 * kb1
@@ -219,8 +221,10 @@ def check_preconditions(settings: ControllerSettings, reference: PeriodicReferen
             problems.append(
                 f"the barrier needs |e1(0)| < kb1 and |gamma2(0)| < kb2 at the first sample, but "
                 f"x(0) = ({x1:.6g} m, {x2:.6g} m/s) gives |e1(0)| = {format_values(np.abs(e1))} m "
-                f"(kb1 = {format_values(kb1)}) and |gamma2(0)| = {format_values(np.abs(gamma2))} m/s "
-                f"(kb2 = {format_values(kb2)}); start on the orbit or use a lead-in (READING_NOTES item 6)")
+                f"(kb1 = {format_values(kb1)}) and "
+                f"|gamma2(0)| = {format_values(np.abs(gamma2))} m/s "
+                f"(kb2 = {format_values(kb2)}); "
+                f"start on the orbit or use a lead-in (READING_NOTES item 6)")
     if problems:
         raise ScenarioError("scenario refused: " + "; ".join(problems))
 
@@ -236,9 +240,11 @@ def damping_lower_bound(plant: BenchmarkPlant | PhysicalPlant) -> float:
 
 def p_ilc_gain_limit(plant: BenchmarkPlant | PhysicalPlant, reference: PeriodicReference,
                      position_limit: float, velocity_limit: float) -> float:
-    """``2 B_min / g_sup``: below it every frequency of the learned input contracts
-    (``rho(w) < 1``, module docstring) for every branch of B and every g in the
-    constraint box."""
+    """Return ``2 B_min / g_sup``, the limit on the P-type ILC gain.
+
+    Below it every frequency of the learned input contracts (``rho(w) < 1``, module
+    docstring) for every branch of B and every g in the constraint box.
+    """
     g_sup = suggest_bounds(plant, reference, position_limit, velocity_limit)["g_sup"]
     return 2.0 * damping_lower_bound(plant) / g_sup
 

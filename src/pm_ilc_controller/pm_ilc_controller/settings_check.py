@@ -35,8 +35,11 @@ def format_values(v: Any) -> str:
 
 
 def require(problems: list[str], name: str, value: Any, ok: Any, rule: str) -> None:
-    """Append ``"<name> = <value> must be <rule>"`` to ``problems`` where ``ok`` fails
-    or ``value`` is not finite (the first failing parameter set of a sweep is named)."""
+    """Append ``"<name> = <value> must be <rule>"`` to ``problems`` unless the value passes.
+
+    It fails where ``ok`` fails or ``value`` is not finite (the first failing parameter
+    set of a sweep is named).
+    """
     bad = ~np.asarray(ok)
     if np.any(bad) or not np.all(np.isfinite(np.asarray(value, dtype=float))):
         first = np.flatnonzero(np.atleast_1d(bad | ~np.isfinite(np.asarray(value, float))))
@@ -54,8 +57,10 @@ def require_positive(problems: list[str], *named: tuple[str, Any]) -> None:
 
 
 def check_report_settings(s: ControllerSettings, problems: list[str]) -> None:
-    """The settings every law needs to compute sigma, gamma2 and the barrier margins:
-    ``k1``, ``kb1``, ``kb2`` positive and ``barrier.clamp_ratio`` in (0, 1)."""
+    """Check the settings every law needs to compute sigma, gamma2 and the barrier margins.
+
+    ``k1``, ``kb1``, ``kb2`` must be positive and ``barrier.clamp_ratio`` in (0, 1).
+    """
     require_positive(problems, ("gains.k1", s.k1), ("bounds.kb1", s.kb1), ("bounds.kb2", s.kb2))
     clamp = np.asarray(s.barrier_clamp_ratio, dtype=float)
     require(problems, "barrier.clamp_ratio", clamp, (clamp > 0.0) & (clamp < 1.0), "in (0, 1)")

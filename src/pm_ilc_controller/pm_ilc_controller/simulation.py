@@ -128,6 +128,7 @@ def simulate(scenario: Scenario, iterations: int, settings: ControllerSettings |
             keep_state((x1, x2))
             keep_output(read_sample(out))
             sim_step(through_valve(out.u, valve_ops))
+
         def put(name: str, column: Any) -> None:
             target = store[name]
             values = np.asarray(column)  # (N,) or (N,) + batch_shape
