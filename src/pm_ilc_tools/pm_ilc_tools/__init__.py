@@ -1,1 +1,4 @@
-"""Offline tools of pm-ilc: the paper's reproduction, comparisons, sweeps, bag analysis and figures."""
+"""Offline tools of pm-ilc.
+
+The paper's reproduction, comparisons, sweeps, bag analysis and figures.
+"""

@@ -171,19 +171,21 @@ class RecordedTrial:
         return np.arange(self.samples) * self.dt
 
     def iteration_signals(self, index: int) -> dict[str, np.ndarray]:
-        """The recorded samples (missing ones left out) of the ``index``-th iteration."""
+        """Return the recorded samples (missing ones left out) of the ``index``-th iteration."""
         keep = self.present[index]
         return {name: values[index][keep] for name, values in self.signals.items()}
 
     def table(self) -> list[dict[str, Any]]:
-        """One :func:`metrics.iteration_metrics` row per complete iteration."""
+        """Return one :func:`metrics.iteration_metrics` row per complete iteration."""
         return [iteration_metrics(self.iteration_signals(i), self.limits, int(label))
                 for i, label in enumerate(self.iterations)]
 
     def summary_difference(self, rows: Sequence[Mapping[str, Any]] | None = None
                            ) -> tuple[float, int] | None:
-        """Largest relative difference between :meth:`table` and the controller's own
-        ``iteration_summary``, and over how many iterations; None if none compares.
+        """Compare :meth:`table` with the controller's own ``iteration_summary``.
+
+        Return the largest relative difference between the two, and over how many
+        iterations; None if none compares.
 
         Only iterations without missing samples compare: over a sample it never
         answered, the controller's summary keeps the previous iteration's values.
@@ -203,7 +205,7 @@ class RecordedTrial:
 
 
 def bag_label(bag: Path) -> str:
-    """The name a bag goes by in tables and figures: its folder's name.
+    """Return the name a bag goes by in tables and figures: its folder's name.
 
     For a ``.mcap`` file given directly, the folder's name if the file is the
     folder's ``<folder>_0.mcap``, else the file's stem.
@@ -263,7 +265,7 @@ def _describe_topics(info: Mapping[str, Any]) -> str:
 
 
 def _stored_scenario(bag: Path, info: Mapping[str, Any]) -> tuple[Scenario | None, str]:
-    """The scenario of the bag's ``pm_ilc.scenario`` record and its recorded path.
+    """Return the scenario of the bag's ``pm_ilc.scenario`` record and its recorded path.
 
     None when the bag has no such record (not written by ``pm_recorder``).
     """
@@ -407,7 +409,7 @@ def _law_columns(law: Mapping[int, tuple[tuple[str, ...], np.ndarray]]) -> _LawC
 
 def _check_trial_bag(bag: Path, info: Mapping[str, Any], topics: Mapping[str, str]
                      ) -> tuple[Scenario, str, list[str]]:
-    """The stored scenario, its recorded path and notes on what the bag lacks.
+    """Return the stored scenario, its recorded path and notes on what the bag lacks.
 
     Raises :class:`BagAnalysisError` for a bag that is not a pm-ilc trial
     (no ``pm_ilc.scenario`` record) or has no ``controller_state``.
@@ -495,7 +497,10 @@ class _Iterations:
 
 
 def _learning_iterations(bag: Path, data: _PerStamp, samples: int) -> _Iterations:
-    """Samples labelled iteration >= 1 by (iteration, phase); an incomplete last one left out."""
+    """Return the samples labelled iteration >= 1, by (iteration, phase).
+
+    An incomplete last iteration is left out.
+    """
     iteration, phase = data.signals["iteration"], data.signals["sample"]
     learning = iteration >= 1
     bad_phase = learning & ~((phase >= 0) & (phase < samples) & (phase == np.round(phase)))
@@ -525,7 +530,10 @@ def _learning_iterations(bag: Path, data: _PerStamp, samples: int) -> _Iteration
 
 def _gap_notes(iterations: _Iterations, lead_in: Mapping[str, np.ndarray],
                topics: Mapping[str, str], samples: int) -> list[str]:
-    """What the analysed samples lack: unmatched stamps, missing samples, missing iterations."""
+    """List what the analysed samples lack.
+
+    Unmatched stamps, missing samples, missing iterations.
+    """
     notes = []
     if iterations.incomplete is not None:
         label, count = iterations.incomplete
@@ -690,12 +698,12 @@ def _difference_row(iteration: int, rerun_values: np.ndarray, recorded: np.ndarr
 
 
 def format_rerun(report: RerunReport, title: str = "") -> str:
-    """The re-run report as a fixed-width table."""
+    """Format the re-run report as a fixed-width table."""
     lines = [title] if title else []
     lines.append(f"{'iter':>5}  {'samples':>7}  {'held':>5}  "
                  + "  ".join(f"{'max|d' + name + '|':>12}" for name in RERUN_OUTPUTS))
-    lines.append(f"{'':>5}  {'':>7}  {'':>5}  " + "  ".join(f"{'[kPa]':>12}"
-                                                          for _ in RERUN_OUTPUTS))
+    lines.append(f"{'':>5}  {'':>7}  {'':>5}  "
+                 + "  ".join(f"{'[kPa]':>12}" for _ in RERUN_OUTPUTS))
     for row in report.rows:
         name = "lead" if row["iteration"] == 0 else str(row["iteration"])
         lines.append(f"{name:>5}  {row['samples']:>7}  {row['held']:>5}  "
@@ -709,7 +717,7 @@ def format_rerun(report: RerunReport, title: str = "") -> str:
 
 def combined_csv(tables: Mapping[str, Sequence[Mapping[str, Any]]], path: Path | None = None,
                  ) -> str:
-    """The tables of several trials as one CSV with a leading ``trial`` column.
+    """Return the tables of several trials as one CSV with a leading ``trial`` column.
 
     Each trial's block is :func:`metrics.write_csv` with ``extra={"trial": ...}``;
     the header is written once.

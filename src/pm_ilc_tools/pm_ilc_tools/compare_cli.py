@@ -87,7 +87,7 @@ class ComparisonRow:
 def summarize(case: str, law: str, signals: Mapping[str, np.ndarray], limits: Limits,
               rows: list[dict[str, Any]], present: np.ndarray | None = None,
               source: str = "offline") -> ComparisonRow:
-    """The comparison row of one trial from its per-sample signals ``[iteration, k]``.
+    """Return the comparison row of one trial from its per-sample signals ``[iteration, k]``.
 
     ``present`` marks the samples that exist (a bag may lack some); every
     trial-wide figure is taken over those only.
@@ -133,7 +133,7 @@ def run_offline(scenarios: Sequence[Scenario], laws: Sequence[str], iterations: 
 
 
 def load_bags(bags: Sequence[Path], log: Any = sys.stderr) -> list[ComparisonRow]:
-    """The comparison rows of recorded trials (:func:`pm_ilc_tools.analysis.load_trial`)."""
+    """Return the comparison rows of recorded trials (:func:`pm_ilc_tools.analysis.load_trial`)."""
     from .analysis import load_trial
 
     out = []
@@ -174,7 +174,7 @@ def _table_cells(result: ComparisonRow, shown: Sequence[int]) -> list[tuple[str,
 
 
 def format_comparison(results: Sequence[ComparisonRow], title: str = "") -> str:
-    """The comparison as one fixed-width text table."""
+    """Format the comparison as one fixed-width text table."""
     shown = _iterations_shown(results)
     lasts = {r.last_iteration for r in results}
     last = f"it {lasts.pop()}" if len(lasts) == 1 else "last it"
@@ -201,7 +201,7 @@ def format_comparison(results: Sequence[ComparisonRow], title: str = "") -> str:
 
 
 def comparison_csv(results: Sequence[ComparisonRow], path: Path | None = None) -> str:
-    """The table as CSV, full precision (an empty cell where a trial lacks an iteration)."""
+    """Format the table as CSV, full precision (an empty cell where a trial lacks an iteration)."""
     shown = _iterations_shown(results)
     buf = io.StringIO()
     writer = csv.writer(buf, lineterminator="\n")

@@ -23,7 +23,7 @@ __all__ = ["error_profiles", "control_profile", "convergence", "states_with_cons
 
 
 def pick_iterations(count: int) -> list[int]:
-    """A readable subset of iterations (1-based): first, a few between, last."""
+    """Pick a readable subset of iterations (1-based): first, a few between, last."""
     wanted = [1, 2, 3, 5, 10, 20, 50, 100]
     picks = [i for i in wanted if i < count] + [count]
     return sorted(set(picks))
@@ -43,8 +43,11 @@ def _barrier(ax: plt.Axes, t: np.ndarray, bound: float, label: str) -> None:
 
 def error_profiles(t: np.ndarray, e1: np.ndarray, e2: np.ndarray, gamma2: np.ndarray,
                    kb1: float, kb2: float, path: Path, title: str) -> Path:
-    """Fig. 3 / Fig. 4: (a) e1 over one period for several iterations, with +-kb1;
-    (b) gamma2 and e2 for the first and last iteration, with +-kb2."""
+    """Draw Fig. 3 / Fig. 4: the tracking errors inside their barriers.
+
+    (a) e1 over one period for several iterations, with +-kb1;
+    (b) gamma2 and e2 for the first and last iteration, with +-kb2.
+    """
     count = e1.shape[0]
     fig, (ax_a, ax_b) = plt.subplots(2, 1, figsize=(8, 7), sharex=True)
     cmap = plt.get_cmap("viridis")

@@ -70,7 +70,7 @@ def run_scenario(scenario: Scenario, iterations: int, out_dir: Path | None, draw
 
 
 def draw_trial(record: TrialRecord, rows: list[dict[str, Any]], out_dir: Path) -> list[Path]:
-    """The figure set of one trial."""
+    """Draw the figure set of one trial."""
     s = record.signals
     t = record.reference.times
     name = record.scenario.name

@@ -1,11 +1,11 @@
-"""``pm_ilc_sweep``: run a grid of gains or bounds offline, all at once, and compare.
+r"""``pm_ilc_sweep``: run a grid of gains or bounds offline, all at once, and compare.
 
 Every point of the grid is one parameter set; all of them run together
 through the array form of the one law (:func:`pm_ilc_controller.simulation.simulate`
 with ``batch_shape = (sets,)``) against the scenario's plant, for
 ``--iterations`` learning iterations::
 
-    pm_ilc_sweep --case paper_case1 --iterations 20 \\
+    pm_ilc_sweep --case paper_case1 --iterations 20 \
         --grid k2=30:70:9 --grid k1=5:15:5 --out sweeps/k1_k2
 
 A grid axis is ``NAME=START:STOP:COUNT`` (COUNT evenly spaced values, ends
@@ -39,9 +39,9 @@ from typing import Any, Sequence
 
 import numpy as np
 
-from pm_description.scenario import (CONTROLLER_PARAMETERS, PAPER_CASES, ControllerSettings, Scenario,
-                                     ScenarioError, load_scenario, paper_scenario_path,
-                                     parse_overrides)
+from pm_description.scenario import (CONTROLLER_PARAMETERS, PAPER_CASES, ControllerSettings,
+                                     Scenario, ScenarioError, load_scenario,
+                                     paper_scenario_path, parse_overrides)
 from pm_description.trajectory import TrajectoryError
 
 from pm_ilc_controller.law import settings_from_arrays
@@ -133,8 +133,10 @@ def _describe(axes: Sequence[GridAxis], point: Sequence[float]) -> str:
 
 def run_sweep(scenario: Scenario, axes: Sequence[GridAxis], iterations: int,
               log: Any = sys.stderr) -> tuple[list[dict[str, Any]], float]:
-    """Run the grid; returns one row per set (grid values and :data:`SWEEP_COLUMNS`)
-    and the wall time of the simulation."""
+    """Run the grid; return one row per set and the wall time of the simulation.
+
+    A row holds the grid values and :data:`SWEEP_COLUMNS`.
+    """
     if not axes:
         raise SweepError("give at least one --grid axis")
     names = [a.name for a in axes]
@@ -231,7 +233,7 @@ def write_sweep_csv(rows: Sequence[dict[str, Any]], axes: Sequence[GridAxis], pa
 
 def plot_sweep(rows: Sequence[dict[str, Any]], axes: Sequence[GridAxis], path: Path,
                title: str = "") -> Path:
-    """Final RMS e1 and the minimum barrier margin over a 1-D or 2-D grid."""
+    """Plot the final RMS e1 and the minimum barrier margin over a 1-D or 2-D grid."""
     from . import figures  # noqa: F401 - sets the Agg backend
     import matplotlib.pyplot as plt
 
@@ -324,7 +326,8 @@ def main(argv: Sequence[str] | None = None) -> int:
         print(f"pm_ilc_sweep: error: {exc}", file=sys.stderr)
         return 2
     title = (f"{scenario.name}: {len(rows)} sets x {args.iterations} iterations "
-             f"({wall:.2f} s wall, {len(rows) * args.iterations * scenario.reference().period / wall:,.0f} "
+             f"({wall:.2f} s wall, "
+             f"{len(rows) * args.iterations * scenario.reference().period / wall:,.0f} "
              f"simulated set-seconds per second)")
     print(format_sweep(rows, axes, title))
     best = min(rows, key=lambda r: (r["final_rms_e1"] if r["min_margin"] > 0 else math.inf))
