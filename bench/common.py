@@ -102,7 +102,7 @@ def machine_info() -> list[tuple[str, str]]:
 # --- tables ---------------------------------------------------------------------------
 
 def markdown_table(headers: Sequence[str], rows: Iterable[Sequence[Any]]) -> str:
-    """A GitHub Markdown table (right-aligned numbers)."""
+    """Return a GitHub Markdown table (right-aligned numbers)."""
     rows = [[_cell(v) for v in row] for row in rows]
     widths = [max(len(h), *(len(r[i]) for r in rows)) if rows else len(h)
               for i, h in enumerate(headers)]
@@ -155,7 +155,7 @@ def cpu_times() -> tuple[int, int]:
 
 
 def cpu_seconds(pid: int) -> float | None:
-    """utime + stime of a process, in seconds (``/proc/<pid>/stat``), None if gone."""
+    """Return utime + stime of a process, in seconds (``/proc/<pid>/stat``), None if gone."""
     try:
         stat = Path(f"/proc/{pid}/stat").read_text()
     except OSError:
@@ -184,11 +184,14 @@ class TrialResult:
 
     @property
     def samples_per_second(self) -> float:
-        """The plant's own figure when it gives one (a lockstep pm_sim: its send times from
-        iteration 2 on), else from the arrival times of the iteration summaries here --
-        which bunch up when this process is slow to discover a fast trial (a 10-iteration
-        run read 3956 samples/s that way; the plant and the recorder's receive times
-        both said ~2000)."""
+        """Return the plant's own figure when it gives one, else one from arrivals here.
+
+        The plant gives one when it is a lockstep pm_sim: its send times from iteration 2
+        on.  Otherwise the figure comes from the arrival times of the iteration summaries
+        here -- which bunch up when this process is slow to discover a fast trial (a
+        10-iteration run read 3956 samples/s that way; the plant and the recorder's
+        receive times both said ~2000).
+        """
         plant = self.status_float("loop_samples_per_s")
         if plant == plant:
             return plant

@@ -117,7 +117,8 @@ def run(count: int = 5000, executors: tuple[str, ...] = ("events", "single")) ->
         try:
             rate, cpu_a, cpu_b = (float(v) for v in out.stdout.split())
         except ValueError:
-            raise RuntimeError(f"ping-pong ({executor}) failed:\n{out.stdout}\n{out.stderr[-2000:]}")
+            raise RuntimeError(
+                f"ping-pong ({executor}) failed:\n{out.stdout}\n{out.stderr[-2000:]}")
         rows.append([executor, count, f"{rate:,.0f}", f"{1e6 / rate:.0f}",
                      f"{cpu_a:.0f}", f"{cpu_b:.0f}", load_average()])
         data[executor] = rate

@@ -18,7 +18,8 @@ setup(
     zip_safe=True,
     maintainer='pm-ilc maintainers',
     maintainer_email='pm-ilc@example.com',
-    description='rosbag2 MCAP bags without rosbag2_py: writer, reader, recover, recorder and replay nodes.',
+    description=('rosbag2 MCAP bags without rosbag2_py: writer, reader, recover, '
+                 'recorder and replay nodes.'),
     license='Apache-2.0',
     extras_require={'test': ['pytest']},
     entry_points={

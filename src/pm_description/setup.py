@@ -23,8 +23,8 @@ setup(
     zip_safe=True,
     maintainer='pm-ilc maintainers',
     maintainer_email='pm-ilc@example.com',
-    description='Pure core of pm-ilc: plant models, trajectories, scenario schema, '
-                'interface contract, rig URDF.',
+    description=('Pure core of pm-ilc: plant models, trajectories, scenario schema, '
+                 'interface contract, rig URDF.'),
     license='Apache-2.0',
     extras_require={'test': ['pytest']},
     entry_points={

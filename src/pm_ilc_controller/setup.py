@@ -18,8 +18,8 @@ setup(
     zip_safe=True,
     maintainer='pm-ilc maintainers',
     maintainer_email='pm-ilc@example.com',
-    description='BLF-ILC controller: the pure law, baselines, buffers, safety, '
-                'offline simulation and the controller node.',
+    description=('BLF-ILC controller: the pure law, baselines, buffers, safety, '
+                 'offline simulation and the controller node.'),
     license='Apache-2.0',
     extras_require={'test': ['pytest']},
     entry_points={
