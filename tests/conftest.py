@@ -12,7 +12,7 @@ os.environ["ROS_AUTOMATIC_DISCOVERY_RANGE"] = "LOCALHOST"
 
 
 def _domain_id() -> int:
-    """A ROS_DOMAIN_ID in 1..100 of this pytest session's own.
+    """Return a ROS_DOMAIN_ID in 1..100 of this pytest session's own.
 
     Stable for the session (pytest-xdist workers share the run's id) and
     different between sessions, so two test runs on one machine do not meet.

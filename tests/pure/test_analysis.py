@@ -16,7 +16,7 @@ from pm_description import interface as api
 from pm_description.scenario import load_scenario, paper_scenario_path
 from pm_ilc_tools import analyze_cli
 from pm_ilc_tools.analysis import (SCENARIO_METADATA, SIGNAL_OF_LABEL, TRIAL_METADATA,
-                                        BagAnalysisError, load_trial)
+                                   BagAnalysisError, load_trial)
 from pm_ilc_controller.metrics import COLUMNS, Limits, trial_table
 from pm_bag.rosbag2_mcap import Rosbag2Writer
 from pm_ilc_controller.simulation import simulate
@@ -25,7 +25,6 @@ ITERATIONS = 3
 TRIAL = "lockstep3"
 FIGURES = ("fig_errors.png", "fig_control_first.png", "fig_control_last.png", "fig_states.png")
 ROOT = Path(__file__).resolve().parents[2]
-
 
 
 def assert_rows_close(rows, expected, rtol: float = 1e-9) -> None:
@@ -86,8 +85,11 @@ def test_a_foreign_bag_is_refused_naming_what_it_lacks(tmp_path, capsys):
 
 
 def test_docs_analysis_table_is_the_offline_table_of_its_scenario():
-    """docs/analysis/iterations.csv (``pm_ilc_analyze bags/example --out docs/analysis`` on a
-    20-iteration lockstep bag of paper_case1) is the offline run's table."""
+    """docs/analysis/iterations.csv is the offline run's table.
+
+    The file is ``pm_ilc_analyze bags/example --out docs/analysis`` on a 20-iteration
+    lockstep bag of paper_case1.
+    """
     rows = list(csv.DictReader((ROOT / "docs" / "analysis" / "iterations.csv").open()))
     scenario = load_scenario(paper_scenario_path("paper_case1"))
     settings = scenario.controller()

@@ -280,8 +280,11 @@ def p_ilc_40():
 
 
 def test_p_ilc_converges_at_the_rate_its_analysis_predicts(p_ilc_40):
-    """Once iteration 1's open-loop swing has died out (exp(-B t/2): ~1e-3 by iteration 20),
-    the fundamental of e1 shrinks by rho(2 pi) = |1 - L G(j 2 pi)| per iteration."""
+    """The fundamental of e1 shrinks by rho(2 pi) = |1 - L G(j 2 pi)| per iteration.
+
+    That holds once iteration 1's open-loop swing has died out (exp(-B t/2): ~1e-3 by
+    iteration 20).
+    """
     L = PILC.p_ilc_gain
     lo, hi = frozen_range(lambda K, B, g: contraction(L, 2 * PI, K, B, g))
     assert 0.985 < lo < hi < 0.995  # the plant allows no fast P-type learning here
@@ -310,9 +313,11 @@ def test_p_ilc_diverges_above_2B_over_g_and_the_check_refuses_it():
 
 
 def test_the_classic_lifted_condition_is_not_enough_under_alignment():
-    """L = 1/(c dt): |1 - L g dt| ~ 0 < 1, yet without a reset the learning diverges: the
-    error grows every iteration and the law's command leaves the valve's range (the
-    valve clips it, so the plant stays finite, far outside the constraints)."""
+    """L = 1/(c dt): |1 - L g dt| ~ 0 < 1, yet without a reset the learning diverges.
+
+    The error grows every iteration and the law's command leaves the valve's range (the
+    valve clips it, so the plant stays finite, far outside the constraints).
+    """
     L = 1.0 / (C * 1e-3)
     assert abs(1 - L * C * 1e-3) < 1
     sc = case(controller__law="p_ilc", p_ilc__gain=L)

@@ -83,8 +83,10 @@ def test_checksum_detects_a_flipped_byte(tmp_path):
 
 
 def test_sha256_detects_tampering_behind_consistent_zip(tmp_path):
-    """Rewrite a valid archive with one changed value and the old meta: the zip CRCs are
-    fine, the SHA-256 over the content is not."""
+    """Rewrite a valid archive with one changed value and the old meta: the SHA-256 catches it.
+
+    The zip CRCs are fine, the SHA-256 over the content is not.
+    """
     b = make(n=32)
     path = b.save(tmp_path / "b.npz")
     with np.load(path) as data:
@@ -111,9 +113,12 @@ def test_sha256_detects_tampering_behind_consistent_zip(tmp_path):
 
 
 def test_every_single_byte_flip_is_refused_or_harmless(tmp_path):
-    """Flip each byte of a small archive: load must either refuse with BufferFileError
-    or return exactly the saved buffers (flips in unused zip fields).  Any other
-    exception type escapes a caller that handles BufferFileError."""
+    """Flip each byte of a small archive: load refuses or returns exactly the saved buffers.
+
+    Load must either refuse with BufferFileError or return exactly the saved buffers
+    (flips in unused zip fields).  Any other exception type escapes a caller that
+    handles BufferFileError.
+    """
     b = make(n=4, scenario="s")
     raw = b.save(tmp_path / "b.npz").read_bytes()
     target = tmp_path / "f.npz"
@@ -293,9 +298,12 @@ def test_crash_mid_save_without_previous_file_leaves_no_target(tmp_path, monkeyp
 
 
 def test_killed_process_mid_save_keeps_previous_file(tmp_path):
-    """A real process dies (os._exit, no cleanup) after writing the temporary file but
+    """A real process dying before the rename leaves the previous, complete file.
+
+    The process dies (os._exit, no cleanup) after writing the temporary file but
     before the rename: the target is the previous, complete file; the partial write
-    never becomes the target."""
+    never becomes the target.
+    """
     path = tmp_path / "b.npz"
     old = make(iteration=3)
     old.save(path)

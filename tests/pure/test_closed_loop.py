@@ -95,8 +95,10 @@ def test_learned_input_approaches_the_desired_input(run):
 
 
 def test_alignment_no_reset_between_iterations(run):
-    """Iteration i+1 starts where the plant went after iteration i's last sample:
-    re-step the plant from the recorded last state under the recorded last command."""
+    """Iteration i+1 starts where the plant went after iteration i's last sample.
+
+    Re-step the plant from the recorded last state under the recorded last command.
+    """
     case, rec = run
     s = rec.signals
     sc = scenario(case)
@@ -120,8 +122,10 @@ def test_alignment_no_reset_between_iterations(run):
 
 
 def test_within_iteration_continuity(run):
-    """Each recorded state follows from the previous one and the recorded command
-    (one re-step per sample, at the simulator's own time t_k = k dt)."""
+    """Each recorded state follows from the previous one and the recorded command.
+
+    One re-step per sample, at the simulator's own time t_k = k dt.
+    """
     case, rec = run
     s = rec.signals
     sc = scenario(case)
@@ -152,8 +156,11 @@ def test_final_buffers_are_the_last_iteration(run):
 
 
 def test_smaller_bounds_give_smaller_first_iteration_error():
-    """Section V: 'with the reduced bound kb1 and kb2, the maximum tracking error in the
-    first iteration has been reduced accordingly'."""
+    """Section V: the reduced bounds kb1 and kb2 reduce the first iteration's largest error.
+
+    The paper: 'with the reduced bound kb1 and kb2, the maximum tracking error in the
+    first iteration has been reduced accordingly'.
+    """
     first = {case: np.max(np.abs(simulate(scenario(case), 1).signals["e1"][0]))
              for case in CASES}
     assert first["paper_case2"] < first["paper_case1"]

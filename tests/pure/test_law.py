@@ -31,9 +31,12 @@ def sigma_hand(e1, x2r, k1, kb1):
 
 
 def sigma_dot_hand(e1, e2, x2r_dot, k1, kb1):
-    """d/dt [x2r - cos^2(phi) k1 e1], phi = pi e1^2/(2 kb1^2), e1' = e2:
+    """Return d sigma/dt by hand: d/dt [x2r - cos^2(phi) k1 e1], phi = pi e1^2/(2 kb1^2).
+
+    With e1' = e2:
     = x2r' - k1 (cos^2(phi) e2 + e1 d/dt cos^2(phi)),
-    d/dt cos^2(phi) = -2 cos(phi) sin(phi) phi',  phi' = pi e1 e2 / kb1^2."""
+    d/dt cos^2(phi) = -2 cos(phi) sin(phi) phi',  phi' = pi e1 e2 / kb1^2.
+    """
     phi = PI * e1 * e1 / (2 * kb1 * kb1)
     dphi = PI * e1 * e2 / (kb1 * kb1)
     dcos2 = -2.0 * math.cos(phi) * math.sin(phi) * dphi
@@ -99,7 +102,7 @@ def copy_sample(out: LawSample) -> dict:
 # -- sigma and sigma' (READING_NOTES item 1) ------------------------------------------
 
 def _smooth_path(t, kb1):
-    """A smooth error path staying inside |e1| < 0.8 kb1, and a reference."""
+    """Return a smooth error path staying inside |e1| < 0.8 kb1, and a reference."""
     e1 = 0.55 * kb1 * math.sin(3.0 * t) + 0.2 * kb1 * math.cos(7.0 * t)
     e2 = 0.55 * kb1 * 3.0 * math.cos(3.0 * t) - 0.2 * kb1 * 7.0 * math.sin(7.0 * t)
     x1r = 0.015 * math.sin(2 * PI * t)
@@ -144,8 +147,11 @@ def test_law_sigma_dot_is_central_difference_of_law_sigma(use_step):
 
 
 def test_paper_equation_7_is_not_the_derivative():
-    """READING_NOTES item 1: (7) as printed (missing pi, sin(phi) for sin(2 phi)) is not
-    d sigma/dt; it disagrees with the finite difference far beyond the FD tolerance."""
+    """READING_NOTES item 1: (7) as printed is not d sigma/dt.
+
+    It misses pi and has sin(phi) for sin(2 phi); it disagrees with the finite
+    difference far beyond the FD tolerance.
+    """
     k1, kb1, h = 10.0, 0.0048, 1e-7
     worst = 0.0
     for t in np.linspace(0.05, 2.0, 40):
@@ -209,8 +215,11 @@ SAMPLE = dict(x1r=0.01, x2r=0.05, x2r_dot=-0.4)
 
 
 def _sample_state(s, e1=0.002, gamma=-0.003, **ref):
-    """A state with the given e1 and gamma2 (gamma2 = x2 - sigma, sigma of the law:
-    beyond the clamp ratio cos^2(phi1) is held at its clamp value, see law.py)."""
+    """Return a state with the given e1 and gamma2.
+
+    gamma2 = x2 - sigma, with the law's sigma: beyond the clamp ratio cos^2(phi1) is
+    held at its clamp value (see law.py).
+    """
     ref = {**SAMPLE, **ref}
     x1 = ref["x1r"] + e1
     if abs(e1) < s.barrier_clamp_ratio * s.kb1:
@@ -258,7 +267,7 @@ def test_robust_part_matches_hand_computation_many_signs(e1, gamma, x2r_dot):
 
 
 def test_robust_part_pushes_gamma2_back():
-    """g u_r has the sign opposite to gamma2 (the purpose of (4), proof (13))."""
+    """The robust part g u_r has the sign opposite to gamma2 (the purpose of (4), proof (13))."""
     for gamma in (-0.004, -1e-4, 1e-4, 0.004):
         out = one_sample_law(CASE1).step(0, *_sample_state(CASE1, gamma=gamma))
         assert out.u_r * gamma < 0
@@ -432,8 +441,10 @@ def test_non_finite_input_raises_in_batch():
 # -- alignment step -------------------------------------------------------------------
 
 def test_alignment_step_is_the_law_from_zero_learned_terms_and_stores_nothing():
-    """alignment_step: (4)-(6) with u_ilc_{i-1} = 0, theta_hat_{i-1} = 0 (as iteration 1),
-    the learning buffers untouched."""
+    """alignment_step: (4)-(6) with u_ilc_{i-1} = 0, theta_hat_{i-1} = 0 (as iteration 1).
+
+    The learning buffers stay untouched.
+    """
     buffers = LearningBuffers(np.full(3, 2.0), np.full((3, 2), 0.5), 4)
     law = BlfIlcLaw(CASE1, 3, initial_buffers=buffers)
     st = _sample_state(CASE1, e1=0.001, gamma=0.002)

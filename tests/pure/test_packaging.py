@@ -65,7 +65,7 @@ def _catches_import_error(handler: ast.ExceptHandler) -> bool:
 
 
 def _is_optional(node: ast.AST, parents: dict[ast.AST, ast.AST]) -> bool:
-    """True for an import in the body of a ``try`` that catches its failure."""
+    """Return True for an import in the body of a ``try`` that catches its failure."""
     child, parent = node, parents.get(node)
     while parent is not None:
         if (isinstance(parent, ast.Try) and child in parent.body
@@ -223,7 +223,7 @@ print(json.dumps(out))
 
 
 def ament_index_view(prefixes: list[Path], env: dict[str, str] | None = None) -> dict:
-    """What ament_index_python (and so ``ros2 run``/``ros2 pkg``) sees of our packages."""
+    """Return what ament_index_python (and so ``ros2 run``/``ros2 pkg``) sees of our packages."""
     import json
 
     run_env = dict(env or os.environ, AMENT_PREFIX_PATH=os.pathsep.join(map(str, prefixes)))
@@ -239,7 +239,10 @@ def _console_scripts(pkg: str) -> list[str]:
 
 
 def test_setup_sh_registers_every_package_in_the_venv_ament_index():
-    """After scripts/setup.sh, ``ros2 run PKG EXE`` finds every executable (AMENT_PREFIX_PATH=venv)."""
+    """After scripts/setup.sh, ``ros2 run PKG EXE`` finds every executable.
+
+    With AMENT_PREFIX_PATH=venv.
+    """
     view = ament_index_view([Path(sys.prefix)])
     for pkg in PACKAGES:
         entry = view[pkg]

@@ -55,7 +55,7 @@ def test_benchmark_coefficients_equal_fig2_on_every_branch(t):
 
 @pytest.mark.parametrize("t", [0.0, 0.1, 0.37, 0.9])
 def test_benchmark_acceleration_is_model_2(t):
-    """x'' = -K x - B x' + (a x' + b x + c) u with a, b, c of Section V."""
+    """Model (2): x'' = -K x - B x' + (a x' + b x + c) u with a, b, c of Section V."""
     plant = BenchmarkPlant()
     a, b, c = 0.5e-4, 0.6e-2, 0.05
     rng = np.random.default_rng(7)
@@ -177,7 +177,10 @@ def _constant_coefficient_plant(b, k, c):
 
 
 def _exact_damped_oscillator(t, x10, x20, b, k, forcing):
-    """x'' + b x' + k x = forcing (underdamped), x(0) = x10, x'(0) = x20."""
+    """Return the exact (x, x') of x'' + b x' + k x = forcing (underdamped).
+
+    From x(0) = x10, x'(0) = x20.
+    """
     xe = forcing / k
     lam = b / 2.0
     w = math.sqrt(k - lam * lam)
@@ -250,8 +253,9 @@ def test_physical_equilibrium_holds():
 
 
 def test_physical_normalized_reduction_reproduces_model_1():
-    """In P0's K branch, (1) in x = x_s - x0, u = P - P0 (kPa) is exactly (2) with
-    B = (B1 P0 + B0)/M, K = (K1 P0 + K0)/M, a = -B1/M, b = -K1/M, c = (F1 - K1 x0)/M.
+    """In P0's K branch, (1) in x = x_s - x0, u = P - P0 (kPa) is exactly (2).
+
+    With B = (B1 P0 + B0)/M, K = (K1 P0 + K0)/M, a = -B1/M, b = -K1/M, c = (F1 - K1 x0)/M.
 
     This pins the sign of c: the paper prints c = (F1 + K1 x0)/M.
     """

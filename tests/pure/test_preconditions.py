@@ -1,5 +1,7 @@
-"""Preconditions of Theorem 1 (Remark 2, Property 2, Assumption 1, Section III-A) and
-the scenario-file loader (ROS 2 params YAML)."""
+"""Preconditions of Theorem 1 and the scenario-file loader (ROS 2 params YAML).
+
+The preconditions are those of Remark 2, Property 2, Assumption 1 and Section III-A.
+"""
 
 from __future__ import annotations
 
@@ -42,8 +44,11 @@ def refuse(settings, reference, plant=None, initial_state=None, ks1=KS1, ks2=KS2
 
 
 def sup_desired_input_by_hand(reference):
-    """sup |u_r| along the reference: x2r' = -K x1r - B x2r + (a x2r + b x1r + c) u_r,
-    worst over the inflation/deflation and K branches (Fig. 2)."""
+    """Compute sup |u_r| along the reference by hand, worst over the branches (Fig. 2).
+
+    u_r solves x2r' = -K x1r - B x2r + (a x2r + b x1r + c) u_r; the worst is taken over
+    the inflation/deflation and K branches.
+    """
     t = reference.times
     s = np.sin(4 * np.pi * t)
     worst = 0.0

@@ -33,7 +33,7 @@ MODULES = _module_files()
 
 
 def _resolve(module: str, node: ast.ImportFrom) -> str:
-    """The absolute module an ImportFrom in ``module`` names."""
+    """Return the absolute module an ImportFrom in ``module`` names."""
     if node.level == 0:
         return node.module or ""
     is_package = MODULES[module].name == "__init__.py"
@@ -44,7 +44,7 @@ def _resolve(module: str, node: ast.ImportFrom) -> str:
 
 
 def _project_imports(module: str) -> set[str]:
-    """The project modules ``module`` imports anywhere (top level or inside a function)."""
+    """Return the project modules ``module`` imports anywhere (top level or inside a function)."""
     tree = ast.parse(MODULES[module].read_text())
     found: set[str] = set()
     for node in ast.walk(tree):
@@ -128,8 +128,10 @@ def _private_uses(path: Path) -> list[str]:
 
 
 def test_no_private_name_is_imported_across_modules():
-    """What one module uses of another is public: no ``_name`` crosses a module boundary
-    (our own modules', and no library's private internals either)."""
+    """What one module uses of another is public: no ``_name`` crosses a module boundary.
+
+    (Our own modules', and no library's private internals either.)
+    """
     offenders = {str(path.relative_to(ROOT)): uses for path in MODULES.values()
                  if (uses := _private_uses(path))}
     assert not offenders, offenders
@@ -142,8 +144,10 @@ def test_the_private_name_check_can_fail(tmp_path):
 
 
 def test_every_node_module_is_a_thin_adapter():
-    """A node module (``*_node.py``) adapts messages, parameters and timing to a pure
-    core: at most 300 lines each; the logic lives in pure, unit-tested classes."""
+    """A node module (``*_node.py``) adapts messages, parameters and timing to a pure core.
+
+    At most 300 lines each; the logic lives in pure, unit-tested classes.
+    """
     nodes = {name: len(path.read_text().splitlines()) for name, path in MODULES.items()
              if path.name.endswith("_node.py")}
     assert len(nodes) >= 6, nodes

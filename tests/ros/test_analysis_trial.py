@@ -90,7 +90,7 @@ def run_cli(capsys, *args: str) -> tuple[int, str, str]:
 
 
 def filtered_copy(bag: Path, dest: Path, drop: set[str]) -> Path:
-    """The bag rewritten without the topics in ``drop`` (metadata records kept)."""
+    """Return the bag rewritten without the topics in ``drop`` (metadata records kept)."""
     info = bag_info(bag)
     with Rosbag2Writer(dest, close_at_exit=False) as writer:
         for name, record in info["metadata"].items():

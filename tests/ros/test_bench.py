@@ -1,5 +1,7 @@
-"""The benchmarks under bench/ run and print their tables (tiny configurations; no timing
-is asserted: the numbers depend on the machine)."""
+"""The benchmarks under bench/ run and print their tables.
+
+Tiny configurations; no timing is asserted: the numbers depend on the machine.
+"""
 
 from __future__ import annotations
 

@@ -113,8 +113,11 @@ def test_a_marker_that_is_not_unique_is_refused():
 
 
 def test_templates_are_exact_so_that_strict_readers_accept_them():
-    """rclpy's serialize_message leaves stale bytes after a JointState; serialize_exact
-    trims them, and rosbags (which checks the size) reads the patched template."""
+    """Templates are exact, so that strict readers accept them.
+
+    rclpy's serialize_message leaves stale bytes after a JointState; serialize_exact
+    trims them, and rosbags (which checks the size) reads the patched template.
+    """
     from rosbags.typesys import Stores, get_typestore
 
     from pm_ros_common.serialization import serialize_exact

@@ -1,5 +1,6 @@
-"""Crashes, dead peers, clean stops and a long trial, with real node processes (README
-"Faults", rows 6-10).
+"""Crashes, dead peers, clean stops and a long trial, with real node processes.
+
+README "Faults", rows 6-10.
 
 * dead peers: pm_reference or pm_sim killed (SIGKILL) mid-trial is noticed within the
   controller's deadline and the controller commands the safe pressure;
@@ -45,6 +46,8 @@ pytestmark = pytest.mark.ros
 
 DEADLINE_S = 1.0     # watchdog.timeout and pm_reference's liveliness.lease in these tests
 # (1 s, as pm_bringup sets in lockstep: a 0.5 s lease blipped on a machine at load 9)
+
+
 class Observer:
     """Follows controller_status, iteration_summary, controller_state and pressure_command."""
 

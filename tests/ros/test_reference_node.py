@@ -20,7 +20,8 @@ rclpy = pytest.importorskip("rclpy")
 from rclpy.experimental import EventsExecutor  # noqa: E402
 from rclpy.node import Node  # noqa: E402
 
-from pm_description.interface import JOINT_NAME, REFERENCE, REFERENCE_TRAJECTORY, STATE  # noqa: E402
+from pm_description.interface import (JOINT_NAME, REFERENCE, REFERENCE_TRAJECTORY,  # noqa: E402
+                                      STATE)
 from pm_ros_common.qos import msg_type, qos_profile  # noqa: E402
 from pm_ros_common.stamps import set_stamp, stamp_ns  # noqa: E402
 from pm_description.scenario import load_scenario  # noqa: E402

@@ -1,5 +1,7 @@
-"""Two hosts: the plant in one network namespace, controller + reference + recorder in
-another, joined by a veth pair; discovery limited to that link.
+"""Two hosts: the plant in one network namespace, the rest of the trial in another.
+
+The other namespace runs controller + reference + recorder; the two are joined by a
+veth pair, with discovery limited to that link.
 
 The namespaces are children of the test's own (CI runs the suite inside
 ``unshare -n``; ``../shared/rosns`` too): each "host" is a holder process made
@@ -96,8 +98,11 @@ class Host:
 
 
 def _link_bytes(host: Host, dev: str) -> int:
-    """Bytes received on ``dev`` in the host (/proc/net/dev is per network namespace;
-    /sys/class/net is not, without remounting sysfs)."""
+    """Return the bytes received on ``dev`` in the host.
+
+    /proc/net/dev is per network namespace; /sys/class/net is not, without remounting
+    sysfs.
+    """
     out = subprocess.run([*host.prefix(), "cat", "/proc/net/dev"], capture_output=True,
                          text=True, timeout=10).stdout
     for line in out.splitlines():
@@ -156,8 +161,11 @@ def test_a_lockstep_trial_across_two_hosts_reproduces_the_offline_run(two_hosts,
     from support.trials import check_against_offline, decode
 
     def safety(node: str) -> list[str]:
-        """pm_bringup's lockstep safety settings (a 1 s watchdog and liveliness lease: the
-        simulated plant waits, and a short lease lapses on a loaded machine)."""
+        """Return pm_bringup's lockstep safety settings for ``node`` as ``-p`` arguments.
+
+        A 1 s watchdog and liveliness lease: the simulated plant waits, and a short lease
+        lapses on a loaded machine.
+        """
         return [a for name, value in LOCKSTEP_SAFETY.get(node, {}).items()
                 for a in ("-p", f"{name}:={value}")]
 

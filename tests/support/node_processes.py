@@ -16,7 +16,7 @@ DT_NS = 1_000_000
 
 
 def child_env() -> dict[str, str]:
-    """The environment of a node process: this tree's sources first, unbuffered output."""
+    """Return the environment of a node process: this tree's sources first, unbuffered output."""
     env = dict(os.environ)
     env["PYTHONPATH"] = os.pathsep.join(filter(None, [PYTHONPATH, env.get("PYTHONPATH")]))
     env["PYTHONUNBUFFERED"] = "1"
@@ -24,8 +24,11 @@ def child_env() -> dict[str, str]:
 
 
 class Process:
-    """A node process (``python -m module args``) with its output in files; stopped by PID
-    (SIGINT, 5 s, then SIGKILL).  ``stdin=True``: lines can be sent to it (:meth:`send`)."""
+    """A node process (``python -m module args``) with its output in files.
+
+    Stopped by PID (SIGINT, 5 s, then SIGKILL).  ``stdin=True``: lines can be sent to it
+    (:meth:`send`).
+    """
 
     def __init__(self, module: str, args: list[str], log_dir: Path, stdin: bool = False) -> None:
         name = module.rsplit(".", 1)[-1]
