@@ -32,8 +32,8 @@ ROOT = Path(__file__).resolve().parents[1]
 def _ensure_path() -> None:
     """Make the packages of src/ importable here and in child processes."""
     try:
-        import pm_description  # noqa: F401
-        import pm_ilc_controller  # noqa: F401
+        import pm_description  # noqa: F401 - only probes the import path
+        import pm_ilc_controller  # noqa: F401 - only probes the import path
         return
     except ImportError:
         pass

@@ -9,6 +9,7 @@ import random
 import pytest
 
 pytest.importorskip("rclpy")
+# The imports below need rclpy, so they follow the skip (E402).
 
 from rclpy.serialization import deserialize_message, serialize_message  # noqa: E402
 from sensor_msgs.msg import FluidPressure, JointState  # noqa: E402

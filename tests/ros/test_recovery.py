@@ -27,6 +27,7 @@ import numpy as np
 import pytest
 
 rclpy = pytest.importorskip("rclpy")
+# The imports below need rclpy, so they follow the skip (E402).
 
 from diagnostic_msgs.msg import DiagnosticArray  # noqa: E402
 from rclpy.experimental import EventsExecutor  # noqa: E402

@@ -16,6 +16,7 @@ import numpy as np
 import pytest
 
 rclpy = pytest.importorskip("rclpy")
+# The imports below need rclpy, so they follow the skip (E402).
 
 from rclpy.experimental import EventsExecutor  # noqa: E402
 from rclpy.node import Node  # noqa: E402

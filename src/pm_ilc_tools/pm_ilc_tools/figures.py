@@ -13,10 +13,10 @@ from typing import Any, Mapping, Sequence
 import numpy as np
 
 os.environ.setdefault("MPLBACKEND", "Agg")
-import matplotlib  # noqa: E402
+import matplotlib  # noqa: E402 - after the backend is chosen
 
 matplotlib.use("Agg")
-import matplotlib.pyplot as plt  # noqa: E402
+import matplotlib.pyplot as plt  # noqa: E402 - after matplotlib.use
 
 __all__ = ["error_profiles", "control_profile", "convergence", "states_with_constraints",
            "pick_iterations"]
