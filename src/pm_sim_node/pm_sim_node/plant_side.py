@@ -1,41 +1,98 @@
-"""What every plant node shares (pm_sim and pm_rig_driver): the start gate and
-trial-end parameters, and the trial end read from ``reference_trajectory``.
+"""The rclpy side of what both plant nodes share (pm_sim and pm_rig_driver).
 
-Both nodes speak the plant side of :mod:`pm_description.interface`
-("What a plant must do"), so bring-up starts either with the same ``start.*``
-and ``trial.iterations`` settings.
+The topics every plant has (:class:`PlantTopics`: publishers, subscriptions
+and the per-sample CDR templates), the start gate's parameters, decoding
+``reference_trajectory`` and ``pressure_command``, the wall timers: the
+decisions are :mod:`.plant_loop`'s (pure).  Both
+nodes speak the plant side of :mod:`pm_description.interface` ("What a plant
+must do"), so bring-up starts either with the same ``start.*`` and
+``trial.iterations`` settings.
 """
 
 from __future__ import annotations
 
-from dataclasses import dataclass
-from typing import Any
+from array import array
+from typing import Any, Callable
 
+from rclpy.clock import Clock, ClockType
 from rclpy.exceptions import InvalidParameterTypeException, InvalidParameterValueException
 from rclpy.node import Node
+from rclpy.serialization import deserialize_message
 
-from pm_description.interface import REFERENCE_TRAJECTORY
-from pm_ros_common.parameters import declare_extra
+from diagnostic_msgs.msg import DiagnosticArray
+from pm_description.interface import (JOINT_NAME, PRESSURE, PRESSURE_COMMAND, PRESSURE_FRAME,
+                                      REFERENCE_TRAJECTORY, SIM_STATUS, STATE, QosSpec,
+                                      TopicSpec)
 from pm_description.scenario import ScenarioError
 from pm_description.trajectory import TrajectoryError
+from pm_ros_common.cdr import read_fluid_pressure
+from pm_ros_common.parameters import declare_extra
+from pm_ros_common.qos import msg_type, qos_profile
 from pm_ros_common.reference_codec import message_to_trajectory
+from pm_ros_common.serialization import cdr_template
+from pm_ros_common.stamps import stamp_ns
 
-__all__ = ["PlantStart", "declare_plant_start", "trial_end"]
+from .plant_loop import PlantStart, TrialEnd, TrialEndError, trial_end
+
+__all__ = ["PlantTopics", "declare_plant_start", "trial_end_from_message", "read_command",
+           "wall_timers"]
+
+_MARKER = 1.0e300          # a value no template field holds: finds the offsets to patch
+_START_POLL_S = 0.02       # wall period of the start-gate poll
+_STATUS_PERIOD_S = 1.0     # sim_status period (wall)
 
 
-@dataclass(frozen=True)
-class PlantStart:
-    """The start gate (matched readers/writers before sample 0) and the trial length."""
+class PlantTopics:
+    """The plant's side of the contract on one node, and its per-sample CDR templates.
 
-    min_subscribers: int           # on joint_states
-    min_pressure_subscribers: int  # on pressure (the recorder)
-    min_command_publishers: int    # on pressure_command (the controller)
-    iterations: int                # 0 = forever
+    ``state_cdr.pack(t, (x1, x2))`` and ``pressure_cdr.pack1(t, pa)`` are the
+    contract's ``joint_states`` and ``pressure`` bytes, byte for byte, patched in
+    place (:mod:`pm_ros_common.cdr`: rclpy's conversion was most of a publish).
+    ``pressure_command`` is taken raw (:meth:`read_command`).
+    """
 
-    def gate_open(self, state_pub: Any, pressure_pub: Any, command_sub: Any) -> bool:
-        return (state_pub.get_subscription_count() >= self.min_subscribers
-                and pressure_pub.get_subscription_count() >= self.min_pressure_subscribers
-                and command_sub.get_publisher_count() >= self.min_command_publishers)
+    def __init__(self, node: Node, on_command: Callable[[bytes], None],
+                 on_reference: Callable[[Any], None],
+                 command_qos: QosSpec | TopicSpec) -> None:
+        js_type = msg_type(STATE)
+        state = js_type(name=[JOINT_NAME], position=array("d", [_MARKER]),
+                        velocity=array("d", [_MARKER * 1.1]))
+        self.state_cdr = cdr_template(state, (_MARKER, _MARKER * 1.1))
+        pressure = msg_type(PRESSURE)(fluid_pressure=_MARKER, variance=0.0)
+        pressure.header.frame_id = PRESSURE_FRAME
+        self.pressure_cdr = cdr_template(pressure, (_MARKER,))
+        self.command_type = msg_type(PRESSURE_COMMAND)
+        self.state_pub = node.create_publisher(js_type, STATE.name, qos_profile(STATE))
+        self.pressure_pub = node.create_publisher(msg_type(PRESSURE), PRESSURE.name,
+                                                  qos_profile(PRESSURE))
+        self.status_pub = node.create_publisher(DiagnosticArray, SIM_STATUS.name,
+                                                qos_profile(SIM_STATUS))
+        self.command_sub = node.create_subscription(self.command_type, PRESSURE_COMMAND.name,
+                                                    on_command, qos_profile(command_qos),
+                                                    raw=True)
+        node.create_subscription(msg_type(REFERENCE_TRAJECTORY), REFERENCE_TRAJECTORY.name,
+                                 on_reference, qos_profile(REFERENCE_TRAJECTORY))
+
+    def gate_open(self, start: PlantStart) -> bool:
+        """Return True when the start gate's readers and writers are matched."""
+        return start.gate_open(self.state_pub.get_subscription_count(),
+                               self.pressure_pub.get_subscription_count(),
+                               self.command_sub.get_publisher_count())
+
+    def read_command(self, data: bytes) -> tuple[int, float]:
+        """Return ``(stamp_ns, pressure_pa)`` of a raw ``pressure_command``."""
+        return read_command(data, self.command_type)
+
+
+def wall_timers(node: Node, try_start: Callable[[], None],
+                publish_status: Callable[[], None]) -> tuple[Any, Clock]:
+    """Create the start-gate poll (20 ms) and the 1 Hz status timer on the steady clock.
+
+    Returns the start timer (to cancel once the gate opened) and the clock.
+    """
+    wall = Clock(clock_type=ClockType.STEADY_TIME)
+    node.create_timer(_STATUS_PERIOD_S, publish_status, clock=wall)
+    return node.create_timer(_START_POLL_S, try_start, clock=wall), wall
 
 
 def declare_plant_start(node: Node, node_name: str) -> PlantStart:
@@ -55,36 +112,30 @@ def declare_plant_start(node: Node, node_name: str) -> PlantStart:
                           "or after t_end = t0 + iterations * T of reference_trajectory"))
     except (InvalidParameterTypeException, InvalidParameterValueException) as exc:
         raise ScenarioError(f"{node_name}: {exc}") from None
-    names = ("start.min_subscribers", "start.min_pressure_subscribers",
-             "start.min_command_publishers", "trial.iterations")
-    for name, value in zip(names, values):
-        if value < 0:
-            raise ScenarioError(f"{node_name}: {name} = {value} must be >= 0"
-                                + (" (0 = run forever)" if name == "trial.iterations" else ""))
-    return PlantStart(*(int(v) for v in values))
+    return PlantStart.checked(node_name, values)
 
 
-def trial_end(node: Node, msg: Any, dt_ns: int, iterations: int
-              ) -> tuple[int, int, int | None] | None:
-    """``(t0_ns, samples per period, t_end_ns or None)`` from ``reference_trajectory``.
+def trial_end_from_message(node: Node, msg: Any, dt_ns: int, iterations: int
+                           ) -> TrialEnd | None:
+    """Return the trial end of a ``reference_trajectory`` message; None (logged) if unusable.
 
-    None (logged) when the message cannot be used: undecodable, or another sample
-    period than this plant's.  ``t_end = t0 + iterations N dt`` (None: no end).
+    Unusable: undecodable, or another sample period than this plant's.
     """
     try:
         _lead, reference, t0_ns, msg_dt_ns = message_to_trajectory(msg)
-    except TrajectoryError as exc:
+        end = trial_end(t0_ns, reference.samples, msg_dt_ns, dt_ns, iterations)
+    except (TrajectoryError, TrialEndError) as exc:
         node.get_logger().error(f"ignoring {REFERENCE_TRAJECTORY.name}: {exc}")
         return None
-    if msg_dt_ns != dt_ns:
-        node.get_logger().error(
-            f"ignoring {REFERENCE_TRAJECTORY.name}: its sample period {msg_dt_ns} ns differs "
-            f"from this plant's {dt_ns} ns")
-        return None
-    t_end = None
-    if iterations > 0:
-        t_end = t0_ns + iterations * reference.samples * dt_ns
-        node.get_logger().info(
-            f"{REFERENCE_TRAJECTORY.name}: t0 = {t0_ns} ns, N = {reference.samples}; the "
-            f"trial ends at t_end = {t_end} ns ({iterations} iterations)")
-    return t0_ns, reference.samples, t_end
+    if end.t_end_ns is not None:
+        node.get_logger().info(end.describe(iterations))
+    return end
+
+
+def read_command(data: bytes, command_type: Any) -> tuple[int, float]:
+    """Return ``(stamp_ns, pressure_pa)`` of a ``pressure_command`` as it came over the wire."""
+    fast = read_fluid_pressure(data)
+    if fast is not None:
+        return fast
+    msg = deserialize_message(data, command_type)
+    return stamp_ns(msg.header.stamp), msg.fluid_pressure
