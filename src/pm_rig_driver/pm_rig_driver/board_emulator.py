@@ -53,6 +53,7 @@ from typing import Sequence
 from pm_description.interface import PA_PER_KPA, sample_period_ns
 from pm_description.plant import PlantSimulator
 from pm_description.scenario import ScenarioError, load_scenario, parse_overrides
+from pm_ros_common.realtime import apply_realtime_priority
 
 from . import serial_protocol as proto
 
@@ -298,24 +299,6 @@ class BoardEmulator:
             self.link.unlink()
 
 
-def _realtime_priority() -> str | None:
-    """``$PM_ILC_RT_PRIORITY`` as :func:`pm_ros_common.realtime.apply_realtime_priority`
-    reads it (that module imports rclpy; this one does not)."""
-    text = os.environ.get("PM_ILC_RT_PRIORITY", "").strip()
-    if text in ("", "0"):
-        return None
-    try:
-        priority = int(text)
-        if not 1 <= priority <= 99:
-            raise ValueError
-        os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(priority))
-    except ValueError:
-        return f"PM_ILC_RT_PRIORITY = {text!r} must be an integer in 1..99; normal scheduling"
-    except (OSError, AttributeError) as exc:
-        return f"PM_ILC_RT_PRIORITY={priority}: SCHED_FIFO refused ({exc}); normal scheduling"
-    return f"PM_ILC_RT_PRIORITY={priority}: running under SCHED_FIFO priority {priority}"
-
-
 def main(argv: Sequence[str] | None = None) -> int:
     parser = argparse.ArgumentParser(
         prog="pm_board_emulator",
@@ -343,7 +326,10 @@ def main(argv: Sequence[str] | None = None) -> int:
     def _stop(_signum, _frame):
         board.stop.set()
 
-    note = _realtime_priority()
+    try:
+        note = apply_realtime_priority()
+    except ScenarioError as exc:   # a bad value: say so, run on the normal scheduler
+        note = f"{exc}; normal scheduling"
     if note:
         board.say(note)
 
