@@ -22,7 +22,8 @@ setup(
     zip_safe=True,
     maintainer='pm-ilc maintainers',
     maintainer_email='pm-ilc@example.com',
-    description='ROS 2 rig driver: serial protocol, device backends, driver node and board emulator.',
+    description=('ROS 2 rig driver: serial protocol, device backends, driver node and board '
+                 'emulator.'),
     license='Apache-2.0',
     extras_require={'test': ['pytest']},
     entry_points={

@@ -18,7 +18,8 @@ setup(
     zip_safe=True,
     maintainer='pm-ilc maintainers',
     maintainer_email='pm-ilc@example.com',
-    description='ROS 2 simulator node of the pneumatic-muscle plant and the plant-side loop it shares with a driver.',
+    description=('ROS 2 simulator node of the pneumatic-muscle plant and the plant-side loop '
+                 'it shares with a driver.'),
     license='Apache-2.0',
     extras_require={'test': ['pytest']},
     entry_points={

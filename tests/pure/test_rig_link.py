@@ -16,7 +16,7 @@ from pm_description.scenario import ScenarioError
 from pm_rig_driver import serial_protocol as proto
 from pm_rig_driver.device import DeviceDisconnected, DeviceError
 from pm_rig_driver.link import LinkSettings, RigLink
-from pm_sim_node.plant_loop import OK, WARN, PlantStart, trial_end
+from pm_sim_node.plant_loop import WARN, PlantStart, trial_end
 
 DT = 1_000_000
 S = 1_000_000_000
@@ -190,8 +190,8 @@ def test_the_counter_wraps_at_2_to_the_32_without_a_gap():
     rig = Rig()
     rig.counter = proto.COUNTER_MODULUS - 2
     rig.start(4)
-    assert [c for c, _ in rig.samples] == [proto.COUNTER_MODULUS - 2,
-                                          proto.COUNTER_MODULUS - 1, 0, 1]
+    wrap = proto.COUNTER_MODULUS
+    assert [c for c, _ in rig.samples] == [wrap - 2, wrap - 1, 0, 1]
     stamps = rig.stamps()
     assert [b - a for a, b in zip(stamps, stamps[1:])] == [DT] * 3
     rig.link.on_command(stamps[3], 340000.0)

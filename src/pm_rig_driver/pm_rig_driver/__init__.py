@@ -1,1 +1,1 @@
-"""Driver of a real pneumatic-muscle rig: serial protocol, device backends, driver node, board emulator."""
+"""Drive a real pneumatic-muscle rig: serial protocol, link, device backends, node, emulator."""

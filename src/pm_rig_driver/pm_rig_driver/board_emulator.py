@@ -1,10 +1,10 @@
-"""``pm_board_emulator``: the rig's microcontroller board on a pseudo-terminal, for tests.
+r"""``pm_board_emulator``: the rig's microcontroller board on a pseudo-terminal, for tests.
 
 It speaks :mod:`.serial_protocol` on the master side of a pty, with the
 scenario's plant (:class:`~pm_description.plant.PlantSimulator`, the same
 plant, valve and sensor noise as ``pm_sim``) behind it, in real time::
 
-    pm_board_emulator --scenario src/pm_description/config/paper_case1.yaml \\
+    pm_board_emulator --scenario src/pm_description/config/paper_case1.yaml \
         --link /tmp/pm_board          # the driver opens serial.port:=/tmp/pm_board
 
 Like the firmware that ``docs/rig.md`` specifies, it
@@ -61,8 +61,10 @@ __all__ = ["BoardEmulator", "main"]
 
 
 class _Pty:
-    """A pty pair; the emulator keeps the slave open (in raw mode) so that the master
-    never sees a hang-up when the driver closes and reopens its side."""
+    """Hold a pty pair, the slave kept open (raw mode).
+
+    So the master never sees a hang-up when the driver closes and reopens its side.
+    """
 
     def __init__(self) -> None:
         self.master, self.slave = os.openpty()

@@ -140,7 +140,7 @@ class SerialDevice:
     # --- internals -------------------------------------------------------------------
 
     def _next_frame(self, timeout: float, hello: bool) -> object | None:
-        """The next valid frame within ``timeout`` s, or None; bad lines are counted."""
+        """Return the next valid frame within ``timeout`` s, or None; count bad lines."""
         port = self._port
         if port is None:
             raise DeviceDisconnected(f"{self.settings.port} is not open")
@@ -178,7 +178,6 @@ class SerialDevice:
             self._next = 0
             self.frame_errors += self._splitter.overlong - before
 
-
     def _read_available(self, fd: int, timeout: float) -> bytes:
         ready, _, _ = select.select([fd], [], [], timeout)
         if not ready:
@@ -198,7 +197,7 @@ class SerialDevice:
 
 
 def make_device(backend: str, settings: DeviceSettings) -> Device:
-    """``'serial'`` or ``'package.module:Class'`` -> a device (not opened yet)."""
+    """Return the device of ``'serial'`` or ``'package.module:Class'`` (not opened yet)."""
     if backend == "serial":
         return SerialDevice(settings)
     module_name, sep, attr = backend.partition(":")

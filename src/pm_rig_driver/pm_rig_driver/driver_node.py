@@ -1,5 +1,4 @@
-"""pm_rig_driver: the real rig's plant node -- the simulator's side of the contract,
-spoken to a microcontroller board through a device backend.
+r"""pm_rig_driver: the real rig's plant node, spoken to a board through a device backend.
 
 It publishes and subscribes exactly what ``pm_sim`` does in realtime mode
 (:mod:`pm_description.interface`: ``joint_states``, ``pressure``,
@@ -18,7 +17,7 @@ published samples never answered, as ``pm_sim`` counts them
 
 Start it alone::
 
-    python -m pm_rig_driver.driver_node --ros-args \\
+    python -m pm_rig_driver.driver_node --ros-args \
         --params-file src/pm_description/config/paper_case1.yaml \\
         --params-file src/pm_sim_node/config/rig_example.yaml -p serial.port:=/dev/ttyACM0
 """

@@ -55,8 +55,8 @@ from .device import Device, DeviceDisconnected, DeviceError
 
 __all__ = ["LinkSettings", "RigLink", "Log", "REANCHOR_TOLERANCE_NS"]
 
-REANCHOR_TOLERANCE_NS = 250_000_000   # a counter this far off the wall clock after a
-                                      # reconnect: the board restarted; re-anchor
+# A counter this far off the wall clock after a reconnect: the board restarted; re-anchor.
+REANCHOR_TOLERANCE_NS = 250_000_000
 _BAD_FRAME_WINDOW_NS = 1_000_000_000
 
 

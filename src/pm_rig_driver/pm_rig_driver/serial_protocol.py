@@ -1,4 +1,4 @@
-"""The rig's serial line protocol: framing, encoding, decoding, checksum.
+r"""The rig's serial line protocol: framing, encoding, decoding, checksum.
 
 Pure Python (no rclpy, no pyserial): the driver (:mod:`.driver_node`), the
 serial backend (:mod:`.device`) and the board emulator (:mod:`.board_emulator`)
@@ -6,16 +6,16 @@ share it, and ``docs/rig.md`` is its specification.
 
 A frame is one ASCII line::
 
-    $<type>,<field>,...*<crc>\\n
+    $<type>,<field>,...*<crc>\n
 
 * ``<type>`` is one letter, fields are comma separated decimal integers (the
-  fault text excepted); ``\\r`` before ``\\n`` is tolerated.
+  fault text excepted); ``\r`` before ``\n`` is tolerated.
 * ``<crc>`` is CRC-16/CCITT-FALSE (poly 0x1021, init 0xFFFF, no reflection,
   no final XOR) of the bytes between ``$`` and ``*``, as four upper-case hex
   digits (``binascii.crc_hqx(body, 0xFFFF)``).
 * A line longer than :data:`MAX_LINE` bytes, without ``$`` ... ``*``, with a
   bad checksum, an unknown type or fields that do not parse is dropped and
-  counted; the next ``\\n`` resynchronises.
+  counted; the next ``\n`` resynchronises.
 
 Integer units (a microcontroller needs no floating point): positions in nm,
 velocities in nm/s, pressures in Pa (absolute), times in ms.
@@ -121,7 +121,7 @@ def crc16(body: bytes) -> int:
 
 
 def frame(body: str | bytes) -> bytes:
-    """``$body*CRC\\n`` for a body such as ``'P,12,338536'``."""
+    r"""Return the frame ``$body*CRC\n`` of a body such as ``'P,12,338536'``."""
     raw = body.encode("ascii") if isinstance(body, str) else bytes(body)
     return b"$%s*%04X\n" % (raw, crc16(raw))
 
@@ -162,7 +162,7 @@ def _ints(fields: list[bytes], n: int, kind: str) -> list[int]:
 
 
 def decode(line: bytes) -> Sample | Hello | Fault | Command | InfoRequest:
-    """One line (with or without its ``\\n``) -> a frame; :class:`FrameError` if invalid."""
+    r"""Decode one line (with or without its ``\n``); raise :class:`FrameError` if invalid."""
     if len(line) > MAX_LINE:
         raise FrameError(f"line of {len(line)} bytes is longer than {MAX_LINE}")
     line = line.rstrip(b"\r\n")
@@ -202,9 +202,9 @@ def decode(line: bytes) -> Sample | Hello | Fault | Command | InfoRequest:
 
 
 class LineSplitter:
-    """Cuts a byte stream into lines; an overlong line is discarded up to its ``\\n``.
+    r"""Cut a byte stream into lines; an overlong line is discarded up to its ``\n``.
 
-    ``feed(data)`` returns the complete lines (with ``\\n``) and counts the
+    ``feed(data)`` returns the complete lines (with ``\n``) and counts the
     overlong ones in ``overlong``.
     """
 
@@ -244,6 +244,6 @@ class LineSplitter:
 
 
 def counter_delta(new: int, old: int) -> int:
-    """``new - old`` for 32-bit wrapping counters, in ``[-2**31, 2**31)``."""
+    """Return ``new - old`` for 32-bit wrapping counters, in ``[-2**31, 2**31)``."""
     d = (new - old) % COUNTER_MODULUS
     return d - COUNTER_MODULUS if d >= COUNTER_MODULUS // 2 else d

@@ -518,8 +518,10 @@ class RealtimeLoop(PlantLoop):
         return self.published_upto(self.k) if self.k >= 0 else 0
 
     def missing_commands(self) -> int:
-        """Return the published samples never answered: before the newest answer, or all
-        of them once the trial ended (frozen then)."""
+        """Return the published samples never answered so far.
+
+        Those before the newest answer; once the trial ended, all of them (frozen then).
+        """
         if self._final_missing is not None:
             return self._final_missing
         _held, latest, answered = self.latest

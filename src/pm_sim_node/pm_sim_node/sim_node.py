@@ -1,4 +1,4 @@
-"""pm_sim: the pneumatic-muscle plant of a scenario as a ROS 2 node.
+r"""pm_sim: the pneumatic-muscle plant of a scenario as a ROS 2 node.
 
 Topics (:mod:`pm_description.interface`): pub ``joint_states`` (sample k, stamp
 ``epoch + k dt``: measured x1 [m], x2 [m/s], plant state plus the scenario's
@@ -28,7 +28,7 @@ newest command).
 
 Start it alone::
 
-    python -m pm_sim_node.sim_node --ros-args \\
+    python -m pm_sim_node.sim_node --ros-args \
         --params-file src/pm_description/config/paper_case1.yaml -p clock_mode:=realtime
 """
 
