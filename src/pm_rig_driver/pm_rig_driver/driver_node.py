@@ -19,7 +19,7 @@ Start it alone::
 
     python -m pm_rig_driver.driver_node --ros-args \
         --params-file src/pm_description/config/paper_case1.yaml \\
-        --params-file src/pm_sim_node/config/rig_example.yaml -p serial.port:=/dev/ttyACM0
+        --params-file src/pm_rig_driver/config/rig_example.yaml -p serial.port:=/dev/ttyACM0
 """
 
 from __future__ import annotations
