@@ -4,6 +4,8 @@ Every test runs ``pm_board_emulator`` (the paper's plant behind a pseudo-termina
 faults injected on its stdin) and ``pm_rig_driver`` as processes; the test side
 is an rclpy node in this process playing the controller (it answers every state
 with a fixed pressure) and watching ``sim_status``.
+The link's decisions are tested without ROS in tests/pure/test_rig_link.py
+(a fake device and clock); these are the wiring tests of the same rows.
 
 * samples come out on the stamp grid (epoch + k dt, consecutive), the board's
   pressure with the same stamps, and the commands reach the board;
@@ -400,7 +402,7 @@ def test_a_trial_through_driver_and_emulator_learns_like_the_simulator(tmp_path)
 
     Compared with the simulator's table for the same scenario from rest: the
     offline run, which the lockstep simulator trial reproduces sample for sample
-    (tests/test_trial.py).  Tolerance: a realtime trial is not reproducible
+    (tests/ros/test_trial.py).  Tolerance: a realtime trial is not reproducible
     sample for sample -- when the controller takes over, which commands are
     late and held one more sample depend on the machine's load (the suite
     shares 2 cores), and the realtime simulator trial differs from the offline
@@ -418,7 +420,7 @@ def test_a_trial_through_driver_and_emulator_learns_like_the_simulator(tmp_path)
     # machine the realtime take-over can touch kb2 in the lead-in (seen: |gamma2| =
     # 1.007 kb2) and late commands can drive u past the valve or x2 past k_s2 for a
     # moment; any latch would end the trial there.  What is compared here is learning.
-    # PM_ILC_RT_PRIORITY (ros_shell.apply_realtime_priority; the emulator reads it too):
+    # PM_ILC_RT_PRIORITY (pm_ros_common.realtime.apply_realtime_priority, in the emulator too):
     # the loop's processes under SCHED_FIFO, as docs/rig.md recommends for a rig's PC.
     # Every process of this trial sleeps between samples (the emulator on its deadline,
     # the driver in select, the nodes in their executors), so none can starve the

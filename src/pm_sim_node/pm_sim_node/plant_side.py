@@ -11,6 +11,7 @@ must do"), so bring-up starts either with the same ``start.*`` and
 
 from __future__ import annotations
 
+import functools
 from array import array
 from typing import Any, Callable
 
@@ -48,7 +49,7 @@ class PlantTopics:
     ``state_cdr.pack(t, (x1, x2))`` and ``pressure_cdr.pack1(t, pa)`` are the
     contract's ``joint_states`` and ``pressure`` bytes, byte for byte, patched in
     place (:mod:`pm_ros_common.cdr`: rclpy's conversion was most of a publish).
-    ``pressure_command`` is taken raw (:meth:`read_command`).
+    ``pressure_command`` is taken raw (``read_command(data)``: its stamp and pressure).
     """
 
     def __init__(self, node: Node, on_command: Callable[[bytes], None],
@@ -62,6 +63,9 @@ class PlantTopics:
         pressure.header.frame_id = PRESSURE_FRAME
         self.pressure_cdr = cdr_template(pressure, (_MARKER,))
         self.command_type = msg_type(PRESSURE_COMMAND)
+        # (stamp_ns, pressure_pa) of a raw pressure_command; a partial: no Python frame more
+        self.read_command: Callable[[bytes], tuple[int, float]] = functools.partial(
+            read_command, command_type=self.command_type)
         self.state_pub = node.create_publisher(js_type, STATE.name, qos_profile(STATE))
         self.pressure_pub = node.create_publisher(msg_type(PRESSURE), PRESSURE.name,
                                                   qos_profile(PRESSURE))
@@ -78,10 +82,6 @@ class PlantTopics:
         return start.gate_open(self.state_pub.get_subscription_count(),
                                self.pressure_pub.get_subscription_count(),
                                self.command_sub.get_publisher_count())
-
-    def read_command(self, data: bytes) -> tuple[int, float]:
-        """Return ``(stamp_ns, pressure_pa)`` of a raw ``pressure_command``."""
-        return read_command(data, self.command_type)
 
 
 def wall_timers(node: Node, try_start: Callable[[], None],
