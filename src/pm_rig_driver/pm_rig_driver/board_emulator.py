@@ -1,10 +1,10 @@
-"""``pm_board_emulator``: the rig's microcontroller board on a pseudo-terminal, for tests.
+r"""``pm_board_emulator``: the rig's microcontroller board on a pseudo-terminal, for tests.
 
 It speaks :mod:`.serial_protocol` on the master side of a pty, with the
 scenario's plant (:class:`~pm_description.plant.PlantSimulator`, the same
 plant, valve and sensor noise as ``pm_sim``) behind it, in real time::
 
-    pm_board_emulator --scenario src/pm_description/config/paper_case1.yaml \\
+    pm_board_emulator --scenario src/pm_description/config/paper_case1.yaml \
         --link /tmp/pm_board          # the driver opens serial.port:=/tmp/pm_board
 
 Like the firmware that ``docs/rig.md`` specifies, it
@@ -53,6 +53,7 @@ from typing import Sequence
 from pm_description.interface import PA_PER_KPA, sample_period_ns
 from pm_description.plant import PlantSimulator
 from pm_description.scenario import ScenarioError, load_scenario, parse_overrides
+from pm_ros_common.realtime import apply_realtime_priority
 
 from . import serial_protocol as proto
 
@@ -60,8 +61,10 @@ __all__ = ["BoardEmulator", "main"]
 
 
 class _Pty:
-    """A pty pair; the emulator keeps the slave open (in raw mode) so that the master
-    never sees a hang-up when the driver closes and reopens its side."""
+    """Hold a pty pair, the slave kept open (raw mode).
+
+    So the master never sees a hang-up when the driver closes and reopens its side.
+    """
 
     def __init__(self) -> None:
         self.master, self.slave = os.openpty()
@@ -298,24 +301,6 @@ class BoardEmulator:
             self.link.unlink()
 
 
-def _realtime_priority() -> str | None:
-    """``$PM_ILC_RT_PRIORITY`` as :func:`pm_ros_common.realtime.apply_realtime_priority`
-    reads it (that module imports rclpy; this one does not)."""
-    text = os.environ.get("PM_ILC_RT_PRIORITY", "").strip()
-    if text in ("", "0"):
-        return None
-    try:
-        priority = int(text)
-        if not 1 <= priority <= 99:
-            raise ValueError
-        os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(priority))
-    except ValueError:
-        return f"PM_ILC_RT_PRIORITY = {text!r} must be an integer in 1..99; normal scheduling"
-    except (OSError, AttributeError) as exc:
-        return f"PM_ILC_RT_PRIORITY={priority}: SCHED_FIFO refused ({exc}); normal scheduling"
-    return f"PM_ILC_RT_PRIORITY={priority}: running under SCHED_FIFO priority {priority}"
-
-
 def main(argv: Sequence[str] | None = None) -> int:
     parser = argparse.ArgumentParser(
         prog="pm_board_emulator",
@@ -343,7 +328,10 @@ def main(argv: Sequence[str] | None = None) -> int:
     def _stop(_signum, _frame):
         board.stop.set()
 
-    note = _realtime_priority()
+    try:
+        note = apply_realtime_priority()
+    except ScenarioError as exc:   # a bad value: say so, run on the normal scheduler
+        note = f"{exc}; normal scheduling"
     if note:
         board.say(note)
 
