@@ -1,8 +1,8 @@
 #!/usr/bin/env python3
 """Every benchmark, one run, into ``docs/performance.md``.
 
-    /work/shared/rosns .venv/bin/python bench/run_all.py --out docs/performance.md \\
-        [--before /tmp/before]   # a tree of the code before the optimisation, side by side
+    scripts/rosns .venv/bin/python bench/run_all.py --out docs/performance.md \\
+        [--before DIR]           # a tree of the code before the optimisation, side by side
         [--profile]              # add the profiles (cProfile offline; py-spy per node)
         [--quick]                # a smoke run: tiny configurations (tests use it)
 
@@ -10,7 +10,9 @@
 tar -x -C DIR``): the same bench scripts run against ``DIR/src`` in a child
 process, so both columns of the before/after table come from this run, on
 this machine, under the same load.  Run it on a quiet machine: the load
-average is recorded with every table.
+average is recorded with every table.  The page quotes the command portably
+(:func:`portable_command`): paths relative to the checkout, ``DIR`` as
+``<earlier checkout>``.
 """
 
 from __future__ import annotations
@@ -26,6 +28,7 @@ import subprocess
 import sys
 import time
 from pathlib import Path
+from typing import Sequence
 
 import common
 from common import ROOT, Section, load_average, machine_info, markdown_table
@@ -34,6 +37,9 @@ import lockstep
 import offline
 import pingpong
 import realtime
+
+#: How the page names the ``--before`` tree: a folder of one machine means nothing elsewhere.
+EARLIER_CHECKOUT = "<earlier checkout>"
 
 GOALS = {
     "lockstep": 3000.0,      # samples/s with recording
@@ -242,6 +248,48 @@ def headline(after: dict[str, list[Section]], before: dict[str, list[Section]]) 
                     "also the loop's nodes under SCHED_FIFO (`PM_ILC_RT_PRIORITY=10`)."])
 
 
+def _portable_path(arg: str) -> str:
+    """Return *arg* relative to the checkout if it is an absolute path inside it."""
+    path = Path(arg)
+    if not path.is_absolute():
+        return arg
+    try:
+        return str(path.resolve().relative_to(ROOT))
+    except ValueError:
+        return arg
+
+
+def before_commit(before: Path) -> str:
+    """Return the commit of the ``--before`` tree: its COMMIT file, its git HEAD, or "unknown"."""
+    if (before / "COMMIT").is_file():
+        return (before / "COMMIT").read_text().strip()
+    head = subprocess.run(["git", "-C", str(before), "rev-parse", "--short", "HEAD"],
+                          capture_output=True, text=True)
+    return head.stdout.strip() if head.returncode == 0 else "unknown"
+
+
+def portable_command(argv: Sequence[str]) -> str:
+    """Return the command line that made the page, as it runs from any checkout's root.
+
+    Absolute paths inside the checkout become relative ones, the ``--before`` tree
+    becomes :data:`EARLIER_CHECKOUT`, and a ``--save-json`` file is left out.
+    """
+    words: list[str] = []
+    args = iter(argv)
+    for arg in args:
+        if arg.startswith("--save-json") or arg.endswith(".json"):
+            continue
+        if arg == "--before":
+            next(args, None)
+            words += ["--before", EARLIER_CHECKOUT]
+        elif arg.startswith("--before="):
+            words += ["--before", EARLIER_CHECKOUT]
+        else:
+            words.append(_portable_path(arg))
+    return "scripts/rosns .venv/bin/python bench/run_all.py " + " ".join(
+        w if " " not in w or w == EARLIER_CHECKOUT else repr(w) for w in words)
+
+
 def write_markdown(path: Path, info: list[tuple[str, str]], head: Section,
                    after: dict[str, list[Section]], before: dict[str, list[Section]],
                    profiles: list[Section], command: str, notes_text: str) -> None:
@@ -301,9 +349,7 @@ def main(argv: list[str] | None = None) -> int:
                        notes_file.read_text() if notes_file.is_file() else "")
         print(head.markdown())
         return 0
-    command = "/work/shared/rosns .venv/bin/python bench/run_all.py " + " ".join(
-        a if " " not in a else repr(a) for a in (argv if argv is not None else sys.argv[1:])
-        if not a.startswith("--save-json") and not a.endswith(".json"))
+    command = portable_command(argv if argv is not None else sys.argv[1:])
     info = machine_info()
     started = time.monotonic()
     steal_start = common.cpu_times()
@@ -313,9 +359,8 @@ def main(argv: list[str] | None = None) -> int:
     after["sweep"] = sweep_section(args.quick, args.out.parent)
     before: dict[str, list[Section]] = {}
     if args.before is not None:
-        commit = (args.before / "COMMIT").read_text().strip() if (
-            args.before / "COMMIT").is_file() else str(args.before)
-        info.append(("before tree", f"{args.before} (commit {commit})"))
+        commit = before_commit(args.before)
+        info.append(("before tree", f"{EARLIER_CHECKOUT} (commit {commit})"))
         before_parts = ["offline"] + ([] if args.skip_ros else ["lockstep_events"])
         before = run_before(args.before, before_parts, args.quick)
     profiles: list[Section] = []

@@ -15,8 +15,9 @@ of every finished iteration) and ``logs/`` (each node's output).
 
 The nodes run on the sample stamps, not on ROS time, so none of them needs
 ``use_sim_time``; in lockstep the simulator still publishes ``/clock`` for
-tools that do.  Run it inside ``../shared/rosns`` on a shared machine so that
-DDS stays on loopback.
+tools that do.  DDS discovery stays on this machine by default: when
+``ROS_AUTOMATIC_DISCOVERY_RANGE`` is unset, the trial runs with ``LOCALHOST``
+(:func:`trial_environment`); ``scripts/rosns`` also keeps its traffic off the network.
 """
 
 from __future__ import annotations
@@ -30,7 +31,7 @@ import time
 from dataclasses import dataclass, field
 from datetime import datetime
 from pathlib import Path
-from typing import Any, Sequence
+from typing import Any, Mapping, Sequence
 
 
 from pm_description.scenario import PAPER_CASES, Scenario, ScenarioError, load_scenario, \
@@ -40,7 +41,12 @@ from pm_description.trajectory import TrajectoryError
 from pm_ilc_controller.law import check_preconditions
 from pm_ilc_controller.metrics import COLUMNS, Limits, format_table, write_csv
 
-__all__ = ["main", "TrialProcesses", "NodeProcess", "node_command"]
+__all__ = ["main", "TrialProcesses", "NodeProcess", "node_command", "trial_environment",
+           "discovery_report"]
+
+#: The variable with which ROS 2 (Jazzy) bounds automatic discovery, and bring-up's default.
+DISCOVERY_RANGE = "ROS_AUTOMATIC_DISCOVERY_RANGE"
+DEFAULT_DISCOVERY_RANGE = "LOCALHOST"
 
 NODE_MODULES = {
     "pm_recorder": "pm_bag.recorder_node",
@@ -56,6 +62,32 @@ _PLANT_NODES = ("pm_sim", "pm_rig_driver", "pm_board_emulator")
 #: only interrupt a deterministic trial; a dead peer is still noticed within 1 s.
 LOCKSTEP_SAFETY = {"pm_ilc_controller": {"watchdog.timeout": 1.0},
                    "pm_reference": {"liveliness.lease": 1.0}}
+
+
+def trial_environment(environ: Mapping[str, str]) -> dict[str, str]:
+    """Return the environment of a trial's processes: *environ* with local-only discovery.
+
+    Where :data:`DISCOVERY_RANGE` is unset (or empty, which ROS 2 reads as unset) it
+    becomes :data:`DEFAULT_DISCOVERY_RANGE`, so a trial on a fresh machine never meets
+    the nodes of another host; a value the user set (``SUBNET``, or ``LOCALHOST`` with
+    ``ROS_STATIC_PEERS`` for two hosts, docs/rig.md) is kept.  *environ* is not changed.
+    """
+    env = dict(environ)
+    if not env.get(DISCOVERY_RANGE):
+        env[DISCOVERY_RANGE] = DEFAULT_DISCOVERY_RANGE
+    return env
+
+
+def discovery_report(environ: Mapping[str, str], env: Mapping[str, str]) -> str:
+    """Return the line that says which discovery range the trial in *env* uses, and why."""
+    chosen = env[DISCOVERY_RANGE]
+    if environ.get(DISCOVERY_RANGE):
+        origin = f"{DISCOVERY_RANGE} as set"
+    else:
+        origin = f"the default ({DISCOVERY_RANGE} was unset; export it to change)"
+    peers = env.get("ROS_STATIC_PEERS")
+    return (f"[pm_bringup] DDS discovery range: {chosen}, {origin}"
+            + (f"; static peers {peers}" if peers else ""))
 
 
 def node_command(node: str, params_file: Path, overrides: dict[str, Any]) -> list[str]:
@@ -309,8 +341,11 @@ def run_trial(scenario: Scenario, scenario_path: Path, iterations: int, clock_mo
         "trial.iterations": iterations,
         **extra.get("pm_sim" if plant == "sim" else "pm_rig_driver", {})}, clock_mode, rig or {})
     processes = TrialProcesses(nodes)
+    env = trial_environment(os.environ)
+    print(discovery_report(os.environ, env), file=log)
+    # This process's own listener must discover the nodes under the same range.
+    os.environ[DISCOVERY_RANGE] = env[DISCOVERY_RANGE]
     listener = _SummaryListener()
-    env = dict(os.environ)
     started = time.monotonic()
     interrupted = False
     failed: NodeProcess | None = None
