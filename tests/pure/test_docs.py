@@ -1,8 +1,15 @@
-"""The figures and tables committed under docs/ come from the commands that made them."""
+"""The docs are true: tables recomputed, cited tests existing, links resolving, nothing private.
+
+The figures and tables committed under docs/ come from the commands that made them; the
+README stays short, quotes the test command CI runs, and no page needs a folder of one
+machine (the team's ``../shared``, an absolute ``/work/`` path).
+"""
 
 from __future__ import annotations
 
+import ast
 import csv
+import re
 from pathlib import Path
 
 import numpy as np
@@ -32,14 +39,22 @@ def test_docs_offline_tables_are_what_pm_ilc_offline_computes_now(case):
         np.testing.assert_allclose(float(stored["max_u_kPa"]), now["max_u"], rtol=1e-12)
 
 
-def test_every_test_the_readme_fault_table_names_exists():
-    """README "Faults and safety": each row cites a test; a renamed or deleted test fails here."""
-    import ast
-    import re
+def _fault_table() -> list[str]:
+    """Return the rows (header first) of the table in docs/faults.md whose first column is "fault"."""
+    lines = (ROOT / "docs" / "faults.md").read_text().splitlines()
+    start = next(i for i, line in enumerate(lines) if line.startswith("| fault |"))
+    rows = []
+    for line in lines[start:]:
+        if not line.startswith("| "):
+            break
+        if "---" not in line:
+            rows.append(line)
+    return rows
 
-    readme = (ROOT / "README.md").read_text()
-    table = readme.split("## Faults and safety", 1)[1].split("\n## ", 1)[0]
-    rows = [line for line in table.splitlines() if line.startswith("| ") and "---" not in line]
+
+def test_every_test_the_fault_table_names_exists():
+    """docs/faults.md: each row cites a test; a renamed or deleted test fails here."""
+    rows = _fault_table()
     assert len(rows) > 10
     defined: dict[str, set[str]] = {}
     for path in (ROOT / "tests").rglob("test_*.py"):
@@ -48,9 +63,133 @@ def test_every_test_the_readme_fault_table_names_exists():
     cited = 0
     for row in rows[1:]:
         for file, name in re.findall(r"(test_\w+\.py)::(test_\w+)", row):
-            assert name in defined[file], f"README cites {file}::{name}, which does not exist"
+            assert name in defined[file], f"docs/faults.md cites {file}::{name}, which does not exist"
             cited += 1
         for name in re.findall(r"`(test_\w+)`", row):   # a bare name: any test file
             assert any(name in names for names in defined.values()), name
             cited += 1
     assert cited >= len(rows) - 1
+
+
+def test_the_fault_table_cites_test_files_where_they_are():
+    """A citation with a path (tests/ros/test_x.py::...) names the file's real folder."""
+    for row in _fault_table()[1:]:
+        for path in re.findall(r"`(tests/[\w/]+\.py)(?:::\w+)?`", row):
+            assert (ROOT / path).is_file(), f"docs/faults.md cites {path}, which does not exist"
+
+
+README_MAX_LINES = 200
+
+
+def test_the_readme_is_short():
+    """A newcomer reads README.md in five minutes; the rest is in docs/."""
+    lines = (ROOT / "README.md").read_text().splitlines()
+    assert len(lines) <= README_MAX_LINES, f"README.md has {len(lines)} lines"
+
+
+def _markdown_files() -> list[Path]:
+    """Return every markdown file users read: README.md, docs/, bags/, bench/."""
+    files = [ROOT / "README.md"]
+    for folder in ("docs", "bags", "bench"):
+        files += sorted((ROOT / folder).rglob("*.md"))
+    return files
+
+
+#: A folder of one machine: the team's private ../shared, or an absolute /work/ path.
+PRIVATE_PATH = re.compile(r"\.\./shared\b|(?<![\w.~-])/work/")
+
+
+def test_no_page_refers_to_a_folder_of_one_machine():
+    """Nothing users run or read may need ../shared or a /work/ path of this machine."""
+    assert len(_markdown_files()) >= 10
+    found = [f"{path.relative_to(ROOT)}:{number}: {line.strip()}"
+             for path in _markdown_files()
+             for number, line in enumerate(path.read_text().splitlines(), 1)
+             if PRIVATE_PATH.search(line)]
+    assert not found, "\n".join(found)
+
+
+def test_the_private_path_pattern_catches_what_it_must():
+    for line in ("run ../shared/rosns CMD", "`/work/shared/rosns`", "see (/work/main/x)",
+                 "cd /work/wt-docs"):
+        assert PRIVATE_PATH.search(line), line
+    for line in ("scripts/rosns CMD", "src/pm_x/work/y.py", "../docs/analysis.md"):
+        assert not PRIVATE_PATH.search(line), line
+
+
+#: [text](target) and ![alt](target), not inside inline code.
+LINK = re.compile(r"!?\[[^\]]*\]\(([^)\s]+)(?:\s+\"[^\"]*\")?\)")
+
+
+def _without_fences(text: str) -> str:
+    """Return *text* without its fenced code blocks."""
+    return re.sub(r"^```.*?^```", "", text, flags=re.S | re.M)
+
+
+def _without_code(text: str) -> str:
+    """Return *text* with fenced blocks and inline code blanked (links there are no links)."""
+    return re.sub(r"`[^`\n]*`", "``", _without_fences(text))
+
+
+def _heading_anchors(path: Path) -> set[str]:
+    """Return the anchors GitHub makes of the headings of *path* (outside code blocks)."""
+    anchors = set()
+    for line in _without_fences(path.read_text()).splitlines():
+        match = re.match(r"#{1,6}\s+(.*)", line)
+        if match:
+            title = match.group(1).strip().lower().replace("`", "")
+            anchors.add(re.sub(r"\s", "-", re.sub(r"[^\w\- ]", "", title)))
+    return anchors
+
+
+def test_the_anchor_rule_is_github_s(tmp_path: Path):
+    page = tmp_path / "page.md"
+    page.write_text("# Top\n## A trial's folder\n### Watching: `ros2 topic echo`\n"
+                    "```bash\n# a comment, no heading\n```\n")
+    assert _heading_anchors(page) == {"top", "a-trials-folder", "watching-ros2-topic-echo"}
+
+
+def test_every_relative_link_in_the_readme_and_docs_points_to_a_file_that_exists():
+    """Relative links (pages, figures, source files) and their #anchors resolve in the tree."""
+    pages = [ROOT / "README.md", *sorted((ROOT / "docs").rglob("*.md"))]
+    checked, broken = 0, []
+    for page in pages:
+        for target in LINK.findall(_without_code(page.read_text())):
+            if re.match(r"[a-z][a-z0-9+.-]*:", target):   # http:, https:, mailto:
+                continue
+            file_part, _, anchor = target.partition("#")
+            path = (page.parent / file_part).resolve() if file_part else page
+            checked += 1
+            if not path.exists():
+                broken.append(f"{page.relative_to(ROOT)}: {target} (no such file)")
+            elif anchor and path.suffix == ".md" and anchor not in _heading_anchors(path):
+                broken.append(f"{page.relative_to(ROOT)}: {target} (no such heading)")
+            elif ROOT not in path.parents and path != ROOT:
+                broken.append(f"{page.relative_to(ROOT)}: {target} (outside the repository)")
+    assert checked > 30
+    assert not broken, "\n".join(broken)
+
+
+def test_the_readme_links_every_docs_page():
+    readme = (ROOT / "README.md").read_text()
+    for page in sorted((ROOT / "docs").glob("*.md")):
+        assert f"(docs/{page.name})" in readme, f"README.md does not link docs/{page.name}"
+
+
+README_TEST_COMMAND = "scripts/setup.sh && .venv/bin/python -m pytest tests"
+
+
+def test_the_readme_test_command_is_the_one_ci_runs():
+    """The README's quick start shows the command `.ci/run` runs: set-up, then pytest."""
+    readme = (ROOT / "README.md").read_text()
+    blocks = re.findall(r"^```bash\n(.*?)^```", readme, flags=re.S | re.M)
+    commands = [line.strip() for block in blocks for line in block.splitlines()]
+    assert README_TEST_COMMAND in commands
+    setup, test = README_TEST_COMMAND.split(" && ")
+    ci = [line.strip() for line in (ROOT / ".ci" / "run").read_text().splitlines()
+          if line.strip() and not line.strip().startswith("#")]
+    assert setup in ci, f".ci/run does not run {setup}"
+    runs = re.findall(r"(\S*python -m pytest[^|&;\n]*)", "\n".join(ci))
+    assert runs, ".ci/run runs no pytest"
+    assert all(run.strip() == test for run in runs), runs
+    assert f"#   {README_TEST_COMMAND}" in (ROOT / ".ci" / "run").read_text()
