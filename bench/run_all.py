@@ -1,7 +1,7 @@
 #!/usr/bin/env python3
-"""Every benchmark, one run, into ``docs/performance.md``.
+r"""Every benchmark, one run, into ``docs/performance.md``.
 
-    scripts/rosns .venv/bin/python bench/run_all.py --out docs/performance.md \\
+    scripts/rosns .venv/bin/python bench/run_all.py --out docs/performance.md \
         [--before DIR]           # a tree of the code before the optimisation, side by side
         [--profile]              # add the profiles (cProfile offline; py-spy per node)
         [--quick]                # a smoke run: tiny configurations (tests use it)

@@ -40,7 +40,7 @@ def test_docs_offline_tables_are_what_pm_ilc_offline_computes_now(case):
 
 
 def _fault_table() -> list[str]:
-    """Return the rows (header first) of the table in docs/faults.md whose first column is "fault"."""
+    """Return the rows, header first, of the docs/faults.md table headed "| fault |"."""
     lines = (ROOT / "docs" / "faults.md").read_text().splitlines()
     start = next(i for i, line in enumerate(lines) if line.startswith("| fault |"))
     rows = []
@@ -63,7 +63,7 @@ def test_every_test_the_fault_table_names_exists():
     cited = 0
     for row in rows[1:]:
         for file, name in re.findall(r"(test_\w+\.py)::(test_\w+)", row):
-            assert name in defined[file], f"docs/faults.md cites {file}::{name}, which does not exist"
+            assert name in defined[file], f"docs/faults.md cites {file}::{name}: no such test"
             cited += 1
         for name in re.findall(r"`(test_\w+)`", row):   # a bare name: any test file
             assert any(name in names for names in defined.values()), name
@@ -193,3 +193,22 @@ def test_the_readme_test_command_is_the_one_ci_runs():
     assert runs, ".ci/run runs no pytest"
     assert all(run.strip() == test for run in runs), runs
     assert f"#   {README_TEST_COMMAND}" in (ROOT / ".ci" / "run").read_text()
+
+
+def test_the_performance_page_quotes_the_portable_command_run_all_prints():
+    """bench/run_all.py writes relative paths and <earlier checkout>, and so does the page."""
+    import subprocess
+    import sys
+
+    argv = ["--out", str(ROOT / "docs" / "performance.md"), "--before", "/tmp/h6/base",
+            "--profile", "--save-json", "/tmp/run.json"]
+    probe = subprocess.run([sys.executable, "-c", "import sys, run_all; "
+                            "print(run_all.portable_command(sys.argv[1:]))", *argv],
+                           cwd=ROOT / "bench", capture_output=True, text=True, timeout=120)
+    assert probe.returncode == 0, probe.stderr
+    command = probe.stdout.strip()
+    assert command == ("scripts/rosns .venv/bin/python bench/run_all.py --out docs/performance.md"
+                       " --before <earlier checkout> --profile")
+    page = (ROOT / "docs" / "performance.md").read_text().splitlines()
+    assert f"    {command}" in page
+    assert any("before tree" in line and "<earlier checkout>" in line for line in page)
