@@ -212,3 +212,17 @@ def test_the_performance_page_quotes_the_portable_command_run_all_prints():
     page = (ROOT / "docs" / "performance.md").read_text().splitlines()
     assert f"    {command}" in page
     assert any("before tree" in line and "<earlier checkout>" in line for line in page)
+
+
+def test_commands_in_the_readme_and_docs_run_from_a_checkout():
+    """A command starts the venv's programs (.venv/bin/...), never whatever is on PATH."""
+    bare = re.compile(r"^(?:[A-Z_]+=\S+\s+)*(?:pm_\w+|python3?)\b")
+    found = []
+    for page in [ROOT / "README.md", *sorted((ROOT / "docs").rglob("*.md"))]:
+        blocks = re.findall(r"^```(?:bash|sh)\n(.*?)^```", page.read_text(), flags=re.S | re.M)
+        for line in (line.strip() for block in blocks for line in block.splitlines()):
+            if bare.match(line):
+                found.append(f"{page.relative_to(ROOT)}: {line}")
+    assert not found, "\n".join(found)
+    assert bare.match("PM_ILC_RT_PRIORITY=10 pm_bringup") and bare.match("python -m pm_bag")
+    assert not bare.match(".venv/bin/pm_bringup") and not bare.match("scripts/rosns .venv/bin/x")
