@@ -9,7 +9,7 @@ ROS benchmarks start the node processes themselves (the bring-up's
 :class:`~pm_bringup.bringup.NodeProcess` and
 :func:`~pm_bringup.bringup.node_command`), so that each node's PID is
 known and its CPU time can be read from ``/proc/<pid>/stat``.  Run them inside
-``../shared/rosns`` on a shared machine (a loopback-only network namespace).
+``scripts/rosns`` on a shared machine (a loopback-only network namespace).
 """
 
 from __future__ import annotations

@@ -1,7 +1,7 @@
 #!/usr/bin/env python3
 """Lockstep ROS throughput: samples per second end to end, with and without recording.
 
-    /work/shared/rosns .venv/bin/python bench/lockstep.py [--iterations 20] [--quick]
+    scripts/rosns .venv/bin/python bench/lockstep.py [--iterations 20] [--quick]
 
 Each configuration is a full trial of paper_case1 with every node its own
 process (recorder, controller, reference, simulator, as ``pm_bringup``

@@ -1,7 +1,7 @@
 #!/usr/bin/env python3
 """The floor under the lockstep loop: a bare rclpy ping-pong between two processes.
 
-    /work/shared/rosns .venv/bin/python bench/pingpong.py [--count 5000] [--quick]
+    scripts/rosns .venv/bin/python bench/pingpong.py [--count 5000] [--quick]
 
 Process A publishes a ``sensor_msgs/JointState`` (one joint, as ``joint_states``),
 process B answers each with a ``sensor_msgs/FluidPressure`` (as

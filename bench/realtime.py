@@ -1,7 +1,7 @@
 #!/usr/bin/env python3
 """Realtime at 1 kHz: state-to-command latency, tick jitter, late commands, CPU per node.
 
-    /work/shared/rosns .venv/bin/python bench/realtime.py [--duration 60] [--quick]
+    scripts/rosns .venv/bin/python bench/realtime.py [--duration 60] [--quick]
 
 Four trials of paper_case1 with the simulator on the wall clock (``clock_mode
 realtime``, started from rest with the 1 s lead-in, as ``pm_bringup --clock-mode

@@ -14,7 +14,7 @@ def test_docs_interface_page_is_the_generated_contract():
     page = (ROOT / "docs" / "interface.md").read_text()
     assert page == api.markdown(), (
         "docs/interface.md is stale: regenerate it with "
-        "`python -m pm_description.interface > docs/interface.md`")
+        "`.venv/bin/python -m pm_description.interface > docs/interface.md`")
 
 
 def test_every_topic_is_relative_except_clock_and_uses_common_interfaces():

@@ -1,7 +1,7 @@
 """The BLF-ILC law (4)-(6), sigma, sigma' and the tangent BLF (8).
 
 Every expected value is written here from the paper as corrected by
-READING_NOTES (items 1, 2, 3, 7, 8), independently of law.py.
+docs/paper_decisions.md (decisions 1, 2, 3, 8, 9), independently of law.py.
 """
 
 from __future__ import annotations
@@ -56,7 +56,7 @@ def sgn(v):
 
 def hand_law(s: ControllerSettings, x1, x2, x1r, x2r, x2r_dot, u_prev, th_prev,
              switch=None, literal=False):
-    """(4)-(6) written from the paper + READING_NOTES item 2, 3 (no clamping: inside)."""
+    """(4)-(6) written from the paper + docs/paper_decisions.md, decisions 2 and 3 (no clamping: inside)."""
     e1, e2 = x1 - x1r, x2 - x2r
     c1 = math.cos(PI * e1 ** 2 / (2 * s.kb1 ** 2)) ** 2
     sigma = x2r - c1 * s.k1 * e1
@@ -99,7 +99,7 @@ def copy_sample(out: LawSample) -> dict:
             for k, v in out.as_dict().items()}
 
 
-# -- sigma and sigma' (READING_NOTES item 1) ------------------------------------------
+# -- sigma and sigma' (docs/paper_decisions.md, decision 1) ------------------------------------------
 
 def _smooth_path(t, kb1):
     """Return a smooth error path staying inside |e1| < 0.8 kb1, and a reference."""
@@ -147,7 +147,7 @@ def test_law_sigma_dot_is_central_difference_of_law_sigma(use_step):
 
 
 def test_paper_equation_7_is_not_the_derivative():
-    """READING_NOTES item 1: (7) as printed is not d sigma/dt.
+    """docs/paper_decisions.md, decision 1: (7) as printed is not d sigma/dt.
 
     It misses pi and has sin(phi) for sin(2 phi); it disagrees with the finite
     difference far beyond the FD tolerance.
@@ -235,7 +235,7 @@ def test_robust_part_matches_hand_computation():
     u_prev, th_prev = 12.0, (-4.0, -0.5)
     state = _sample_state(s)
     exp = hand_law(s, *state, u_prev, th_prev)
-    # the sample exercises every absolute value of READING_NOTES item 2
+    # the sample exercises every absolute value of docs/paper_decisions.md, decision 2
     assert exp["gamma2"] < 0 < exp["e1"]                       # e1 gamma2 < 0
     assert SAMPLE["x2r_dot"] - exp["sigma_dot"] < 0            # x2r' - sigma' < 0
     assert exp["e2"] < 0                                       # |theta|^T Df != |theta^T Df|
@@ -315,7 +315,7 @@ def test_zero_initial_buffers_give_pure_feedback_first_iteration():
     assert o.u_ilc == pytest.approx(-s.p * 0.002 / c2, rel=1e-9)
 
 
-# -- boundary layer (READING_NOTES item 8) -----------------------------------------------
+# -- boundary layer (docs/paper_decisions.md, decision 9) -----------------------------------------------
 
 def test_boundary_layer_is_continuous_and_sign_jumps():
     s_sign = replace(CASE1, beta=0.1)
@@ -350,7 +350,7 @@ def test_boundary_layer_saturation_value():
         assert out.u_r == pytest.approx(exp["u_r"], rel=1e-12)
 
 
-# -- barrier handling (READING_NOTES item 7) --------------------------------------------
+# -- barrier handling (docs/paper_decisions.md, decision 8) --------------------------------------------
 
 def _all_finite(out):
     return all(np.all(np.isfinite(np.asarray(v, dtype=float))) for v in out.as_dict().values())

@@ -18,7 +18,7 @@ from pm_description.plant import (STANDARD_GRAVITY, BenchmarkParameters, Benchma
                                   PlantSimulator)
 
 P0_KPA = 338.536
-SWITCH_U = 330.0 - 338.536  # u = P - P0 at P = 330 kPa (READING_NOTES item 4)
+SWITCH_U = 330.0 - 338.536  # u = P - P0 at P = 330 kPa (docs/paper_decisions.md, decision 5)
 
 
 # -- Fig. 2: B(t), K(t) ------------------------------------------------------
@@ -117,7 +117,7 @@ def test_k_branch_switch_through_the_simulator():
         assert sim.x2 == pytest.approx(0.01 * (-k_expected * dt) * (1.0 - z / 6.0), rel=1e-13)
 
 
-# -- inflation / deflation rule (READING_NOTES item 5) -------------------------
+# -- inflation / deflation rule (docs/paper_decisions.md, decision 6) -------------------------
 
 def _rk4_decay_factor(z):
     """RK4 stability polynomial R(z) = 1 + z + z^2/2 + z^3/6 + z^4/24."""

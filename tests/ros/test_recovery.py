@@ -1,6 +1,6 @@
 """Crashes, dead peers, clean stops and a long trial, with real node processes.
 
-README "Faults", rows 6-10.
+docs/faults.md, rows 6-10.
 
 * dead peers: pm_reference or pm_sim killed (SIGKILL) mid-trial is noticed within the
   controller's deadline and the controller commands the safe pressure;

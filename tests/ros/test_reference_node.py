@@ -2,7 +2,7 @@
 
 The test side publishes ``joint_states`` (playing the plant) and reads what the
 node publishes.  Run inside a loopback-only network namespace:
-``/work/shared/rosns .venv/bin/python -m pytest tests/test_reference_node.py``.
+``scripts/rosns .venv/bin/python -m pytest tests/ros/test_reference_node.py``.
 """
 
 from __future__ import annotations

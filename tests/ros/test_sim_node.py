@@ -2,7 +2,7 @@
 
 The test side is an rclpy node in this process playing the controller (and,
 for the trial end, the reference node).  Run inside a loopback-only network
-namespace: ``/work/shared/rosns .venv/bin/python -m pytest tests/ros/test_sim_node.py``.
+namespace: ``scripts/rosns .venv/bin/python -m pytest tests/ros/test_sim_node.py``.
 The loop's decisions themselves (stale, late, missing, stalls, statistics) are
 tested without ROS in tests/pure/test_plant_loop.py; these are the wiring tests.
 """

@@ -4,7 +4,7 @@ The other namespace runs controller + reference + recorder; the two are joined b
 veth pair, with discovery limited to that link.
 
 The namespaces are children of the test's own (CI runs the suite inside
-``unshare -n``; ``../shared/rosns`` too): each "host" is a holder process made
+``unshare -n``; ``scripts/rosns`` too): each "host" is a holder process made
 by ``unshare -n``, the veth pair is created here and one end moved into each,
 and the nodes are started in them with ``nsenter --net``.  When the holders
 exit the namespaces and the veth pair vanish (torn down by PID in a finally).

@@ -6,7 +6,7 @@
     pm_ilc_ctl reset                  # reset_fault: clear a latched fault
     pm_ilc_ctl set gains.k2=60.0      # change gains/bounds; applied at the next iteration
 
-Run it in the same ROS graph as the controller (inside ``../shared/rosns`` with
+Run it in the same ROS graph as the controller (inside ``scripts/rosns`` with
 the nodes, or with the same ``ROS_DOMAIN_ID`` on a rig).  Exit code 0 when the
 controller answered and agreed, 1 when it refused (the reason is printed), 2 on
 bad arguments or when no controller answered within ``--timeout``.

@@ -57,7 +57,7 @@ pm_sim:
 pm_ilc_controller:
   ros__parameters:
     controller:
-      law: blf_ilc             # the paper's BLF-ILC; p_ilc | pd: the baselines (README "Baselines and comparison")
+      law: blf_ilc             # the paper's BLF-ILC; p_ilc | pd: the baselines (docs/baselines.md)
     gains:
       p: 100.0
       q: 100.0
@@ -67,7 +67,7 @@ pm_ilc_controller:
       kb1: 0.0048
       kb2: 0.006
     robust:
-      # Not given in the paper; derived from the model (README "Bounds the paper leaves open"):
+      # Not given in the paper; derived from the model (docs/paper_decisions.md, decision 4):
       g_min: 0.0498            # <= c - |a| ks2 - |b| ks1 = 0.0498725
       alpha: 0.0061            # >= sqrt(a^2 + b^2) = 0.0060002
       beta: 0.0                # no friction

@@ -10,13 +10,13 @@ Two plants, both selectable in a scenario:
   coefficients (pressures in Pa), reported in the normalized coordinates
   ``x = x_s - x0``, ``u = P - P0`` so that the same controller drives it.
 
-Units (the one place that states them; see also README "Units"): SI
+Units (the one place that states them; see also docs/running.md "Units"): SI
 throughout -- metres, seconds, newtons, pascals -- except the control input
 ``u = P - P0`` of the benchmark, which the paper fixes in **kPa** (Section V:
 P0 = 338.536 kPa, the K branch switches at P = 330 kPa).  The ROS interface
 carries absolute pressure in Pa; only the pure core speaks kPa.
 
-Decisions on what the paper leaves open (READING_NOTES items 4 and 5):
+Decisions on what the paper leaves open (docs/paper_decisions.md, decisions 5 and 6):
 
 * Inflation versus deflation is decided by the sign of dP/dt.  Under a
   zero-order-hold command dP/dt is an impulse at each sample, so the branch

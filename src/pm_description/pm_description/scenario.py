@@ -99,7 +99,7 @@ class ControllerSettings:
     """Gains and bounds of the BLF-ILC law (4)-(6), Section V defaults.
 
     ``g_min``, ``alpha``, ``beta``, ``u_ilc_bound`` and ``theta_bound`` are not
-    given numerically in the paper (READING_NOTES item 3); the shipped values
+    given numerically in the paper (docs/paper_decisions.md, decision 4); the shipped values
     are derived from the benchmark model, see ``README.md`` ("Bounds the paper
     leaves open") and :func:`pm_ilc_controller.preconditions.suggest_bounds`.
 
@@ -152,7 +152,7 @@ CONTROLLER_PARAMETERS: tuple[tuple[str, str, str, str], ...] = (
      "width delta of sat(gamma2/delta) when robust.switching = boundary_layer"),
     ("barrier.clamp_ratio", "barrier_clamp_ratio", "",
      "|e1|/kb1 and |gamma2|/kb2 are clamped to this ratio inside the barrier terms "
-     "so a sample at or past a barrier never divides by ~0 (READING_NOTES item 7)"),
+     "so a sample at or past a barrier never divides by ~0 (docs/paper_decisions.md, decision 8)"),
     ("controller.law", "law", "",
      "control law: blf_ilc (the paper's BLF-ILC (4)-(6), default), p_ilc (baseline: P-type "
      "Arimoto ILC, no feedback) or pd (baseline: fixed-gain PD feedback, no learning)"),

@@ -4,7 +4,7 @@ A :class:`PeriodicReference` is one period of ``(x1r, x2r, x2r_dot)`` sampled at
 ``t_k = k dt``, ``k = 0 .. N-1``, together with the value at ``t = T`` used to
 check Property 1 (spatially closed: ``x_r(0) = x_r(T)``).
 
-The lead-in (READING_NOTES item 6): the barrier of (8) needs
+The lead-in (docs/paper_decisions.md, decision 7): the barrier of (8) needs
 ``|e1(0)| < kb1`` and ``|gamma2(0)| < kb2`` at the first learning sample, and a
 muscle at rest at ``x = 0`` violates that against ``0.015 sin(2 pi t)``
 (``x2r(0) = 0.03 pi``).  :func:`plan_lead_in` plans a path that starts at the
@@ -256,7 +256,7 @@ def plan_lead_in(reference: PeriodicReference, position: float, velocity: float,
         raise TrajectoryError(
             f"the state ({position:g} m, {velocity:g} m/s) is off the reference orbit "
             f"({start[0]:g} m, {start[1]:g} m/s) and alignment.lead_in_duration = {duration!r} s: "
-            "a lead-in longer than 0 s is needed (READING_NOTES item 6)")
+            "a lead-in longer than 0 s is needed (docs/paper_decisions.md, decision 7)")
     speed = np.abs(reference.x2)
     slowest = np.flatnonzero(speed <= speed.min() + 1e-12 * max(1.0, float(speed.max())))
     entry = int(slowest[np.argmin(np.abs(reference.x1[slowest] - position))])

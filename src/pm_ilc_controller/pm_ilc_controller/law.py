@@ -6,14 +6,14 @@ Notation follows the paper; equation numbers are the paper's.
 * stabilizing function ``sigma = x1r' - cos^2(pi e1^2 / (2 kb1^2)) k1 e1``
   (Section II-B; ``x1r' = x2r``) and fictitious error ``gamma2 = x2 - sigma``;
 * ``sigma'`` derived here, **not** the paper's (7), which is not the derivative
-  of that sigma (READING_NOTES item 1).  With ``phi1 = pi e1^2 / (2 kb1^2)``::
+  of that sigma (docs/paper_decisions.md, decision 1).  With ``phi1 = pi e1^2 / (2 kb1^2)``::
 
       sigma' = x2r' - k1 e2 [cos^2(phi1) - pi (e1^2 / kb1^2) sin(2 phi1)]
 
   (``d/dt cos^2(phi1) = -sin(2 phi1) phi1'``, ``phi1' = pi e1 e2 / kb1^2``);
   pinned by a finite-difference test;
 * control (4) ``u = u_ilc + u_r`` with the robust part, read as the proof (13)
-  uses it (READING_NOTES item 2)::
+  uses it (docs/paper_decisions.md, decision 2)::
 
       u_r = -[ s (alpha |u_ilc| ||e|| + beta ||e|| + |theta_hat^T Delta f|
                   + |x2r' - sigma'| + |e1| cos^2(phi2) / cos^2(phi1))
@@ -21,9 +21,9 @@ Notation follows the paper; equation numbers are the paper's.
 
   where ``phi2 = pi gamma2^2 / (2 kb2^2)``, ``Delta f = f - f_r = (e1, e2)``
   and ``s = sgn(gamma2)`` (the paper's exact signum) or, optionally,
-  ``sat(gamma2 / delta)`` (a boundary layer, READING_NOTES item 8);
+  ``sat(gamma2 / delta)`` (a boundary layer, docs/paper_decisions.md, decision 9);
 * learning laws (5), (6) with the element-wise projection
-  ``proj(v) = clip(v, -v_bar, v_bar)`` (READING_NOTES item 3)::
+  ``proj(v) = clip(v, -v_bar, v_bar)`` (docs/paper_decisions.md, decision 3)::
 
       u_ilc_i(t)     = proj(u_ilc_{i-1}(t)) - p gamma2 / cos^2(phi2)
       theta_hat_i(t) = proj(theta_hat_{i-1}(t)) + q gamma2 Delta f / cos^2(phi2)
@@ -33,7 +33,7 @@ Notation follows the paper; equation numbers are the paper's.
 * tangent BLF (8) ``V = kb^2/pi tan(pi gamma^2 / (2 kb^2))``: :func:`tangent_blf`.
 
 Sampled at 1 kHz a sample can land on or past a barrier, where ``cos^2`` is 0
-and then grows again (READING_NOTES item 7).  Inside the barrier terms the
+and then grows again (docs/paper_decisions.md, decision 8).  Inside the barrier terms the
 ratios ``|e1|/kb1`` and ``|gamma2|/kb2`` are clamped to
 ``barrier_clamp_ratio`` (0.97 by default): every ``1/cos^2`` stays finite and
 every term keeps the sign it has inside the barrier.  The sample is reported
@@ -471,7 +471,7 @@ class BlfIlcLaw(IterativeLaw):
         ``u_ilc_{i-1} = 0`` and ``theta_hat_{i-1} = 0``, exactly as iteration 1
         starts, so ``u = -p gamma2 / cos^2(phi2) + u_r``; the learning buffers
         are untouched.  Used to track the lead-in onto the orbit before
-        learning starts (READING_NOTES item 6).  The robust part (4) alone is
+        learning starts (docs/paper_decisions.md, decision 7).  The robust part (4) alone is
         not enough: at the barrier its kappa_2 term is only
         ``k2 kb2 / g_min`` (about 6 kPa in the paper's case 1), while the
         current-iteration term of (5) grows without bound there.

@@ -72,7 +72,7 @@ def desired_input_profile(plant: BenchmarkPlant | PhysicalPlant,
 
 def suggest_bounds(plant: BenchmarkPlant | PhysicalPlant, reference: PeriodicReference,
                    position_limit: float, velocity_limit: float) -> dict[str, float]:
-    """Return the model-derived limits on the bounds the paper leaves open (READING_NOTES item 3).
+    """Return the model-derived limits on the bounds the paper leaves open (docs/paper_decisions.md, decision 4).
 
     For ``g = a x2 + b x1 + c`` over ``|x1| < ks1``, ``|x2| < ks2``:
     ``g >= c - |a| ks2 - |b| ks1`` (Property 2) and
@@ -133,7 +133,7 @@ def check_preconditions(settings: ControllerSettings, reference: PeriodicReferen
       (the barrier's domain, (8) and (19));
     * with the sample period known: ``barrier.clamp_ratio`` at most
       :func:`max_stable_clamp_ratio` (the sampled law near the barrier,
-      READING_NOTES item 7), using ``sup g`` of the plant if known, else g_min.
+      docs/paper_decisions.md, decision 8), using ``sup g`` of the plant if known, else g_min.
 
     ``settings`` may hold arrays (a sweep); the first failing set is named.
 
@@ -209,7 +209,7 @@ def check_preconditions(settings: ControllerSettings, reference: PeriodicReferen
                 f"barrier.clamp_ratio = {pick(clamp):.6g}{failing_set(bad)} makes the clamped "
                 f"learning step dt g p / cos^2(pi rho^2 / 2) = {step:.3g}, which must be < 1 "
                 f"at dt = {sample_period:g} s (else the sampled law overshoots near the barrier, "
-                f"READING_NOTES item 7); use clamp_ratio <= {pick(limit):.4f} for these gains")
+                f"docs/paper_decisions.md, decision 8); use clamp_ratio <= {pick(limit):.4f} for these gains")
     if initial_state is not None:
         x1, x2 = initial_state
         e1 = x1 - float(reference.x1[0])
@@ -224,7 +224,7 @@ def check_preconditions(settings: ControllerSettings, reference: PeriodicReferen
                 f"(kb1 = {format_values(kb1)}) and "
                 f"|gamma2(0)| = {format_values(np.abs(gamma2))} m/s "
                 f"(kb2 = {format_values(kb2)}); "
-                f"start on the orbit or use a lead-in (READING_NOTES item 6)")
+                f"start on the orbit or use a lead-in (docs/paper_decisions.md, decision 7)")
     if problems:
         raise ScenarioError("scenario refused: " + "; ".join(problems))
 
