@@ -19,7 +19,6 @@ from __future__ import annotations
 
 import argparse
 import cProfile
-import io
 import json
 import os
 import pstats
@@ -93,7 +92,7 @@ def measure(parts: list[str], quick: bool, log=sys.stderr) -> dict[str, list[Sec
 
 
 def sweep_section(quick: bool, folder: Path | None = None) -> list[Section]:
-    """The user sweep command on a small k1 x k2 grid (its table and plot)."""
+    """Run the user's sweep command on a small k1 x k2 grid (its table and plot)."""
     from pm_description.scenario import load_scenario, paper_scenario_path
     from pm_ilc_tools import sweep_cli
     axes = [sweep_cli.parse_axis("k2=30:70:3" if quick else "k2=30:70:5"),
@@ -114,7 +113,7 @@ def sweep_section(quick: bool, folder: Path | None = None) -> list[Section]:
 
 
 def offline_profile(top: int = 14) -> Section:
-    """cProfile of one offline run (20 iterations): where the time per sample goes."""
+    """Profile one offline run (20 iterations) with cProfile: where the time per sample goes."""
     from pm_description.scenario import load_scenario, paper_scenario_path
     from pm_ilc_controller.simulation import simulate
     scenario = load_scenario(paper_scenario_path("paper_case1"))
@@ -172,9 +171,10 @@ def ros_profile(iterations: int = 6) -> Section | None:
 
 
 def run_before(before: Path, parts: list[str], quick: bool) -> dict[str, list[Section]]:
-    """The same parts, in a child process importing the packages of ``before/src``."""
+    """Run the same parts in a child process importing the packages of ``before/src``."""
     env = dict(os.environ)
-    env["PYTHONPATH"] = os.pathsep.join(str(p.parent) for p in sorted((before / "src").glob("*/package.xml")))
+    env["PYTHONPATH"] = os.pathsep.join(
+        str(p.parent) for p in sorted((before / "src").glob("*/package.xml")))
     out_json = before / "bench_before.json"
     cmd = [sys.executable, str(Path(__file__)), "--emit-json", str(out_json),
            "--parts", ",".join(parts)] + (["--quick"] if quick else [])
@@ -373,8 +373,8 @@ def main(argv: list[str] | None = None) -> int:
     info.append(("load average (1/5/15 min) at end", load_average()))
     steal_end = common.cpu_times()
     if steal_end[1] > steal_start[1]:
-        info.append(("CPU steal over the run (hypervisor's share, /proc/stat)",
-                     f"{100 * (steal_end[0] - steal_start[0]) / (steal_end[1] - steal_start[1]):.1f} %"))
+        steal = 100 * (steal_end[0] - steal_start[0]) / (steal_end[1] - steal_start[1])
+        info.append(("CPU steal over the run (hypervisor's share, /proc/stat)", f"{steal:.1f} %"))
     info.append(("bench wall time", f"{time.monotonic() - started:.0f} s"))
     notes_text = notes_file.read_text() if notes_file.is_file() else ""
     head = headline(after, before)

@@ -166,7 +166,7 @@ def test_smaller_bounds_give_smaller_first_iteration_error():
     assert first["paper_case2"] < first["paper_case1"]
 
 
-# -- start at rest: the lead-in (docs/paper_decisions.md, decision 7) -------------------------------------
+# -- start at rest: the lead-in (docs/paper_decisions.md, decision 7) -----------------------------
 
 def test_rest_start_with_lead_in_keeps_barriers(rest_run):
     case, sc, rec = rest_run
@@ -210,7 +210,7 @@ def test_rest_start_without_lead_in_is_refused(case):
     assert "docs/paper_decisions.md, decision 7" in msg
 
 
-# -- sampled-data behaviour near the gamma2 barrier (docs/paper_decisions.md, decision 8) ------------------
+# -- sampled-data behaviour near the gamma2 barrier (docs/paper_decisions.md, decision 8) ---------
 
 @pytest.mark.parametrize("case", sorted(CASES))
 def test_a_state_just_inside_the_gamma2_barrier_is_not_lost(case):

@@ -56,7 +56,7 @@ def sgn(v):
 
 def hand_law(s: ControllerSettings, x1, x2, x1r, x2r, x2r_dot, u_prev, th_prev,
              switch=None, literal=False):
-    """(4)-(6) written from the paper + docs/paper_decisions.md, decisions 2 and 3 (no clamping: inside)."""
+    """Compute (4)-(6) from the paper and docs/paper_decisions.md, decisions 2 and 3 (no clamp)."""
     e1, e2 = x1 - x1r, x2 - x2r
     c1 = math.cos(PI * e1 ** 2 / (2 * s.kb1 ** 2)) ** 2
     sigma = x2r - c1 * s.k1 * e1
@@ -99,7 +99,7 @@ def copy_sample(out: LawSample) -> dict:
             for k, v in out.as_dict().items()}
 
 
-# -- sigma and sigma' (docs/paper_decisions.md, decision 1) ------------------------------------------
+# -- sigma and sigma' (docs/paper_decisions.md, decision 1) ---------------------------------------
 
 def _smooth_path(t, kb1):
     """Return a smooth error path staying inside |e1| < 0.8 kb1, and a reference."""
@@ -315,7 +315,7 @@ def test_zero_initial_buffers_give_pure_feedback_first_iteration():
     assert o.u_ilc == pytest.approx(-s.p * 0.002 / c2, rel=1e-9)
 
 
-# -- boundary layer (docs/paper_decisions.md, decision 9) -----------------------------------------------
+# -- boundary layer (docs/paper_decisions.md, decision 9) -----------------------------------------
 
 def test_boundary_layer_is_continuous_and_sign_jumps():
     s_sign = replace(CASE1, beta=0.1)
@@ -350,7 +350,7 @@ def test_boundary_layer_saturation_value():
         assert out.u_r == pytest.approx(exp["u_r"], rel=1e-12)
 
 
-# -- barrier handling (docs/paper_decisions.md, decision 8) --------------------------------------------
+# -- barrier handling (docs/paper_decisions.md, decision 8) ---------------------------------------
 
 def _all_finite(out):
     return all(np.all(np.isfinite(np.asarray(v, dtype=float))) for v in out.as_dict().values())

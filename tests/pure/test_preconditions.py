@@ -120,7 +120,7 @@ def test_remark_2_in_a_sweep_names_the_set(reference):
     assert "parameter set 1" in msg and "0.0055" in msg
 
 
-# -- bounds the paper leaves open (docs/paper_decisions.md, decision 4) ------------------------------
+# -- bounds the paper leaves open (docs/paper_decisions.md, decision 4) ---------------------------
 
 def test_refuses_g_min_above_inf_g(reference, plant):
     inf_g = C - abs(A) * KS2 - abs(B) * KS1  # g = a x2 + b x1 + c over the constraint box
@@ -183,7 +183,7 @@ def test_refuses_non_positive_theta_bound_and_negative_alpha_beta(reference):
     assert "gains.p = nan" in msg
 
 
-# -- the barrier's domain at the first sample (docs/paper_decisions.md, decision 7) ------------------------
+# -- the barrier's domain at the first sample (docs/paper_decisions.md, decision 7) ---------------
 
 def test_refuses_rest_start_without_lead_in(reference):
     x2r0 = 0.03 * math.pi

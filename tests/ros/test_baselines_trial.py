@@ -76,9 +76,9 @@ def test_compare_cli_reads_the_same_table_from_a_bag(pd_trial, tmp_path, capsys)
 def test_lockstep_trial_of_the_sensitive_case_2_is_the_offline_run_bit_for_bit(tmp_path):
     """The BLF law in case 2 amplifies a last-bit difference in u to kPa within iteration 1.
 
-    See docs/paper_decisions.md, decision 8.  The offline run passes u through the valve's Pa encoding as
-    the simulator node does, so the comparison's offline and bag tables are the same
-    table.
+    See docs/paper_decisions.md, decision 8.  The offline run passes u through the valve's
+    Pa encoding as the simulator node does, so the comparison's offline and bag tables are
+    the same table.
     """
     from support.trials import by_stamp, decode, run_bringup, t0_of
 

@@ -72,8 +72,11 @@ class Emulator(Process):
 
 
 class Controller:
-    """The test's stand-in controller: answers every state with ``command_pa`` and
-    records states (stamp, x1, receive time), pressures and every sim_status."""
+    """The test's stand-in controller.
+
+    It answers every state with ``command_pa`` and records states (stamp, x1,
+    receive time), pressures and every sim_status.
+    """
 
     def __init__(self, node: Node) -> None:
         self.command_pa = COMMAND_PA
@@ -456,8 +459,10 @@ CONTROLLER_SAFE_PA = P0 + 500.0
 
 @pytest.fixture
 def stack(context, tmp_path):
-    """Emulator, driver, pm_reference and pm_ilc_controller (realtime, from rest); the test
-    node follows controller_status, pressure_command and sim_status."""
+    """Start the emulator, driver, pm_reference and pm_ilc_controller (realtime, from rest).
+
+    The test node follows controller_status, pressure_command and sim_status.
+    """
     from diagnostic_msgs.msg import DiagnosticArray
     from std_srvs.srv import Trigger
 

@@ -36,7 +36,6 @@ from support.node_processes import DT_NS, PARAMS, Process  # noqa: E402
 pytestmark = pytest.mark.ros
 
 
-
 # --- process and graph helpers ------------------------------------------------------------
 
 @pytest.fixture
@@ -96,7 +95,7 @@ def status_values(msg) -> dict[str, str]:
 
 def offline(scenario, commands_kpa: list[float], held_before_first_command: int = 0
             ) -> tuple[np.ndarray, np.ndarray]:
-    """True states x[0..K] of the offline plant under the given held commands.
+    """Return the true states x[0..K] of the offline plant under the given held commands.
 
     The first ``held_before_first_command`` samples the plant waits, clamped, for the
     controller (a realtime sim before its first command): time runs, nothing moves.
@@ -351,7 +350,8 @@ def test_realtime_counts_late_and_missing_commands(launch, graph):
     assert final["samples_published"] == str(n) and final["clock_mode"] == "realtime"
     assert epoch[0] % DT_NS == 0
     lost = sorted(set(range(n)) - set(states))
-    assert not lost and len(states) == n, f"the test lost samples {lost[:20]} ({len(lost)}); got {len(states)}"
+    assert not lost and len(states) == n, \
+        f"the test lost samples {lost[:20]} ({len(lost)}); got {len(states)}"
     wall = states[n - 1][2] - states[0][2]
     # (received times: the lower bound is the sim's pace, the upper one only a sanity check
     # since a starved test process receives late)

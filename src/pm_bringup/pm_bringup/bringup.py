@@ -91,7 +91,7 @@ def discovery_report(environ: Mapping[str, str], env: Mapping[str, str]) -> str:
 
 
 def node_command(node: str, params_file: Path, overrides: dict[str, Any]) -> list[str]:
-    """The command line that starts ``node`` with the params file and ``-p`` overrides."""
+    """Return the command line that starts ``node`` with the params file and ``-p`` overrides."""
     cmd = [sys.executable, "-m", NODE_MODULES[node], "--ros-args", "--params-file",
            str(params_file)]
     for name, value in overrides.items():
@@ -152,8 +152,11 @@ class TrialProcesses:
     nodes: list[NodeProcess] = field(default_factory=list)
 
     def start(self, env: dict[str, str], rt_priority: int = 0) -> None:
-        """Start every node; with ``rt_priority`` the loop's nodes (not the recorder, which
-        has a 10 s history to catch up with) run under SCHED_FIFO (ros_shell.run_node)."""
+        """Start every node.
+
+        With ``rt_priority`` the loop's nodes (not the recorder, which has a 10 s
+        history to catch up with) run under SCHED_FIFO (pm_ros_common.realtime).
+        """
         for node in self.nodes:
             node_env = env
             if rt_priority and node.name != "pm_recorder":
@@ -250,7 +253,7 @@ class _SummaryListener:
 
 def _plant_nodes(plant: str, folder: Path, params: Path, overrides: dict[str, Any],
                  clock_mode: str, rig: dict[str, Any]) -> list[NodeProcess]:
-    """The plant's processes: ``pm_sim``, or ``pm_rig_driver`` (+ the board emulator)."""
+    """Return the plant's processes: ``pm_sim``, or ``pm_rig_driver`` (+ the board emulator)."""
     logs = folder / "logs"
     if plant == "sim":
         return [NodeProcess("pm_sim", node_command("pm_sim", params, {
@@ -280,8 +283,10 @@ def _sigterm_as_interrupt(signum: int, frame: Any) -> None:
 
 
 def _write_memory(memory: dict[int, dict[str, int]], path: Path, log: Any) -> None:
-    """memory.csv: each node's resident memory at each iteration end; print the first
-    and the last (and iteration 10 when there are more)."""
+    """Write memory.csv, each node's resident memory at each iteration end.
+
+    Print the first and the last iteration's (and iteration 10 when there are more).
+    """
     nodes = sorted({name for row in memory.values() for name in row})
     lines = ["iteration," + ",".join(f"{name}_rss_kib" for name in nodes)]
     for i in sorted(memory):
@@ -289,7 +294,7 @@ def _write_memory(memory: dict[int, dict[str, int]], path: Path, log: Any) -> No
     path.write_text("\n".join(lines) + "\n")
     shown = sorted({min(memory), max(memory)} | ({10} if 10 in memory else set()))
     text = "; ".join(f"iteration {i}: " + ", ".join(f"{name} {memory[i][name] / 1024:.1f}"
-                                                     for name in nodes if name in memory[i])
+                                                    for name in nodes if name in memory[i])
                      for i in shown)
     print(f"[pm_bringup] resident memory (MiB): {text} ({path.name})", file=log)
 
@@ -361,7 +366,8 @@ def run_trial(scenario: Scenario, scenario_path: Path, iterations: int, clock_mo
         processes.start(env, rt_priority)
         print(f"[pm_bringup] trial '{trial}': {iterations} iterations of {scenario.name}, "
               f"{clock_mode} clock, {'recording' if record else 'not recording'}"
-              + (f", plant: rig driver ({'emulated board' if (rig or {}).get('emulate') else 'board'})"
+              + (", plant: rig driver ("
+                 + ("emulated board" if (rig or {}).get("emulate") else "board") + ")"
                  if plant == "rig" else ""), file=log)
         while True:
             listener.spin_once(0.05)
@@ -525,8 +531,8 @@ def main(argv: Sequence[str] | None = None) -> int:
                             scenario.velocity_limit, plant,
                             None if lead is not None else scenario.initial_state(reference),
                             sample_period=reference.dt)
-        trial = args.trial or (f"{scenario.name}_{'rig' if args.plant == 'rig' else args.clock_mode}_"
-                               f"{datetime.now().strftime('%Y%m%d-%H%M%S')}")
+        kind = "rig" if args.plant == "rig" else args.clock_mode
+        trial = args.trial or f"{scenario.name}_{kind}_{datetime.now().strftime('%Y%m%d-%H%M%S')}"
         seconds = args.iterations * reference.period + (lead.period if lead else 0.0)
         timeout = args.timeout if args.timeout is not None else 60.0 + 10.0 * seconds
         folder, rows = run_trial(scenario, Path(path), args.iterations, args.clock_mode,

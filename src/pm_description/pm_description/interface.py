@@ -248,7 +248,8 @@ def markdown() -> str:
         "# Interface contract",
         "",
         "Generated from `pm_description/interface.py` by "
-        "`.venv/bin/python -m pm_description.interface > docs/interface.md`; a test keeps the two equal.",
+        "`.venv/bin/python -m pm_description.interface > docs/interface.md`; "
+        "a test keeps the two equal.",
         "",
         "This is the page for whoever replaces the simulator by a valve/sensor driver on a "
         "real rig: the driver must publish and subscribe exactly what `pm_sim` does (the "

@@ -72,9 +72,10 @@ def desired_input_profile(plant: BenchmarkPlant | PhysicalPlant,
 
 def suggest_bounds(plant: BenchmarkPlant | PhysicalPlant, reference: PeriodicReference,
                    position_limit: float, velocity_limit: float) -> dict[str, float]:
-    """Return the model-derived limits on the bounds the paper leaves open (docs/paper_decisions.md, decision 4).
+    """Return the model-derived limits on the bounds the paper leaves open.
 
-    For ``g = a x2 + b x1 + c`` over ``|x1| < ks1``, ``|x2| < ks2``:
+    See docs/paper_decisions.md, decision 4.  For ``g = a x2 + b x1 + c`` over
+    ``|x1| < ks1``, ``|x2| < ks2``:
     ``g >= c - |a| ks2 - |b| ks1`` (Property 2) and
     ``|g(x) - g(x_r)| = |a e2 + b e1| <= sqrt(a^2 + b^2) ||e||`` (Assumption 1);
     ``beta`` is the friction's Lipschitz bound; ``u_bar >= sup |u_r|`` and
@@ -209,7 +210,8 @@ def check_preconditions(settings: ControllerSettings, reference: PeriodicReferen
                 f"barrier.clamp_ratio = {pick(clamp):.6g}{failing_set(bad)} makes the clamped "
                 f"learning step dt g p / cos^2(pi rho^2 / 2) = {step:.3g}, which must be < 1 "
                 f"at dt = {sample_period:g} s (else the sampled law overshoots near the barrier, "
-                f"docs/paper_decisions.md, decision 8); use clamp_ratio <= {pick(limit):.4f} for these gains")
+                f"docs/paper_decisions.md, decision 8); use clamp_ratio <= {pick(limit):.4f} "
+                "for these gains")
     if initial_state is not None:
         x1, x2 = initial_state
         e1 = x1 - float(reference.x1[0])
