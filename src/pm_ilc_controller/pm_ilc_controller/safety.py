@@ -1,7 +1,8 @@
-"""The controller's safety rules as pure code (no rclpy): input checks, the
-runtime-parameter check, and the counters and wording the node reports.
+"""The controller's safety rules as pure code (no rclpy).
 
-The node (:mod:`pm_ilc_controller.controller_node`) applies them per sample;
+Input checks, the runtime-parameter check, the safety parameters, and the
+counters and wording the controller reports.  The supervisor
+(:mod:`pm_ilc_controller.supervisor`) applies them per sample;
 they live here so that they are tested without ROS and read in one place.
 The rules (README "Faults"):
 
@@ -22,13 +23,15 @@ from dataclasses import dataclass, field
 from math import isfinite
 from typing import Any, Iterable, Mapping
 
+from pm_description.interface import REFERENCE_LIVELINESS_LEASE
 from pm_description.scenario import CONTROLLER_NODE, SCHEMA, Scenario, ScenarioError, \
     check_value
 
 from .law import check_preconditions
 
-__all__ = ["REJECTION_RULES", "FAULT_KINDS", "SafetyLimits", "RejectionCounter",
-           "check_state", "check_values", "runtime_change", "RUNTIME_PARAMETERS", "describe_changes"]
+__all__ = ["REJECTION_RULES", "FAULT_KINDS", "LATCHABLE_FAULTS", "SafetyLimits", "SafetyConfig",
+           "safety_parameters", "RejectionCounter", "check_state", "check_values",
+           "runtime_change", "RUNTIME_PARAMETERS", "describe_changes"]
 
 #: Why a state sample is rejected: (rule, what it means).
 REJECTION_RULES: tuple[tuple[str, str], ...] = (
@@ -75,7 +78,7 @@ class SafetyLimits:
 
 def check_state(names: Any, position: Any, velocity: Any, joint_names: list[str],
                 limits: SafetyLimits) -> str | None:
-    """The rejection rule a sample's content breaks, or None (stamps are the node's).
+    """Return the rejection rule a sample's content breaks, or None (stamps are checked apart).
 
     The common case -- a good sample -- costs one list compare and four float tests.
     """
@@ -87,12 +90,77 @@ def check_state(names: Any, position: Any, velocity: Any, joint_names: list[str]
 
 
 def check_values(x1: float, x2: float, limits: SafetyLimits) -> str | None:
-    """The value rules of :func:`check_state` (the node's fast path has checked the rest)."""
+    """Return the value rule of :func:`check_state` that x1, x2 break, or None.
+
+    For a sample whose joint and layout are already known good (the fast decoder's).
+    """
     if not (isfinite(x1) and isfinite(x2)):
         return "non_finite"
     if abs(x1) > limits.position_range or abs(x2) > limits.velocity_range:
         return "out_of_range"
     return None
+
+
+#: The fault kinds a parameter ``faults.<kind>`` can switch off: (kind, what latches).
+LATCHABLE_FAULTS: tuple[tuple[str, str], ...] = (
+    ("constraint", "|x1| >= k_s1 or |x2| >= k_s2"),
+    ("barrier", "|e1| >= kb1 or |gamma2| >= kb2"),
+    ("valve_range", "a command outside the valve's range"),
+)
+
+
+def safety_parameters(scenario: Scenario) -> tuple[tuple[str, Any, str], ...]:
+    """Return the controller's safety parameters as (name, default, description).
+
+    The node declares each (its own parameters, not the scenario's) and passes
+    the values to :meth:`SafetyConfig.from_values`.
+    """
+    return (
+        ("watchdog.timeout", 0.1,
+         "no valid state for this long -> the safe pressure until valid samples return; "
+         "also the liveliness lease asked of pm_reference (its liveliness.lease, default "
+         f"{REFERENCE_LIVELINESS_LEASE:g} s, must not be longer) [s]"),
+        ("watchdog.safe_pressure", float(scenario.nominal_pressure),
+         "absolute pressure commanded by the watchdog and in a latched fault (default P0) "
+         "[Pa]"),
+        ("input.position_range", 0.1,
+         "|x1| beyond this is not a reading of the rig: rejected [m]"),
+        ("input.velocity_range", 2.0,
+         "|x2| beyond this is not a reading of the rig: rejected [m/s]"),
+    ) + tuple((f"faults.{kind}", True, f"latch a fault on: {meaning}")
+              for kind, meaning in LATCHABLE_FAULTS)
+
+
+@dataclass(frozen=True)
+class SafetyConfig:
+    """The supervisor's safety settings, checked (from the node's parameters)."""
+
+    watchdog_timeout_s: float
+    safe_pressure: float                      # Pa, absolute
+    limits: SafetyLimits
+    valve_range: tuple[float, float]          # Pa, absolute
+    fault_on: Mapping[str, bool]              # kind of LATCHABLE_FAULTS -> latch it
+
+    @property
+    def watchdog_timeout_ns(self) -> int:
+        return int(round(self.watchdog_timeout_s * 1e9))
+
+    @classmethod
+    def from_values(cls, scenario: Scenario, values: Mapping[str, Any]) -> SafetyConfig:
+        """Return the config of the values of :func:`safety_parameters`, or ScenarioError."""
+        timeout = float(values["watchdog.timeout"])
+        if not (timeout > 0.0 and timeout < float("inf")):
+            raise ScenarioError(f"watchdog.timeout = {timeout!r} s must be a finite time > 0")
+        valve = scenario.valve()
+        safe = float(values["watchdog.safe_pressure"])
+        if not valve.min_pressure <= safe <= valve.max_pressure:
+            raise ScenarioError(f"watchdog.safe_pressure = {safe!r} Pa must be within the valve "
+                                f"range [{valve.min_pressure:g}, {valve.max_pressure:g}] Pa")
+        limits = SafetyLimits(float(values["input.position_range"]),
+                              float(values["input.velocity_range"]),
+                              scenario.position_limit, scenario.velocity_limit)
+        return cls(timeout, safe, limits, (valve.min_pressure, valve.max_pressure),
+                   {kind: bool(values[f"faults.{kind}"]) for kind, _ in LATCHABLE_FAULTS})
 
 
 @dataclass
@@ -104,7 +172,7 @@ class RejectionCounter:
     _logged_ns: dict[str, int] = field(default_factory=dict)
 
     def add(self, rule: str, now_ns: int) -> bool:
-        """Count one rejection; True if it should be logged now."""
+        """Count one rejection; return True if it should be logged now."""
         self.counts[rule] += 1
         last = self._logged_ns.get(rule)
         if last is None or now_ns - last >= self.log_period_ns:
@@ -114,6 +182,7 @@ class RejectionCounter:
 
     @property
     def total(self) -> int:
+        """Return the rejections of every rule."""
         return sum(self.counts.values())
 
 
@@ -124,7 +193,7 @@ RUNTIME_PARAMETERS: frozenset[str] = frozenset(
 
 def runtime_change(scenario: Scenario, changes: Mapping[str, Any], reference: Any,
                    sample_period: float) -> Scenario:
-    """The scenario with ``changes`` (name -> value) applied, or ScenarioError saying why not.
+    """Return the scenario with ``changes`` (name -> value) applied, or raise ScenarioError.
 
     Only the law's gains and bounds (the ``pm_ilc_controller`` section, but not
     ``controller.law``) may change while a trial runs; the new settings must
@@ -151,4 +220,5 @@ def runtime_change(scenario: Scenario, changes: Mapping[str, Any], reference: An
 
 
 def describe_changes(changes: Iterable[tuple[str, Any]]) -> str:
+    """Return ``name = value, ...`` for a log line or a refusal."""
     return ", ".join(f"{name} = {value!r}" for name, value in changes)

@@ -1,0 +1,59 @@
+"""Where the controller keeps its learning buffers between runs (pure, no rclpy).
+
+Each finished iteration is saved twice in ``buffers.directory``:
+``iteration_NNNN.npz`` and ``latest.npz`` (what ``buffers.resume`` loads).  The
+saves run on a worker thread, so that the 1 kHz loop never waits for a disk.
+"""
+
+from __future__ import annotations
+
+from concurrent.futures import Future, ThreadPoolExecutor
+from pathlib import Path
+from typing import Any
+
+from pm_description.scenario import ScenarioError
+
+from .buffers import BufferFileError, LearningBuffers
+
+__all__ = ["LATEST_BUFFERS", "BackgroundSaver", "load_latest"]
+
+LATEST_BUFFERS = "latest.npz"
+
+
+def load_latest(folder: Path, scenario_yaml: str) -> LearningBuffers | None:
+    """Return ``folder/latest.npz`` checked against the trial's scenario, None if absent.
+
+    Raises ScenarioError when the file exists but cannot be resumed from (another
+    scenario, a damaged file).
+    """
+    path = folder / LATEST_BUFFERS
+    if not path.is_file():
+        return None
+    try:
+        return LearningBuffers.load(path, expected_scenario_yaml=scenario_yaml)
+    except BufferFileError as exc:
+        raise ScenarioError(f"buffers.resume: {exc}") from None
+
+
+class BackgroundSaver:
+    """Save each finished iteration's buffers into ``folder`` from one worker thread."""
+
+    def __init__(self, folder: Path) -> None:
+        self.folder = folder
+        self._pool = ThreadPoolExecutor(max_workers=1, thread_name_prefix="buffer_saver")
+        self._saves: list[Future[Any]] = []
+
+    def __call__(self, buffers: LearningBuffers) -> None:
+        """Queue the save of ``buffers`` (iteration_NNNN.npz, then latest.npz)."""
+        self._saves = [f for f in self._saves if not f.done()]
+        self._saves.append(self._pool.submit(self._save, buffers, self.folder))
+
+    @staticmethod
+    def _save(buffers: LearningBuffers, folder: Path) -> None:
+        buffers.save(folder / f"iteration_{buffers.iteration:04d}.npz")
+        buffers.save(folder / LATEST_BUFFERS)
+
+    def close(self) -> list[BaseException]:
+        """Wait for the pending saves; return the errors of those that failed."""
+        self._pool.shutdown(wait=True)
+        return [exc for exc in (f.exception() for f in self._saves) if exc is not None]

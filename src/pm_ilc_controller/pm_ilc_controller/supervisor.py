@@ -1,0 +1,597 @@
+"""The controller's supervisor: everything between a decoded state sample and its command.
+
+Pure (no rclpy, no message classes).  :class:`ControllerSupervisor` owns the
+law (:func:`~pm_ilc_controller.baselines.make_law`: the BLF-ILC law (4)-(6) or a
+baseline) and what is around it; the node
+(:mod:`pm_ilc_controller.controller_node`) only decodes bytes, calls it and
+publishes what it returns.  Its inputs are plain numbers -- a state sample's
+stamp and values, the decoded reference, the plant's status, the current time
+(integer ns of a monotonic clock: the supervisor reads no clock) -- and its
+outputs plain data: the absolute pressure answering a sample, the law sample
+for ``controller_state`` (:attr:`~ControllerSupervisor.law_values`), an
+:class:`IterationSummary` when an iteration closes, a status change.
+
+What it decides (README "Faults and safety"; the rules are
+:mod:`pm_ilc_controller.safety`):
+
+* **modes** (:data:`pm_description.interface.CONTROLLER_MODES`) with a reason
+  and counts (:meth:`~ControllerSupervisor.status_values`);
+* **rejection**: a sample whose stamp is off the grid, repeated or backwards, or
+  whose content breaks a rule is counted by rule, logged (first, then once a
+  second) and never answered;
+* **alignment** (READING_NOTES item 6): samples before t0 are the lead-in,
+  run through the law's ``alignment_step`` and labelled iteration 0; learning
+  iteration 1 starts at t0 on phase 0;
+* **iteration boundaries**: an iteration opens at its first sample seen and
+  closes at its last (or at the first sample of the next: a partial
+  iteration, its missing samples held by ``hold_until``); a closed iteration
+  gives a metrics row and its buffers go to the injected saver;
+* **latched faults** (constraint, barrier, valve range, plant) -> the safe
+  pressure until :meth:`~ControllerSupervisor.reset_fault` (refused while the
+  cause persists), then ``resuming``: the safe pressure to the next boundary, a
+  lead-in planned from the measured state, learning on from the last finished
+  buffers;
+* the **watchdog** (:meth:`~ControllerSupervisor.check_watchdog`, asked on a
+  timer) and the reference's **liveliness**: the safe pressure until valid
+  samples (and the reference) return;
+* **runtime parameters**: checked at once, applied at the next boundary.
+"""
+
+from __future__ import annotations
+
+import array
+from dataclasses import dataclass
+from typing import Any, Callable, Iterable, Mapping, Protocol
+
+import numpy as np
+
+from pm_description import interface as api
+from pm_description.scenario import Scenario, ScenarioError
+from pm_description.trajectory import TrajectoryError, plan_lead_in
+
+from .baselines import describe_law, make_law
+from .buffers import LearningBuffers
+from .law import IterativeLaw, check_preconditions
+from .metrics import COLUMNS, Limits, iteration_metrics
+from .safety import REJECTION_RULES, RejectionCounter, SafetyConfig, check_state, \
+    check_values, describe_changes, runtime_change
+
+__all__ = ["ControllerSupervisor", "IterationSummary", "Log", "MODE_SEVERITY", "SafeCommand"]
+
+#: Severity of each mode on ``controller_status`` ("ok", "warn", "error").
+MODE_SEVERITY: dict[str, str] = {"waiting": "warn", "running": "ok", "watchdog": "warn",
+                                 "fault": "error", "resuming": "warn", "done": "ok"}
+_RULE_MEANING = dict(REJECTION_RULES)
+_TRACE = ("x1", "x2", "e1", "e2", "gamma2", "u")
+
+#: A command sent outside a sample's answer: (stamp ns, absolute pressure Pa).
+SafeCommand = tuple[int, float]
+
+
+class Log(Protocol):
+    """Where the supervisor's log lines go (an rclpy logger, or a test's recorder)."""
+
+    def info(self, message: str) -> Any: ...
+
+    def warning(self, message: str) -> Any: ...
+
+    def error(self, message: str) -> Any: ...
+
+
+@dataclass(frozen=True)
+class IterationSummary:
+    """One closed iteration, as ``iteration_summary`` carries it (values are strings)."""
+
+    stamp_ns: int
+    severity: str               # "ok", or "warn" (barrier samples, missing samples, partial)
+    message: str
+    values: tuple[tuple[str, str], ...]
+    row: Mapping[str, Any]      # the metrics row (metrics.COLUMNS)
+    partial: bool
+
+
+class ControllerSupervisor:
+    """Run the law on decoded state samples, and the modes and faults around it.
+
+    ``publish_status()`` is called at every change of mode or reason,
+    ``publish_summary(summary)`` when an iteration closes, ``save_buffers(buffers)``
+    (if given) with each finished iteration's buffers.  ``initial_buffers`` are
+    the buffers a resumed trial learns on from (``resumed_sha256`` their digest).
+    """
+
+    def __init__(self, scenario: Scenario, safety: SafetyConfig, log: Log,
+                 publish_status: Callable[[], None],
+                 publish_summary: Callable[[IterationSummary], None],
+                 save_buffers: Callable[[LearningBuffers], None] | None = None,
+                 trial_iterations: int = 0,
+                 initial_buffers: LearningBuffers | None = None,
+                 resumed_sha256: str = "") -> None:
+        self.safety = safety
+        self._limits = safety.limits
+        self._safe_pressure = safety.safe_pressure
+        self._valve_range = safety.valve_range
+        self._watchdog_ns = safety.watchdog_timeout_ns
+        self._fault_on = dict(safety.fault_on)
+        self._log = log
+        self._publish_status = publish_status
+        self._publish_summary = publish_summary
+        self._save_buffers = save_buffers
+        self.trial_iterations = trial_iterations
+        self._initial_buffers = initial_buffers
+        self.resumed_sha256 = resumed_sha256
+        self._set_scenario(scenario)
+        self.p0_kpa = scenario.nominal_pressure / api.PA_PER_KPA
+        self.dt_ns = api.sample_period_ns(scenario.sample_rate)
+
+        self.law: IterativeLaw | None = None
+        self.reference: Any = None
+        #: controller_state's values of the newest sample answered by the law
+        #: (api.CONTROLLER_STATE_FIELDS order); fresh when law_sample_ready.
+        self.law_values = array.array("d", [0.0] * len(api.CONTROLLER_STATE_FIELDS))
+        self.law_sample_ready = False
+        #: the law has stepped the last sample of the iteration: close_iteration() is due
+        self.iteration_complete = False
+        self._last_n: int | None = None
+        self._last_t_ns = 0
+        self._last_x1 = self._last_x2 = 0.0
+        self._last_valid_ns: int | None = None   # monotonic time of the last valid sample
+        self._last_safe_ns = 0
+        self._iteration_index: int | None = None  # stamp iteration (0-based) in progress
+        self._learn_from_n = 0                     # learning runs from this sample on
+        self._first_k = 0                          # first sample stepped in this iteration
+        self._barrier_samples = 0
+        self.missing_samples = 0
+        self.rejections = RejectionCounter()
+        self.watchdog_trips = 0
+        self.faults_latched = 0
+        self.mode = "waiting"
+        self.reason = f"waiting for {api.REFERENCE_TRAJECTORY.name}"
+        self.fault_kind = ""
+        self._plant_fault = ""        # the plant's current ERROR message ('' = none)
+        self._reference_alive = True
+        self._pending_scenario: Scenario | None = None
+
+    def _set_scenario(self, scenario: Scenario) -> None:
+        self.scenario = scenario
+        self.settings = scenario.controller()
+        self._scenario_yaml = scenario.to_yaml()
+        self.limits = Limits(float(self.settings.kb1), float(self.settings.kb2),
+                             scenario.position_limit, scenario.velocity_limit)
+
+    # -- start-up -------------------------------------------------------------
+    @property
+    def has_reference(self) -> bool:
+        """Return True once the trial's reference is known (it is fixed from then on)."""
+        return self.law is not None
+
+    def set_reference(self, lead: Any, reference: Any, t0_ns: int, dt_ns: int) -> None:
+        """Take the trial's reference (lead-in or None, one period, t0, dt); make the law.
+
+        Raises ScenarioError when it does not fit the scenario or the resumed buffers,
+        or breaks a precondition of the law.
+        """
+        if dt_ns != self.dt_ns:
+            raise ScenarioError(f"reference_trajectory has dt = {dt_ns} ns but sample_rate = "
+                                f"{self.scenario.sample_rate} Hz gives {self.dt_ns} ns")
+        check_preconditions(self.settings, reference, self.scenario.position_limit,
+                            self.scenario.velocity_limit, sample_period=self.dt_ns * 1e-9)
+        initial = self._initial_buffers
+        if initial is not None and initial.samples != reference.samples:
+            raise ScenarioError(f"resumed buffers hold {initial.samples} samples per iteration, "
+                                f"the reference {reference.samples}")
+        if initial is not None:
+            initial = initial.with_scenario(self._scenario_yaml)
+        else:
+            initial = LearningBuffers.zeros(reference.samples, scenario_yaml=self._scenario_yaml)
+        self.law = make_law(self.settings, reference.samples, initial_buffers=initial)
+        self.t0_ns = t0_ns
+        self.samples = n = reference.samples
+        self.reference = reference
+        self._ref = (reference.x1.tolist(), reference.x2.tolist(), reference.x2_dot.tolist())
+        self._set_alignment(lead, -(lead.samples if lead is not None else 0))
+        self._trace = {name: np.zeros(n) for name in _TRACE}
+        self._trace_arrays = tuple(self._trace[name] for name in _TRACE)
+        self._barrier_samples = 0
+        self._log.info(
+            f"reference: {n} samples per period, lead-in {self._align_samples} samples, "
+            f"learning from t0 = {t0_ns * 1e-9:.3f} s"
+            + (f", resuming after iteration {initial.iteration}" if initial.iteration else ""))
+
+    def _set_alignment(self, lead: Any, start_n: int) -> None:
+        """Run ``lead`` (a lead-in, or None) as the alignment phase from sample ``start_n``."""
+        if lead is None:
+            self._align: tuple[list[float], list[float], list[float]] = ([], [], [])
+            self._align_samples = 0
+        else:
+            self._align = (lead.x1.tolist(), lead.x2.tolist(), lead.x2_dot.tolist())
+            self._align_samples = lead.samples
+        self._align_start_n = start_n
+        self._learn_from_n = start_n + self._align_samples
+
+    def start(self) -> None:
+        """Start answering with the law (the node's start gate has opened)."""
+        self._set_mode("running", "the law is running")
+
+    # -- the 1 kHz path -------------------------------------------------------
+    def on_state(self, t_ns: int, x1: float, x2: float, now_ns: int) -> float | None:
+        """Return the absolute pressure [Pa] answering a sample, or None if it is rejected.
+
+        ``x1``, ``x2`` come from a sample of the rig's one joint (the fast decoder's
+        case; :meth:`on_state_message` judges any other).  When the law answered,
+        :attr:`law_values` holds its sample and :attr:`law_sample_ready` is True;
+        when :attr:`iteration_complete` is True afterwards, call
+        :meth:`close_iteration` (after publishing: it is not per sample).
+        """
+        self.law_sample_ready = False
+        n, off_grid = divmod(t_ns - self.t0_ns, self.dt_ns)
+        last_n = self._last_n
+        if off_grid or (last_n is not None and n <= last_n):
+            rule = "off_grid" if off_grid else ("stamp_repeated" if n == last_n
+                                                else "stamp_backwards")
+            self._reject(rule, f"stamp {t_ns} ns (last accepted {self._last_t_ns} ns)", now_ns)
+            return None
+        rule = check_values(x1, x2, self._limits)
+        if rule is not None:
+            self._reject(rule, f"position {x1!r}, velocity {x2!r} at {t_ns} ns", now_ns)
+            return None
+        self._last_n = n
+        self._last_t_ns = t_ns
+        self._last_x1 = x1
+        self._last_x2 = x2
+        self._last_valid_ns = now_ns
+        mode = self.mode
+        if mode != "running":
+            if mode == "watchdog":
+                if not self._reference_alive:
+                    return self._safe_pressure
+                self._set_mode("running", "valid samples returned")
+            elif mode == "resuming" and n % self.samples == 0:
+                self._reenter(n, x1, x2)
+                if self.mode != "running":
+                    return self._safe_pressure
+            else:   # waiting, fault, resuming inside an iteration, done
+                return self._safe_pressure
+        limits = self._limits
+        if self._fault_on["constraint"] and (abs(x1) >= limits.position_limit
+                                             or abs(x2) >= limits.velocity_limit):
+            self._latch("constraint", f"state ({x1!r} m, {x2!r} m/s) at {t_ns} ns reaches a "
+                        f"constraint |x1| < {limits.position_limit:g} m, "
+                        f"|x2| < {limits.velocity_limit:g} m/s")
+            return self._safe_pressure
+        law = self.law
+        values = self.law_values
+        if n < self._learn_from_n:
+            m = n - self._align_start_n
+            if m < 0:
+                m = 0
+            lx1, lx2, lacc = self._align
+            out = law.alignment_step(x1, x2, lx1[m], lx2[m], lacc[m])
+            values[0] = 0.0
+            values[1] = float(m)
+        else:
+            i, k = divmod(n, self.samples)
+            if law.in_iteration and i != self._iteration_index:
+                self.close_iteration()
+                if self.mode == "done":
+                    return self._safe_pressure
+            if not law.in_iteration:
+                law = self._start_iteration(i, k)
+            if k > law.visited:
+                self.missing_samples += law.hold_until(k)
+            rx1, rx2, racc = self._ref
+            out = law.step(k, x1, x2, rx1[k], rx2[k], racc[k])
+            tx1, tx2, te1, te2, tg2, tu = self._trace_arrays
+            tx1[k] = x1
+            tx2[k] = x2
+            te1[k] = out.e1
+            te2[k] = out.e2
+            tg2[k] = out.gamma2
+            tu[k] = out.u
+            if out.barrier_reached:
+                self._barrier_samples += 1
+            values[0] = float(law.completed_iterations + 1)
+            values[1] = float(k)
+            self.iteration_complete = law.visited == self.samples
+        pressure = (self.p0_kpa + out.u) * api.PA_PER_KPA
+        if out.barrier_reached and self._fault_on["barrier"]:
+            self._latch("barrier", f"sample at {t_ns} ns at or beyond a barrier: e1 = "
+                        f"{out.e1!r} m (kb1 {self.limits.kb1:g}), gamma2 = {out.gamma2!r} m/s "
+                        f"(kb2 {self.limits.kb2:g})")
+            pressure = self._safe_pressure
+        else:
+            low, high = self._valve_range
+            if not (low <= pressure <= high) and self._fault_on["valve_range"]:
+                self._latch("valve_range", f"command {pressure!r} Pa at {t_ns} ns outside the "
+                            f"valve range [{low:g}, {high:g}] Pa")
+                pressure = self._safe_pressure
+        values[2] = out.u
+        values[3] = out.u_ilc
+        values[4] = out.u_r
+        values[5] = out.e1
+        values[6] = out.e2
+        values[7] = out.gamma2
+        values[8] = out.sigma
+        values[9] = out.theta_hat_1
+        values[10] = out.theta_hat_2
+        values[11] = out.margin_e1
+        values[12] = out.margin_gamma2
+        values[13] = 1.0 if out.barrier_reached else 0.0
+        self.law_sample_ready = True
+        return pressure
+
+    def on_state_message(self, t_ns: int, names: Any, position: Any, velocity: Any,
+                         now_ns: int) -> float | None:
+        """Return :meth:`on_state`'s answer for a fully decoded sample (any layout)."""
+        n, off_grid = divmod(t_ns - self.t0_ns, self.dt_ns)
+        if not off_grid and (self._last_n is None or n > self._last_n):
+            rule = check_state(names, position, velocity, [api.JOINT_NAME], self._limits)
+            if rule is not None:
+                self.law_sample_ready = False
+                self._reject(rule, f"name {list(names)!r}, position {list(position)!r}, "
+                                   f"velocity {list(velocity)!r} at {t_ns} ns", now_ns)
+                return None
+            return self.on_state(t_ns, position[0], velocity[0], now_ns)
+        return self.on_state(t_ns, 0.0, 0.0, now_ns)   # rejected by its stamp there
+
+    def _reject(self, rule: str, detail: str, now_ns: int) -> None:
+        """Count a bad sample and log it (first, then once a second); it is never used."""
+        if self.rejections.add(rule, now_ns):
+            self._log.warning(
+                f"rejected state sample ({rule}: {_RULE_MEANING[rule]}): {detail}; "
+                f"{self.rejections.counts[rule]} rejected by this rule so far")
+
+    # -- iteration boundaries ---------------------------------------------------
+    def _start_iteration(self, i: int, k: int) -> IterativeLaw:
+        if self._pending_scenario is not None:
+            scenario, self._pending_scenario = self._pending_scenario, None
+            self._apply_scenario(scenario)
+        law = self.law
+        assert law is not None
+        law.start_iteration()
+        self._iteration_index = i
+        self._first_k = k
+        self._barrier_samples = 0
+        return law
+
+    def _apply_scenario(self, scenario: Scenario) -> None:
+        """Take new gains or bounds, between iterations only (never mid-period)."""
+        law = self.law
+        assert law is not None and not law.in_iteration
+        self._set_scenario(scenario)
+        law.update_settings(self.settings)
+        law.finished = law.finished.with_scenario(self._scenario_yaml)
+        self._log.info(f"new settings from iteration {law.completed_iterations + 1}: "
+                       f"{describe_law(self.settings)}")
+
+    def close_iteration(self) -> None:
+        """Close the iteration in progress at the newest sample accepted.
+
+        Missing samples are held (the previous iteration's learned values), the
+        buffers go to the saver, the summary row out; the trial may be done.
+        """
+        self.iteration_complete = False
+        law = self.law
+        assert law is not None and law.in_iteration
+        seen = law.visited
+        if seen < self.samples:
+            self.missing_samples += law.hold_until(self.samples)
+        buffers = law.finish_iteration()
+        if self._save_buffers is not None:
+            self._save_buffers(buffers)
+        trace: Mapping[str, Any] = self._trace
+        first = self._first_k
+        partial = first > 0 or seen < self.samples
+        if partial:  # the metrics of the samples this controller stepped
+            trace = {name: values[first:seen] for name, values in trace.items()}
+        row = iteration_metrics(trace, self.limits, buffers.iteration)
+        summary = self._summary(row, partial)
+        self._publish_summary(summary)
+        self._log.info(summary.message)
+        stamp_iteration = (self._iteration_index or 0) + 1
+        if self.trial_iterations and stamp_iteration >= self.trial_iterations:
+            self._set_mode("done", f"trial.iterations = {self.trial_iterations} finished")
+            self._log.info(f"trial complete: {self.trial_iterations} iterations")
+
+    def _summary(self, row: Mapping[str, Any], partial: bool) -> IterationSummary:
+        barrier = self._barrier_samples
+        warn = bool(barrier or self.missing_samples or partial)
+        message = (f"iteration {row['iteration']}: rms e1 {row['rms_e1']:.3e} m, "
+                   f"max|gamma2|/kb2 {row['max_gamma2'] / self.limits.kb2:.3f}"
+                   + (" (partial: samples missing)" if partial else ""))
+        values = [(name, str(row[name]) if name == "iteration" else repr(float(row[name])))
+                  for name, *_ in COLUMNS]
+        values += [("barrier_samples", str(barrier)),
+                   ("missing_samples_total", str(self.missing_samples)),
+                   ("rejected_samples_total", str(self.rejections.total)),
+                   ("partial", "true" if partial else "false")]
+        return IterationSummary(self._last_t_ns, "warn" if warn else "ok", message,
+                                tuple(values), row, partial)
+
+    # -- modes, faults, the watchdog ---------------------------------------------
+    def _set_mode(self, mode: str, reason: str) -> None:
+        if mode == self.mode and reason == self.reason:
+            return
+        self.mode = mode
+        self.reason = reason
+        self._publish_status()
+
+    def _latch(self, kind: str, reason: str) -> bool:
+        """Enter the fault state (the safe pressure until reset_fault); False if not entered.
+
+        The caller sends the safe pressure: as the current sample's answer, or
+        :meth:`_command_safe` when no sample is being answered.
+        """
+        if self.mode in ("fault", "done"):
+            return False
+        self.faults_latched += 1
+        self.fault_kind = kind
+        law = self.law
+        if law is not None and law.in_iteration:
+            # The iteration in progress is abandoned: learning resumes, after a reset,
+            # from the last finished iteration's buffers.
+            self.law = make_law(self.settings, self.samples, initial_buffers=law.finished)
+            self._iteration_index = None
+            self.iteration_complete = False
+        self._log.error(f"FAULT ({kind}): {reason}; commanding the safe pressure "
+                        f"{self.safety.safe_pressure:g} Pa until {api.RESET_FAULT.name}")
+        self._set_mode("fault", f"{kind}: {reason}")
+        return True
+
+    def _reenter(self, n: int, x1: float, x2: float) -> None:
+        """After a reset, at an iteration boundary: a lead-in from the measured state."""
+        s = self.scenario
+        try:
+            lead = plan_lead_in(self.reference, x1, x2,
+                                float(s.get("alignment.lead_in_duration")), s.sample_rate,
+                                float(s.get("alignment.position_tolerance")),
+                                float(s.get("alignment.velocity_tolerance")),
+                                float(s.get("alignment.dwell")))
+        except TrajectoryError as exc:
+            self._latch("constraint", f"no lead-in back onto the orbit: {exc}")
+            return
+        self._set_alignment(lead, n)
+        learned = self.law.completed_iterations if self.law is not None else 0
+        self._set_mode("running", f"resumed after a reset: lead-in of "
+                       f"{self._align_samples} samples, then learning from iteration "
+                       f"{learned + 1}")
+
+    def reset_fault(self, now_ns: int) -> tuple[bool, str]:
+        """Return (accepted, message) for a ``reset_fault`` request at ``now_ns``."""
+        if self.mode != "fault":
+            return False, f"no latched fault to reset (mode {self.mode})"
+        persists = self._fault_persists(now_ns)
+        if persists:
+            message = f"refused: {persists}"
+            self._log.warning(f"{api.RESET_FAULT.name} {message}")
+            return False, message
+        message = (f"fault '{self.fault_kind}' cleared; the safe pressure until the next "
+                   "iteration boundary, then a lead-in and learning from the last finished "
+                   "iteration")
+        self._log.info(f"{api.RESET_FAULT.name}: {message}")
+        self._set_mode("resuming", message)
+        return True, message
+
+    def _fault_persists(self, now_ns: int) -> str:
+        if self.fault_kind == "plant" and self._plant_fault:
+            return f"the plant still reports a fault: {self._plant_fault}"
+        if self._last_valid_ns is None or now_ns - self._last_valid_ns >= self._watchdog_ns:
+            return f"no valid state for {self.safety.watchdog_timeout_s:g} s"
+        limits = self._limits
+        if abs(self._last_x1) >= limits.position_limit or \
+                abs(self._last_x2) >= limits.velocity_limit:
+            return (f"the state ({self._last_x1!r} m, {self._last_x2!r} m/s) is still at or "
+                    f"past a constraint (|x1| < {limits.position_limit:g} m, "
+                    f"|x2| < {limits.velocity_limit:g} m/s)")
+        return ""
+
+    def _command_safe(self, now_ns: int) -> SafeCommand:
+        """Return the safe pressure stamped as the newest sample answered.
+
+        The plant takes it as a new answer to that sample (interface, "What a
+        plant must do").
+        """
+        self._last_safe_ns = now_ns
+        return self._last_t_ns, self.safety.safe_pressure
+
+    def check_watchdog(self, now_ns: int) -> SafeCommand | None:
+        """Return the safe command if no valid sample came for ``watchdog.timeout``.
+
+        Asked on a timer (a fifth of the timeout); while the silence lasts the
+        safe pressure is repeated every timeout.
+        """
+        if self._last_valid_ns is None or self.mode in ("waiting", "done"):
+            return None
+        silence = now_ns - self._last_valid_ns
+        if silence < self._watchdog_ns:
+            return None
+        if self.mode == "running":
+            self.watchdog_trips += 1
+            reason = (f"no valid {api.STATE.name} for {silence * 1e-9:.3f} s (watchdog.timeout "
+                      f"{self.safety.watchdog_timeout_s:g} s; last accepted stamp "
+                      f"{self._last_t_ns} ns, {self.rejections.total} rejected so far)")
+            self._log.error(f"WATCHDOG: {reason}; commanding the safe pressure "
+                            f"{self.safety.safe_pressure:g} Pa")
+            self._set_mode("watchdog", reason)
+            return self._command_safe(now_ns)
+        if now_ns - self._last_safe_ns >= self._watchdog_ns:
+            return self._command_safe(now_ns)
+        return None
+
+    def on_plant_status(self, statuses: Iterable[tuple[int, str]], now_ns: int
+                        ) -> SafeCommand | None:
+        """Take the plant's status, (level, text) per entry; a fault latches.
+
+        Returns the safe command when a fault was latched now.
+        """
+        for level, text in statuses:
+            if level == api.PLANT_FAULT_LEVEL:
+                self._plant_fault = text
+                if self.mode not in ("waiting", "done") and \
+                        self._latch("plant", f"the plant reports: {text}"):
+                    return self._command_safe(now_ns)
+                return None
+        self._plant_fault = ""
+        return None
+
+    def on_reference_liveliness(self, alive: bool, now_ns: int) -> SafeCommand | None:
+        """Follow pm_reference's liveliness: lost -> the watchdog's safe pressure until back.
+
+        Not a latched fault: the controller does not need the node per sample (it
+        has the latched trajectory), and a liveliness blip on a starved machine
+        must not end a trial.  Returns the safe command when it is lost now.
+        """
+        self._reference_alive = alive
+        if not alive and self.mode == "running":
+            self.watchdog_trips += 1
+            reason = (f"{api.REFERENCE_TRAJECTORY.name}'s publisher (pm_reference) lost its "
+                      "liveliness: the node died or stalls")
+            self._log.error(f"WATCHDOG: {reason}; commanding the safe pressure "
+                            f"{self.safety.safe_pressure:g} Pa until it is back")
+            self._set_mode("watchdog", reason)
+            return self._command_safe(now_ns)
+        if alive and self.mode == "watchdog" and self._last_valid_ns is not None \
+                and now_ns - self._last_valid_ns < self._watchdog_ns:
+            self._log.info("pm_reference's liveliness is back")
+            self._set_mode("running", "pm_reference's liveliness returned")
+        return None
+
+    def status_values(self) -> list[tuple[str, str]]:
+        """Return ``controller_status``'s key-value pairs (the interface's keys)."""
+        values = [("mode", self.mode), ("reason", self.reason), ("fault_kind", self.fault_kind),
+                  ("safe_pressure_pa", repr(self.safety.safe_pressure)),
+                  ("watchdog_timeout_s", repr(self.safety.watchdog_timeout_s)),
+                  ("watchdog_trips", str(self.watchdog_trips)),
+                  ("faults_latched", str(self.faults_latched)),
+                  ("rejected_total", str(self.rejections.total)),
+                  ("missing_samples_total", str(self.missing_samples)),
+                  ("learned_iterations",
+                   str(self.law.completed_iterations if self.law is not None else 0)),
+                  ("resumed_sha256", self.resumed_sha256)]
+        values += [(f"rejected_{rule}", str(count))
+                   for rule, count in self.rejections.counts.items()]
+        return values
+
+    # -- runtime parameters -------------------------------------------------------
+    def request_parameters(self, changes: Mapping[str, Any]) -> tuple[bool, str]:
+        """Return (accepted, reason) for new values of the law's parameters.
+
+        Checked at once (:func:`~pm_ilc_controller.safety.runtime_change`: Remark 2
+        and the other preconditions); an accepted change is applied at the next
+        iteration boundary (at once before the reference is known).
+        """
+        try:
+            scenario = runtime_change(self._pending_scenario or self.scenario, changes,
+                                      self.reference, self.dt_ns * 1e-9)
+        except (ScenarioError, ValueError) as exc:
+            reason = f"refused {describe_changes(changes.items())}: {exc}"
+            self._log.warning(reason)
+            return False, reason
+        if self.law is None:
+            self._set_scenario(scenario)
+            when = "at start"
+        else:
+            self._pending_scenario = scenario
+            when = "at the next iteration boundary"
+        reason = f"accepted {describe_changes(changes.items())}: applied {when}"
+        self._log.info(reason)
+        return True, reason
