@@ -11,7 +11,8 @@ from pm_description.interface import JOINT_NAME
 from pm_description.scenario import ScenarioError, load_scenario, paper_scenario_path
 from pm_description.trajectory import plan_lead_in, sinusoid
 from pm_ilc_controller.safety import (REJECTION_RULES, RUNTIME_PARAMETERS, RejectionCounter,
-                                      SafetyLimits, check_state, runtime_change)
+                                      SafetyConfig, SafetyLimits, check_state, runtime_change,
+                                      safety_parameters)
 
 LIMITS = SafetyLimits(position_range=0.1, velocity_range=2.0, position_limit=0.02,
                       velocity_limit=0.15)
@@ -126,3 +127,36 @@ def test_a_negative_dwell_is_refused():
     ref = sinusoid(0.015, 1.0, 1000.0)
     with pytest.raises(TrajectoryError, match="alignment.dwell = -0.1"):
         plan_lead_in(ref, 0.0, 0.0, 1.0, 1000.0, 1e-6, 1e-5, dwell=-0.1)
+
+
+def _safety_values(scenario, **values):
+    defaults = {name: default for name, default, _ in safety_parameters(scenario)}
+    defaults.update({name.replace("__", "."): v for name, v in values.items()})
+    return defaults
+
+
+def test_the_safety_parameters_default_to_the_documented_values(scenario):
+    config = SafetyConfig.from_values(scenario, _safety_values(scenario))
+    assert config.watchdog_timeout_s == 0.1 and config.watchdog_timeout_ns == 100_000_000
+    assert config.safe_pressure == scenario.nominal_pressure          # P0
+    assert config.limits == SafetyLimits(0.1, 2.0, scenario.position_limit,
+                                         scenario.velocity_limit)
+    assert dict(config.fault_on) == {"constraint": True, "barrier": True, "valve_range": True}
+    valve = scenario.valve()
+    assert config.valve_range == (valve.min_pressure, valve.max_pressure)
+
+
+@pytest.mark.parametrize("values, match", [
+    (dict(watchdog__timeout=0.0), "watchdog.timeout = 0.0 s must be a finite time > 0"),
+    (dict(watchdog__timeout=math.inf), "watchdog.timeout = inf"),
+    (dict(watchdog__safe_pressure=-1.0), "watchdog.safe_pressure = -1.0 Pa must be within"),
+    (dict(input__position_range=0.01), "must exceed constraints.position_limit"),
+])
+def test_bad_safety_parameters_are_refused_naming_the_value(scenario, values, match):
+    with pytest.raises(ScenarioError, match=match):
+        SafetyConfig.from_values(scenario, _safety_values(scenario, **values))
+
+
+def test_a_fault_kind_can_be_switched_off(scenario):
+    config = SafetyConfig.from_values(scenario, _safety_values(scenario, faults__barrier=False))
+    assert dict(config.fault_on) == {"constraint": True, "barrier": False, "valve_range": True}
