@@ -519,3 +519,17 @@ def test_a_reference_with_another_sample_period_is_refused():
                                lambda summary: None)
     with pytest.raises(ScenarioError, match="sample_rate"):
         sup.set_reference(None, REFERENCE, 0, 2 * DT_NS)
+
+
+def test_samples_missing_at_the_end_of_an_iteration_are_held_when_the_next_one_starts():
+    rig = Rig()
+    expected = ExpectedLaw()
+    for n in list(range(0, N - 5)) + [N]:
+        x1, x2 = state_of(n)
+        assert rig.step(n) == expected.pressure(n, x1, x2)
+    (summary,) = rig.summaries
+    assert summary.partial and summary.row["iteration"] == 1
+    assert summary.stamp_ns == N * DT_NS          # closed by the sample that started the next
+    assert dict(summary.values)["missing_samples_total"] == "5"
+    assert rig.status["missing_samples_total"] == "5"
+    assert same_values(rig.saved[0], expected.law.finished)

@@ -1,6 +1,10 @@
 """The controller's safety behaviour through DDS: a real pm_ilc_controller process fed by a
 scripted plant in this test process (README "Faults", rows 1-5).
 
+The wiring test: the rules themselves are the supervisor's, driven sample by sample
+in tests/pure/test_supervisor.py; here each row is provoked once through the node's
+topics, service and parameters.
+
 The scripted plant publishes ``joint_states`` sample by sample (waiting for each
 answer, as a lockstep plant does), the latched ``reference_trajectory`` (t0 = 0, no
 lead-in) and ``sim_status``; it checks each ``pressure_command`` against the same law
