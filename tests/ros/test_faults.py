@@ -46,8 +46,9 @@ P0_KPA = SCENARIO.nominal_pressure / api.PA_PER_KPA
 SAFE_PA = 300000.0          # distinct from P0, so a safe command is recognisable
 WATCHDOG_S = 0.2
 
+
 def state_of(n: int) -> tuple[float, float]:
-    """The scripted plant's state at learning sample n: near the orbit, deterministic."""
+    """Return the scripted plant's state at sample n: near the orbit, deterministic."""
     k = n % N
     return (float(REFERENCE.x1[k]) + 2e-4 * math.sin(0.01 * n),
             float(REFERENCE.x2[k]) + 1e-3 * math.cos(0.013 * n))
@@ -400,8 +401,8 @@ def test_pm_ilc_ctl_shows_the_status_resets_and_sets_parameters_from_a_terminal(
     x1 = SCENARIO.position_limit * 1.01
     plant.step(10, x1, 0.0)
     plant.spin_until(lambda: plant.status.get("mode") == "fault", 2.0, "fault")
-    env = dict(os.environ, PYTHONPATH=os.pathsep.join(filter(None, [PYTHONPATH,
-                                                                       os.environ.get("PYTHONPATH")])))
+    env = dict(os.environ, PYTHONPATH=os.pathsep.join(
+        filter(None, [PYTHONPATH, os.environ.get("PYTHONPATH")])))
 
     def ctl(*args: str) -> subprocess.CompletedProcess[str]:
         """Run pm_ilc_ctl while this process keeps answering the graph (spinning)."""
