@@ -61,6 +61,7 @@ from pm_ros_common.serialization import cdr_template
 from pm_ros_common.stamps import stamp_ns
 
 from .baselines import describe_law
+from .buffers import LearningBuffers
 from .persistence import LATEST_BUFFERS, BackgroundSaver, load_latest
 from .safety import SafetyConfig, safety_parameters
 from .supervisor import MODE_SEVERITY, ControllerSupervisor, IterationSummary, SafeCommand
@@ -96,7 +97,8 @@ class IlcControllerNode(Node):
             name: declare_extra(self, name, default, description)
             for name, default, description in safety_parameters(scenario)})
         folder = Path(buffer_dir) if buffer_dir else None
-        initial = self._load_resume_buffers(folder, scenario.to_yaml()) if resume else None
+        initial, sha256 = self._load_resume_buffers(folder, scenario.to_yaml()) if resume \
+            else (None, "")
         self._saver = BackgroundSaver(folder) if folder is not None else None
 
         self._command_pub = self.create_publisher(
@@ -112,8 +114,7 @@ class IlcControllerNode(Node):
         self.supervisor = ControllerSupervisor(
             scenario, safety, self.get_logger(), self._publish_status, self._publish_summary,
             save_buffers=self._saver, trial_iterations=trial_iterations,
-            initial_buffers=initial,
-            resumed_sha256=initial.sha256() if initial is not None else "")
+            initial_buffers=initial, resumed_sha256=sha256)
 
         # The loop's messages go out as CDR templates patched in place (pm_ros_common.cdr:
         # 4 us a publish instead of rclpy's 11-17 us conversion), and joint_states is
@@ -160,17 +161,19 @@ class IlcControllerNode(Node):
         self._publish_status()
 
     # -- start-up -----------------------------------------------------------
-    def _load_resume_buffers(self, folder: Path | None, scenario_yaml: str) -> Any:
+    def _load_resume_buffers(self, folder: Path | None, scenario_yaml: str
+                             ) -> tuple[LearningBuffers | None, str]:
         if folder is None:
             raise ScenarioError("buffers.resume = true needs buffers.directory")
         buffers = load_latest(folder, scenario_yaml)
         path = folder / LATEST_BUFFERS
         if buffers is None:
             self.get_logger().info(f"buffers.resume: no {path} yet, starting from zero")
-        else:
-            self.get_logger().info(f"resuming from {path}: {buffers.iteration} iterations "
-                                   f"learned, sha256 {buffers.sha256()}")
-        return buffers
+            return None, ""
+        sha256 = buffers.sha256()
+        self.get_logger().info(f"resuming from {path}: {buffers.iteration} iterations learned, "
+                               f"sha256 {sha256}")
+        return buffers, sha256
 
     def _on_reference(self, msg: Any) -> None:
         if self.supervisor.has_reference:

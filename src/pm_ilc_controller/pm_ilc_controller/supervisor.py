@@ -216,7 +216,9 @@ class ControllerSupervisor:
     def on_state(self, t_ns: int, x1: float, x2: float, now_ns: int) -> float | None:
         """Return the absolute pressure [Pa] answering a sample, or None if it is rejected.
 
-        ``x1``, ``x2`` come from a sample of the rig's one joint (the fast decoder's
+        Running, the answer is the law's ``P0 + u`` (u = u_ilc + u_r of (4), the
+        learning (5)-(6) stored for phase k); otherwise, or when the sample latches a
+        fault, the safe pressure.  ``x1``, ``x2`` come from a sample of the rig's one joint (the fast decoder's
         case; :meth:`on_state_message` judges any other).  When the law answered,
         :attr:`law_values` holds its sample and :attr:`law_sample_ready` is True;
         when :attr:`iteration_complete` is True afterwards, call
