@@ -218,11 +218,12 @@ class ControllerSupervisor:
 
         Running, the answer is the law's ``P0 + u`` (u = u_ilc + u_r of (4), the
         learning (5)-(6) stored for phase k); otherwise, or when the sample latches a
-        fault, the safe pressure.  ``x1``, ``x2`` come from a sample of the rig's one joint (the fast decoder's
-        case; :meth:`on_state_message` judges any other).  When the law answered,
-        :attr:`law_values` holds its sample and :attr:`law_sample_ready` is True;
-        when :attr:`iteration_complete` is True afterwards, call
-        :meth:`close_iteration` (after publishing: it is not per sample).
+        fault, the safe pressure.  ``x1``, ``x2`` come from a sample of the rig's one
+        joint (the fast decoder's case; :meth:`on_state_message` judges any other).
+        When the law answered, :attr:`law_values` holds its sample and
+        :attr:`law_sample_ready` is True; when :attr:`iteration_complete` is True
+        afterwards, call :meth:`close_iteration` (after publishing: it is not per
+        sample).
         """
         self.law_sample_ready = False
         n, off_grid = divmod(t_ns - self.t0_ns, self.dt_ns)
