@@ -50,13 +50,13 @@ from pm_bag import (
 )
 from pm_bag.metadata import TopicRecord, bag_metadata, stored_bag_metadata, write_metadata_yaml
 from pm_bag.qos import INFINITE_DURATION_NS, parse_qos_yaml, qos_profiles, qos_yaml
+from support.reference_bag import (SCENARIO_YAML, T0, load_metadata_yaml, topics_with,
+                                   write_reference_bag)
 
 PACKAGE_DIR = Path(pm_bag.__file__).parent
 #: The modules of pm_bag that may import rclpy (tests/pure/test_packaging.py: ROS_MODULES).
 ROS_MODULES = {"rclpy_decode", "recorder_node", "replay_node"}
 STORE = get_typestore(Stores.ROS2_JAZZY)
-T0 = 1_700_000_000_000_000_000  # a plausible epoch time in ns
-SCENARIO_YAML = "scenario:\n  name: paper_case1\n  trials: 30\n"
 
 
 def new(type_name: str, **fields: Any) -> Any:
@@ -104,45 +104,14 @@ def wrench(k: int) -> Any:
                           torque=new(vector, x=-0.25 * k, y=0.0, z=0.0)))
 
 
-TOPICS = {  # topic -> (type, builder, count, period ns)
-    "/joint_states": ("sensor_msgs/msg/JointState", joint_state, 300, 1_000_000),
-    "/diagnostics": ("diagnostic_msgs/msg/DiagnosticArray", diagnostics, 7, 40_000_000),
-    "/ilc/theta": ("std_msgs/msg/Float64MultiArray", multi_array, 30, 10_000_000),
-    "/load/wrench": ("geometry_msgs/msg/WrenchStamped", wrench, 60, 5_000_000),
-}
-
-
-def write_reference_bag(folder: Path, **writer_kwargs) -> dict[str, list[tuple[int, bytes]]]:
-    """Write TOPICS interleaved in time order; return topic -> [(log_time, cdr)]."""
-    events = []
-    for topic, (_type, build, count, period) in TOPICS.items():
-        for k in range(count):
-            events.append((T0 + 3 + k * period, topic, serialize_message(build(k))))
-    events.sort()
-    written: dict[str, list[tuple[int, bytes]]] = {topic: [] for topic in TOPICS}
-    with Rosbag2Writer(folder, **writer_kwargs) as writer:
-        writer.add_topic("/joint_states", "sensor_msgs/msg/JointState",
-                         [{"history": 1, "depth": 0, "reliability": "best_effort",
-                           "durability": 2, "deadline": {"sec": 0, "nsec": 0}}])
-        writer.add_topic("/diagnostics", "diagnostic_msgs/msg/DiagnosticArray",
-                         QosProfile(durability="transient_local", depth=1))
-        writer.add_topic("/ilc/theta", "std_msgs/msg/Float64MultiArray")
-        writer.add_topic("/load/wrench", "geometry_msgs/msg/WrenchStamped")
-        writer.add_metadata("scenario", {"yaml": SCENARIO_YAML, "name": "paper_case1"})
-        for log_time, topic, data in events:
-            writer.write(topic, data, log_time, publish_time_ns=log_time - 1)
-            written[topic].append((log_time, data))
-    return written
-
-
-def load_metadata_yaml(folder: Path) -> dict:
-    return yaml.safe_load((folder / "metadata.yaml").read_text())["rosbag2_bagfile_information"]
+TOPICS = topics_with({"/joint_states": joint_state, "/diagnostics": diagnostics,
+                     "/ilc/theta": multi_array, "/load/wrench": wrench})
 
 
 @pytest.fixture
 def reference_bag(tmp_path: Path):
     folder = tmp_path / "bags" / "trial_001"
-    written = write_reference_bag(folder)
+    written = write_reference_bag(folder, TOPICS, serialize_message)
     return folder, written
 
 
@@ -485,7 +454,7 @@ def messages_in_complete_chunks(mcap_path: Path, cut: int) -> list[tuple[int, by
 
 def test_truncated_file_reads_up_to_last_full_chunk_and_recovers(tmp_path):
     folder = tmp_path / "trial_cut"
-    written = write_reference_bag(folder, chunk_size=8 * 1024)
+    written = write_reference_bag(folder, TOPICS, serialize_message, chunk_size=8 * 1024)
     mcap_path = folder / "trial_cut_0.mcap"
     size = mcap_path.stat().st_size
     cut = int(size * 0.6)
@@ -541,7 +510,8 @@ def test_truncated_file_reads_up_to_last_full_chunk_and_recovers(tmp_path):
 def test_truncated_chunk_without_crc_yields_no_partial_message(tmp_path):
     """A chunk cut inside its last message is dropped whole even when it has no CRC."""
     folder = tmp_path / "trial_nocrc"
-    write_reference_bag(folder, storage_config={"chunkSize": 8 * 1024, "noChunkCRC": True})
+    write_reference_bag(folder, TOPICS, serialize_message,
+                        storage_config={"chunkSize": 8 * 1024, "noChunkCRC": True})
     mcap_path = folder / "trial_nocrc_0.mcap"
     with open(mcap_path, "rb") as handle:
         chunks = sorted(make_reader(handle).get_summary().chunk_indexes,
@@ -966,7 +936,7 @@ def test_recover_of_a_file_cut_after_its_header_gives_an_empty_valid_bag(tmp_pat
 
 def test_command_line_info_and_recover(tmp_path, capsys):
     folder = tmp_path / "trial_001"
-    written = write_reference_bag(folder, chunk_size=8 * 1024)
+    written = write_reference_bag(folder, TOPICS, serialize_message, chunk_size=8 * 1024)
     assert cli.main(["info", str(folder)]) == 0
     info = yaml.safe_load(capsys.readouterr().out)
     assert info["complete"] is True and info["message_count"] == 397

@@ -32,50 +32,14 @@ from std_srvs.srv import Trigger  # noqa: E402
 from pm_description import interface as api  # noqa: E402
 from pm_ros_common.qos import msg_type, qos_profile, with_liveliness  # noqa: E402
 from pm_ros_common.stamps import set_stamp, stamp_ns  # noqa: E402
-from pm_description.scenario import CONTROLLER_NODE, load_scenario  # noqa: E402
-from pm_ilc_controller.baselines import make_law  # noqa: E402
+from pm_description.scenario import CONTROLLER_NODE  # noqa: E402
 from pm_ros_common.reference_codec import trajectory_to_message  # noqa: E402
 
+from support.fault_script import (N, REFERENCE, SAFE_PA, SCENARIO, WATCHDOG_S,  # noqa: E402
+                                  ExpectedLaw, state_of)
 from support.node_processes import DT_NS, PARAMS, Process  # noqa: E402
 
 pytestmark = pytest.mark.ros
-
-SCENARIO = load_scenario(PARAMS)
-REFERENCE = SCENARIO.reference()
-N = REFERENCE.samples
-P0_KPA = SCENARIO.nominal_pressure / api.PA_PER_KPA
-SAFE_PA = 300000.0          # distinct from P0, so a safe command is recognisable
-WATCHDOG_S = 0.2
-
-
-def state_of(n: int) -> tuple[float, float]:
-    """Return the scripted plant's state at sample n: near the orbit, deterministic."""
-    k = n % N
-    return (float(REFERENCE.x1[k]) + 2e-4 * math.sin(0.01 * n),
-            float(REFERENCE.x2[k]) + 1e-3 * math.cos(0.013 * n))
-
-
-class ExpectedLaw:
-    """The controller's law, run here on the samples it should have accepted."""
-
-    def __init__(self, settings: Any = None) -> None:
-        self.law = make_law(settings or SCENARIO.controller(), N)
-        self.iteration = -1
-
-    def pressure(self, n: int, x1: float, x2: float) -> float:
-        i, k = divmod(n, N)
-        law = self.law
-        if law.in_iteration and i != self.iteration:
-            law.hold_until(N)
-            law.finish_iteration()
-        if not law.in_iteration:
-            law.start_iteration()
-            self.iteration = i
-        if k > law.visited:
-            law.hold_until(k)
-        out = law.step(k, x1, x2, float(REFERENCE.x1[k]), float(REFERENCE.x2[k]),
-                       float(REFERENCE.x2_dot[k]))
-        return (P0_KPA + out.u) * api.PA_PER_KPA
 
 
 class ScriptedPlant:

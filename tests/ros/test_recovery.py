@@ -201,9 +201,13 @@ def test_a_controller_killed_mid_iteration_resumes_from_its_saved_buffers(stack,
     # The last finished iteration (or the one before, if its save was still being written).
     assert killed_in - 2 <= saved.iteration <= killed_in - 1
     assert saved.equals(LearningBuffers.load(buffers / f"iteration_{saved.iteration:04d}.npz"))
+    # Iterations are labelled by the count learned: when the last save had not landed,
+    # the resumed labels lag the plant's periods by one, and the trial ends a label early.
+    lag = killed_in - 1 - saved.iteration
+    last = iterations - lag
     restarted = start(CONTROLLER, f"watchdog.timeout:={DEADLINE_S}",
                       f"trial.iterations:={iterations}", *args)
-    obs.spin_until(lambda: iterations in obs.rows, 90.0, f"iteration {iterations}",
+    obs.spin_until(lambda: last in obs.rows, 90.0, f"iteration {last}",
                    (restarted, ref, sim))
     log = restarted.output()
     assert f"resuming from {buffers / 'latest.npz'}: {saved.iteration} iterations learned, " \
@@ -216,7 +220,7 @@ def test_a_controller_killed_mid_iteration_resumes_from_its_saved_buffers(stack,
     assert int(obs.rows[interrupted]["missing_samples_total"]) > 0
     # The next full iterations learn like an uninterrupted run's.
     offline = simulate(load_scenario(PARAMS), iterations)
-    for i in range(interrupted + 1, iterations + 1):
+    for i in range(interrupted + 1, last + 1):
         assert obs.rows[i]["partial"] == "false"
         resumed = float(obs.rows[i]["rms_e1"])
         uninterrupted = float(np.sqrt(np.mean(offline.signals["e1"][i - 1] ** 2)))

@@ -12,7 +12,6 @@ from __future__ import annotations
 from pathlib import Path
 
 import pytest
-import yaml
 from mcap.reader import make_reader
 from rclpy.serialization import deserialize_message, serialize_message
 from rosbags.rosbag2 import Reader
@@ -21,11 +20,10 @@ from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus, KeyValue
 from geometry_msgs.msg import WrenchStamped
 from pm_bag import QosProfile, Rosbag2Writer, bag_info, rclpy_decode, read_bag
 from pm_bag.rclpy_decode import iter_decoded
+from support.reference_bag import (SCENARIO_YAML, T0, load_metadata_yaml, topics_with,
+                                   write_reference_bag)
 from sensor_msgs.msg import JointState
 from std_msgs.msg import Float64MultiArray, MultiArrayDimension
-
-T0 = 1_700_000_000_000_000_000  # a plausible epoch time in ns
-SCENARIO_YAML = "scenario:\n  name: paper_case1\n  trials: 30\n"
 
 
 def joint_state(k: int) -> JointState:
@@ -65,45 +63,14 @@ def wrench(k: int) -> WrenchStamped:
     return msg
 
 
-TOPICS = {  # topic -> (type, builder, count, period ns)
-    "/joint_states": ("sensor_msgs/msg/JointState", joint_state, 300, 1_000_000),
-    "/diagnostics": ("diagnostic_msgs/msg/DiagnosticArray", diagnostics, 7, 40_000_000),
-    "/ilc/theta": ("std_msgs/msg/Float64MultiArray", multi_array, 30, 10_000_000),
-    "/load/wrench": ("geometry_msgs/msg/WrenchStamped", wrench, 60, 5_000_000),
-}
-
-
-def write_reference_bag(folder: Path, **writer_kwargs) -> dict[str, list[tuple[int, bytes]]]:
-    """Write TOPICS interleaved in time order; return topic -> [(log_time, cdr)]."""
-    events = []
-    for topic, (_type, build, count, period) in TOPICS.items():
-        for k in range(count):
-            events.append((T0 + 3 + k * period, topic, serialize_message(build(k))))
-    events.sort()
-    written: dict[str, list[tuple[int, bytes]]] = {topic: [] for topic in TOPICS}
-    with Rosbag2Writer(folder, **writer_kwargs) as writer:
-        writer.add_topic("/joint_states", "sensor_msgs/msg/JointState",
-                         [{"history": 1, "depth": 0, "reliability": "best_effort",
-                           "durability": 2, "deadline": {"sec": 0, "nsec": 0}}])
-        writer.add_topic("/diagnostics", "diagnostic_msgs/msg/DiagnosticArray",
-                         QosProfile(durability="transient_local", depth=1))
-        writer.add_topic("/ilc/theta", "std_msgs/msg/Float64MultiArray")
-        writer.add_topic("/load/wrench", "geometry_msgs/msg/WrenchStamped")
-        writer.add_metadata("scenario", {"yaml": SCENARIO_YAML, "name": "paper_case1"})
-        for log_time, topic, data in events:
-            writer.write(topic, data, log_time, publish_time_ns=log_time - 1)
-            written[topic].append((log_time, data))
-    return written
-
-
-def load_metadata_yaml(folder: Path) -> dict:
-    return yaml.safe_load((folder / "metadata.yaml").read_text())["rosbag2_bagfile_information"]
+TOPICS = topics_with({"/joint_states": joint_state, "/diagnostics": diagnostics,
+                     "/ilc/theta": multi_array, "/load/wrench": wrench})
 
 
 @pytest.fixture
 def reference_bag(tmp_path: Path):
     folder = tmp_path / "bags" / "trial_001"
-    written = write_reference_bag(folder)
+    written = write_reference_bag(folder, TOPICS, serialize_message)
     return folder, written
 
 

@@ -78,13 +78,13 @@ def test_bag_reads_back_with_rosbags_and_matches_metadata(lockstep_trial):
     expected = {"/" + spec.name: spec.type_name for spec in api.TOPICS if spec is not api.CLOCK}
     assert {name: kind for name, (kind, _) in declared.items()} == expected
     store = get_typestore(Stores.ROS2_JAZZY)
-    counts: dict[str, int] = {}
+    counts: dict[str, int] = {name: 0 for name in declared}  # a topic may have no message
     first = last = None
     with Reader(bag) as reader:
         for conn in reader.connections:
             assert conn.msgtype == declared[conn.topic][0]
         for conn, stamp, raw in reader.messages():
-            counts[conn.topic] = counts.get(conn.topic, 0) + 1
+            counts[conn.topic] += 1
             first = stamp if first is None else min(first, stamp)
             last = stamp if last is None else max(last, stamp)
             if conn.topic == "/" + api.STATE.name and counts[conn.topic] == 1:

@@ -48,6 +48,10 @@ __all__ = ["main", "TrialProcesses", "NodeProcess", "node_command", "trial_envir
 DISCOVERY_RANGE = "ROS_AUTOMATIC_DISCOVERY_RANGE"
 DEFAULT_DISCOVERY_RANGE = "LOCALHOST"
 
+#: how long bring-up waits, once the plant or the learned count says the trial is over, for
+#: what has not arrived yet (the plant's final status or the controller's last summaries)
+SUMMARY_GRACE_S = 10.0
+
 NODE_MODULES = {
     "pm_recorder": "pm_bag.recorder_node",
     "pm_ilc_controller": "pm_ilc_controller.controller_node",
@@ -383,13 +387,15 @@ def run_trial(scenario: Scenario, scenario_path: Path, iterations: int, clock_mo
                 shown = i
             complete = listener.sim_status.get("trial_complete") == "true"
             if len(rows) >= iterations or complete:
-                # Wait briefly for the plant's final status (its late/missing counts), or
-                # for the last summary when the plant finished first (a fault can cost
-                # iterations: the plant ends on time, not on the learned count).
+                # Wait for the plant's final status (its late/missing counts), or for the
+                # summaries still missing when the plant finished first: a fault can cost
+                # iterations (the plant ends on time, not on the learned count), and on a
+                # loaded machine this process can discover the controller only after the
+                # trial -- the summaries are latched (transient_local), so they still come.
                 if finished_at is None:
                     finished_at = time.monotonic()
                 if ((complete and len(rows) >= iterations)
-                        or time.monotonic() - finished_at > (2.0 if complete else 5.0)):
+                        or time.monotonic() - finished_at > SUMMARY_GRACE_S):
                     break
             failed = processes.exited()
             if failed is not None:
