@@ -9,36 +9,21 @@ import csv
 import struct
 from pathlib import Path
 
-import numpy as np
 import pytest
 
 from pm_description import interface as api
 from pm_description.scenario import load_scenario, paper_scenario_path
-from pm_ilc_tools import analyze_cli
 from pm_ilc_tools.analysis import (SCENARIO_METADATA, SIGNAL_OF_LABEL, TRIAL_METADATA,
                                    BagAnalysisError, load_trial)
 from pm_ilc_controller.metrics import COLUMNS, Limits, trial_table
 from pm_bag import Rosbag2Writer
 from pm_ilc_controller.simulation import simulate
+from support.analysis import assert_rows_close, run_cli
 
 ITERATIONS = 3
 TRIAL = "lockstep3"
 FIGURES = ("fig_errors.png", "fig_control_first.png", "fig_control_last.png", "fig_states.png")
 ROOT = Path(__file__).resolve().parents[2]
-
-
-def assert_rows_close(rows, expected, rtol: float = 1e-9) -> None:
-    assert [r["iteration"] for r in rows] == [r["iteration"] for r in expected]
-    for row, want in zip(rows, expected):
-        for name, *_ in COLUMNS[1:]:
-            np.testing.assert_allclose(row[name], want[name], rtol=rtol, atol=0.0,
-                                       err_msg=f"iteration {row['iteration']}, {name}")
-
-
-def run_cli(capsys, *args: str) -> tuple[int, str, str]:
-    code = analyze_cli.main([str(a) for a in args])
-    out = capsys.readouterr()
-    return code, out.out, out.err
 
 
 # --- pure checks ----------------------------------------------------------------------------

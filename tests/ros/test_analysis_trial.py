@@ -34,11 +34,11 @@ import numpy as np
 import pytest
 
 from pm_description.scenario import load_scenario, paper_scenario_path
-from pm_ilc_tools import analyze_cli
 from pm_ilc_tools.analysis import (BagAnalysisError, load_trial, rerun)
-from pm_ilc_controller.metrics import COLUMNS, Limits, trial_table
+from pm_ilc_controller.metrics import Limits, trial_table
 from pm_bag import Rosbag2Writer, bag_info, read_bag
 from pm_ilc_controller.simulation import simulate
+from support.analysis import assert_rows_close, run_cli
 
 ITERATIONS = 3
 TRIAL = "lockstep3"
@@ -73,20 +73,6 @@ def offline_table():
     record = simulate(scenario, ITERATIONS)
     limits = Limits(settings.kb1, settings.kb2, scenario.position_limit, scenario.velocity_limit)
     return record, trial_table(record.signals, limits)
-
-
-def assert_rows_close(rows, expected, rtol: float = 1e-9) -> None:
-    assert [r["iteration"] for r in rows] == [r["iteration"] for r in expected]
-    for row, want in zip(rows, expected):
-        for name, *_ in COLUMNS[1:]:
-            np.testing.assert_allclose(row[name], want[name], rtol=rtol, atol=0.0,
-                                       err_msg=f"iteration {row['iteration']}, {name}")
-
-
-def run_cli(capsys, *args: str) -> tuple[int, str, str]:
-    code = analyze_cli.main([str(a) for a in args])
-    out = capsys.readouterr()
-    return code, out.out, out.err
 
 
 def filtered_copy(bag: Path, dest: Path, drop: set[str]) -> Path:
