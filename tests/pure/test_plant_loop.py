@@ -218,6 +218,15 @@ def test_realtime_holds_the_newest_answer_and_counts_late_and_missing_commands()
     assert values(loop)["missing_commands"] == 2 and loop.status_level() == WARN
 
 
+def test_undecodable_commands_are_counted_in_sim_status_and_only_the_first_is_logged():
+    for loop in (RealtimeLoop(DT, applied), LockstepLoop(DT, applied, 5.0)):
+        assert dict(loop.status_values("0.0"))["malformed_commands"] == 0
+        assert loop.on_malformed_command() is True            # the first: log it
+        assert loop.on_malformed_command() is False
+        assert dict(loop.status_values("0.0"))["malformed_commands"] == 2
+        assert loop.commands_received == 0 and loop.stale_commands == 0
+
+
 def test_realtime_counts_stale_commands_and_a_re_command_is_no_new_answer():
     loop = RealtimeLoop(DT, applied)
     loop.start(5 * S)

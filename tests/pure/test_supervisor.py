@@ -168,6 +168,21 @@ def test_rejections_of_one_rule_are_logged_first_then_once_a_second():
     assert sum("rejected state sample (non_finite" in m for _, m in rig.log.lines) == 2
 
 
+def test_bytes_that_do_not_decode_are_rejected_as_malformed_and_the_law_goes_on():
+    rig = Rig()
+    expected = ExpectedLaw()
+    for n in range(10):
+        x1, x2 = state_of(n)
+        assert rig.step(n) == expected.pressure(n, x1, x2)
+        if n == 4:
+            rig.sup.on_undecodable_state(4, rig.now)
+            assert not rig.sup.law_sample_ready      # nothing to publish for it
+    assert rig.status["rejected_malformed"] == "1" and rig.status["rejected_total"] == "1"
+    assert rig.sup.mode == "running"
+    assert any("rejected state sample (malformed" in m and "4 bytes that do not decode" in m
+               for _, m in rig.log.lines)
+
+
 def test_watchdog_commands_the_safe_pressure_repeats_it_and_the_law_returns():
     rig = Rig()
     expected = ExpectedLaw()

@@ -27,6 +27,7 @@ from rcl_interfaces.srv import SetParameters  # noqa: E402
 from rclpy.experimental import EventsExecutor  # noqa: E402
 from rclpy.node import Node  # noqa: E402
 from rclpy.parameter import Parameter  # noqa: E402
+from rclpy.serialization import serialize_message  # noqa: E402
 from std_srvs.srv import Trigger  # noqa: E402
 
 from pm_description import interface as api  # noqa: E402
@@ -206,6 +207,31 @@ def test_bad_state_samples_are_rejected_counted_and_never_reach_the_law(rig):
     for rule in counts:
         assert f"rejected state sample ({rule}" in log
     assert "nan" in log and "0.5" in log and "some_other_joint" in log   # logged with the value
+
+
+def test_bytes_that_are_no_joint_state_are_rejected_as_malformed_and_the_node_lives_on(rig):
+    """Raw payloads rclpy cannot decode on joint_states: counted, never answered, no crash."""
+    plant, start = rig
+    controller = start("watchdog.timeout:=10.0")
+    expected = ExpectedLaw()
+    whole = serialize_message(msg_type(api.STATE)(name=[api.JOINT_NAME], position=[0.0],
+                                                  velocity=[0.0]))
+    # (an empty payload never reaches the subscriber: DDS sends no sample for it)
+    garbage = [b"\x00\x01\x00\x00", whole[:len(whole) // 2],
+               b"\x00\x01\x00\x00" + (10**9).to_bytes(4, "little") + b"x" * 16]
+    sent = 0
+    for n in range(40):
+        x1, x2 = state_of(n)
+        assert plant.step(n) == expected.pressure(n, x1, x2), f"sample {n}"
+        if n % 8 == 3:
+            plant.state_pub.publish(garbage[sent % len(garbage)])
+            sent += 1
+            plant.spin_until(lambda: int(plant.status.get("rejected_malformed", 0)) == sent,
+                             5.0, f"malformed rejection {sent}")
+    assert controller.proc.poll() is None
+    assert sorted(plant.commands) == [n * DT_NS for n in range(40)]
+    assert plant.status["mode"] == "running"
+    assert "rejected state sample (malformed" in controller.output()
 
 
 def test_watchdog_commands_the_safe_pressure_and_resumes_with_valid_samples(rig):

@@ -20,6 +20,7 @@ rclpy = pytest.importorskip("rclpy")
 
 from rclpy.experimental import EventsExecutor  # noqa: E402
 from rclpy.node import Node  # noqa: E402
+from rclpy.serialization import serialize_message  # noqa: E402
 
 from pm_description.interface import (CLOCK, JOINT_NAME, PRESSURE, PRESSURE_COMMAND,  # noqa: E402
                                       PRESSURE_FRAME, REFERENCE_TRAJECTORY, SIM_STATUS, STATE,
@@ -168,6 +169,9 @@ def test_lockstep_reproduces_the_offline_plant(launch, graph):
                 cmd.fluid_pressure = command_to_pressure(50.0, p0_kpa)
                 pub.publish(cmd)
                 stale_sent += 1
+        if k == 7:       # bytes that are no FluidPressure: counted malformed, never applied
+            for garbage in (b"\x00\x01\x00\x00", serialize_message(cmd)[:20]):
+                pub.publish(garbage)
         pressure = command_to_pressure(command_sequence(k), p0_kpa)
         sent_kpa.append(pressure_to_command(pressure, p0_kpa))   # what the sim will apply
         set_stamp(cmd.header.stamp, t)
@@ -231,6 +235,8 @@ def test_lockstep_reproduces_the_offline_plant(launch, graph):
     assert status["clock_mode"] == "lockstep" and status["trial_complete"] == "false"
     assert status["stale_commands"] == str(stale_sent) == "2"
     assert status["commands_received"] == str(answered + stale_sent)
+    assert status["malformed_commands"] == "2"
+    assert sim.proc.poll() is None
     assert status["late_commands"] == status["missing_commands"] == "0"
     assert status["level"] == 0
     assert float(status["sim_time"]) == answered * scenario.reference().dt

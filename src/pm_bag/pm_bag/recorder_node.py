@@ -27,7 +27,6 @@ Start alone::
 
 from __future__ import annotations
 
-import struct
 import sys
 import time
 from pathlib import Path
@@ -36,6 +35,7 @@ from typing import Callable
 from rclpy.node import Node
 
 from pm_description import interface as api
+from pm_ros_common.cdr import read_stamp
 from pm_ros_common.node_runner import run_node
 from pm_ros_common.parameters import declare_extra
 from pm_ros_common.qos import msg_type, qos_profile
@@ -47,8 +47,6 @@ __all__ = ["RecorderNode", "main", "SCENARIO_METADATA", "TRIAL_METADATA"]
 
 SCENARIO_METADATA = "pm_ilc.scenario"
 TRIAL_METADATA = "pm_ilc.trial"
-_STAMP = struct.Struct("<iI")
-_CDR_LITTLE_ENDIAN = b"\x00\x01"
 _STAMPED_TOPICS = {t.name for t in api.LOOP_TOPICS} | {api.CLOCK.name}
 
 
@@ -96,18 +94,15 @@ class RecorderNode(Node):
 
     def _writer_for(self, channel: int, stamped: bool) -> Callable[[bytes], None]:
         write = self.writer.write_channel
-        unpack = _STAMP.unpack_from
         now = time.time_ns
 
         if stamped:
             def record_stamped(data: bytes) -> None:
-                if data[:2] == _CDR_LITTLE_ENDIAN:
-                    sec, nanosec = unpack(data, 4)
-                    stamp = sec * 1_000_000_000 + nanosec
-                    if stamp > self._latest_stamp:
-                        self._latest_stamp = stamp
-                else:  # a big-endian peer: fall back to the newest known sample time
+                stamp = read_stamp(data)
+                if stamp is None:  # big-endian or too short: the newest known sample time
                     stamp = self._latest_stamp
+                elif stamp > self._latest_stamp:
+                    self._latest_stamp = stamp
                 write(channel, data, stamp if stamp >= 0 else 0, now())
             return record_stamped
 

@@ -47,7 +47,6 @@ from rclpy.clock import Clock, ClockType
 from rclpy.event_handler import SubscriptionEventCallbacks
 from rclpy.node import Node
 from rclpy.parameter import Parameter
-from rclpy.serialization import deserialize_message
 
 from pm_description import interface as api
 from pm_description.scenario import CONTROLLER_NODE, ScenarioError
@@ -57,7 +56,7 @@ from pm_ros_common.node_runner import run_node
 from pm_ros_common.parameters import declare_extra, declare_scenario
 from pm_ros_common.qos import msg_type, qos_profile, srv_type, with_liveliness
 from pm_ros_common.reference_codec import message_to_trajectory
-from pm_ros_common.serialization import cdr_template
+from pm_ros_common.serialization import cdr_template, deserialize_or_none
 from pm_ros_common.stamps import stamp_ns
 
 from .baselines import describe_law
@@ -209,7 +208,10 @@ class IlcControllerNode(Node):
             t_ns, x1, x2 = fast
             pressure = supervisor.on_state(t_ns, x1, x2, time.monotonic_ns())
         else:                  # anything else: rclpy decodes it, the full rules judge it
-            msg = deserialize_message(data, self._state_type)
+            msg = deserialize_or_none(data, self._state_type)
+            if msg is None:
+                supervisor.on_undecodable_state(len(data), time.monotonic_ns())
+                return
             t_ns = stamp_ns(msg.header.stamp)
             pressure = supervisor.on_state_message(t_ns, msg.name, msg.position, msg.velocity,
                                                    time.monotonic_ns())

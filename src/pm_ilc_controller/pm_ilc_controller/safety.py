@@ -39,7 +39,7 @@ REJECTION_RULES: tuple[tuple[str, str], ...] = (
     ("stamp_repeated", "stamp equal to the last accepted sample's"),
     ("stamp_backwards", "stamp older than the last accepted sample's"),
     ("wrong_joint", "joint names are not the rig's one joint"),
-    ("malformed", "no position or no velocity value"),
+    ("malformed", "bytes that are no JointState, or no position or no velocity value"),
     ("non_finite", "position or velocity is NaN or infinite"),
     ("out_of_range", "position or velocity outside the sensor's physical range"),
 )

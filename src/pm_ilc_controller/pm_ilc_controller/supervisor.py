@@ -337,6 +337,12 @@ class ControllerSupervisor:
             return self.on_state(t_ns, position[0], velocity[0], now_ns)
         return self.on_state(t_ns, 0.0, 0.0, now_ns)   # rejected by its stamp there
 
+    def on_undecodable_state(self, size: int, now_ns: int) -> None:
+        """Reject ``size`` bytes on ``joint_states`` that do not decode: rule ``malformed``."""
+        self.law_sample_ready = False
+        self._reject("malformed", f"{size} bytes that do not decode as "
+                                  f"{api.STATE.type_name}", now_ns)
+
     def _reject(self, rule: str, detail: str, now_ns: int) -> None:
         """Count a bad sample and log it (first, then once a second); it is never used."""
         if self.rejections.add(rule, now_ns):

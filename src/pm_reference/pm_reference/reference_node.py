@@ -42,16 +42,16 @@ from rclpy.clock import Clock, ClockType
 from rclpy.exceptions import InvalidParameterTypeException, InvalidParameterValueException
 from rclpy.node import Node
 from builtin_interfaces.msg import Duration
-from rclpy.serialization import deserialize_message
 from trajectory_msgs.msg import JointTrajectoryPoint
 
-from pm_description.interface import (JOINT_NAME, NANOSECONDS_PER_SECOND, REFERENCE,
+from pm_description.interface import (JOINT_NAME, REFERENCE,
                                       REFERENCE_TRAJECTORY, STATE, sample_period_ns)
 from pm_ros_common.cdr import CdrTemplate, find_double, find_time, read_stamp
 from pm_ros_common.node_runner import run_node
 from pm_ros_common.parameters import declare_extra, declare_scenario
 from pm_ros_common.qos import msg_type, qos_profile, with_liveliness
-from pm_ros_common.serialization import serialize_exact
+from pm_ros_common.serialization import deserialize_or_none, serialize_exact
+from pm_ros_common.stamps import stamp_ns
 from pm_description.scenario import REFERENCE_NODE, ScenarioError
 from pm_description.trajectory import PeriodicReference, TrajectoryError
 
@@ -86,6 +86,7 @@ class PmReferenceNode(Node):
         self._m = 0
         self._t0_ns: int | None = None
         self._off_grid = 0
+        self._skipped = 0
 
         traj_type = msg_type(REFERENCE_TRAJECTORY)
         # The per-sample reference goes out as a CDR template patched in place
@@ -129,21 +130,23 @@ class PmReferenceNode(Node):
 
     # --- the first state: plan the lead-in ---------------------------------------------
 
-    def _plan(self, msg: Any, t_first: int) -> None:
-        """Plan the lead-in from the first state and publish ``reference_trajectory``."""
+    @staticmethod
+    def _first_state(msg: Any, t_first: int) -> tuple[float, float] | str:
+        """Return the rig joint's (x1, x2) of a state to plan from, or why it cannot be."""
         names = list(msg.name)
         if JOINT_NAME not in names:
-            raise ScenarioError(f"{REFERENCE_NODE}: first {STATE.name} has joints {names!r}, "
-                                f"not {JOINT_NAME!r}")
+            return f"{STATE.name} at {t_first} ns has joints {names!r}, not {JOINT_NAME!r}"
         i = names.index(JOINT_NAME)
         if len(msg.position) <= i or len(msg.velocity) <= i:
-            raise ScenarioError(f"{REFERENCE_NODE}: first {STATE.name} has {len(msg.position)} "
-                                f"positions and {len(msg.velocity)} velocities for joints "
-                                f"{names!r}")
+            return (f"{STATE.name} at {t_first} ns has {len(msg.position)} positions and "
+                    f"{len(msg.velocity)} velocities for joints {names!r}")
         x1, x2 = float(msg.position[i]), float(msg.velocity[i])
         if not (math.isfinite(x1) and math.isfinite(x2)):
-            raise ScenarioError(f"{REFERENCE_NODE}: first state ({x1!r} m, {x2!r} m/s) at "
-                                f"{t_first} ns is not finite")
+            return f"{STATE.name} at {t_first} ns is not finite: ({x1!r} m, {x2!r} m/s)"
+        return x1, x2
+
+    def _plan(self, x1: float, x2: float, t_first: int) -> None:
+        """Plan the lead-in from the first state and publish ``reference_trajectory``."""
         # Scenario.lead_in is the offline run's decision (plan_lead_in with the
         # alignment.* parameters + the constraint check), here from the measured state.
         measured = self._scenario.with_values(initial_state__mode="explicit",
@@ -182,15 +185,22 @@ class PmReferenceNode(Node):
         """
         t = read_stamp(data)
         if t is None or self._t0_ns is None:
-            msg = deserialize_message(data, self._state_type)
-            stamp = msg.header.stamp
-            t = stamp.sec * NANOSECONDS_PER_SECOND + stamp.nanosec
+            msg = deserialize_or_none(data, self._state_type)
+            if msg is None:
+                self._skip(f"{len(data)} bytes on {STATE.name} that do not decode as "
+                           f"{STATE.type_name}")
+                return
+            t = stamp_ns(msg.header.stamp)
         if self._t0_ns is None:
             if self._reference_pub.get_subscription_count() < self._min_subscribers:
                 self._pending = data  # the gate timer plans from it once matched
                 return
+            first = self._first_state(msg, t)
+            if isinstance(first, str):
+                self._skip(f"{first}: waiting for a state to plan the lead-in from")
+                return
             self._gate_timer.cancel()
-            self._plan(msg, t)
+            self._plan(*first, t)
         since = t - self._t0_ns
         n, rem = divmod(since, self._dt_ns)
         if rem:
@@ -215,14 +225,23 @@ class PmReferenceNode(Node):
         self._publish_reference(self._template.pack_with_duration(t, (x1[i], x2[i], acc[i]),
                                                                   since))
 
+    def _skip(self, why: str) -> None:
+        """Drop a state that cannot be used; say so for the first, count the rest."""
+        self._skipped += 1
+        if self._skipped == 1:
+            self.get_logger().warn(f"ignored {why} (further ones counted silently)")
+
     def close(self) -> None:
-        """Report off-grid stamps, if any (called by run_node before destroy_node)."""
-        if self._off_grid:
-            try:
+        """Report off-grid and unusable states, if any (run_node calls it before destroy_node)."""
+        try:
+            if self._off_grid:
                 self.get_logger().warn(f"{self._off_grid} {STATE.name} samples were off the "
                                        "t0 + n dt grid and got no reference")
-            except Exception:  # noqa: BLE001 - logging after shutdown is best effort
-                pass
+            if self._skipped:
+                self.get_logger().warn(f"{self._skipped} {STATE.name} messages were ignored "
+                                       "(undecodable, or no usable first state)")
+        except Exception:  # noqa: BLE001 - logging after shutdown is best effort
+            pass
 
 
 def main(args: list[str] | None = None) -> None:

@@ -151,7 +151,9 @@ class PmRigDriverNode(Node):
             stamp_ns, ((s.position_nm - self._offset_nm) * 1e-9, s.velocity_nm_per_s * 1e-9)))
 
     def _on_command(self, data: bytes) -> None:
-        self._link.on_command(*self._topics.read_command(data))
+        command = self._topics.command(data, self._link.loop)
+        if command is not None:
+            self._link.on_command(*command)
 
     def _on_reference_trajectory(self, msg: Any) -> None:
         end = trial_end_from_message(self, msg, self._dt_ns, self._start.iterations)

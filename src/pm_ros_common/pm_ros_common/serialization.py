@@ -10,7 +10,7 @@ from rclpy.serialization import deserialize_message, serialize_message
 
 from .cdr import CdrTemplate, find_double
 
-__all__ = ["serialize_exact", "message_class", "cdr_template"]
+__all__ = ["serialize_exact", "deserialize_or_none", "message_class", "cdr_template"]
 
 
 def serialize_exact(msg: Any) -> bytes:
@@ -33,6 +33,20 @@ def serialize_exact(msg: Any) -> bytes:
             break
         cut -= 1
     return data[:cut]
+
+
+def deserialize_or_none(data: bytes, kind: Any) -> Any | None:
+    """Return ``data`` decoded as a ``kind`` message, or None when the bytes are no such message.
+
+    For the raw subscriptions: bytes from the wire are the sender's, and rclpy
+    raises (an RMWError, a RuntimeError) on a payload its type support refuses
+    -- a truncated message, a length field past the end.  The caller counts and
+    drops it instead of letting the exception end the node.
+    """
+    try:
+        return deserialize_message(data, kind)
+    except RuntimeError:
+        return None
 
 
 def cdr_template(msg: Any, markers: Sequence[float]) -> CdrTemplate:

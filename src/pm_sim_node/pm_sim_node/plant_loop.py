@@ -235,12 +235,18 @@ class PlantLoop:
         self.t_end_ns: int | None = None
         self.commands_received = 0
         self.stale_commands = 0
+        self.malformed_commands = 0
         self.late_commands = 0
         self.tick_overruns = 0
         self.samples_before_first_command = 0
         self.stats_from_ns = _NO_WINDOW
         self._sent_ns = array("q", bytes(8 * SENT_RING))
         self.latency = DurationHistogram()
+
+    def on_malformed_command(self) -> bool:
+        """Count a ``pressure_command`` that does not decode; return True for the first."""
+        self.malformed_commands += 1
+        return self.malformed_commands == 1
 
     def start(self, epoch_ns: int) -> None:
         """Open the gate: sample 0 is stamped ``epoch_ns``."""
@@ -297,7 +303,9 @@ class PlantLoop:
         """Return the ``sim_status`` key/value pairs (see the module docstring)."""
         return (("clock_mode", self.mode), ("samples_published", self.published()),
                 ("commands_received", self.commands_received),
-                ("stale_commands", self.stale_commands), ("late_commands", self.late_commands),
+                ("stale_commands", self.stale_commands),
+                ("malformed_commands", self.malformed_commands),
+                ("late_commands", self.late_commands),
                 ("missing_commands", self.missing_commands()), ("sim_time", sim_time),
                 ("trial_complete", "true" if self.complete else "false"),
                 ("tick_overruns", self.tick_overruns),

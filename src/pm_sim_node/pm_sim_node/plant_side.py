@@ -18,7 +18,6 @@ from typing import Any, Callable
 from rclpy.clock import Clock, ClockType
 from rclpy.exceptions import InvalidParameterTypeException, InvalidParameterValueException
 from rclpy.node import Node
-from rclpy.serialization import deserialize_message
 
 from diagnostic_msgs.msg import DiagnosticArray
 from pm_description.interface import (JOINT_NAME, PRESSURE, PRESSURE_COMMAND, PRESSURE_FRAME,
@@ -30,10 +29,10 @@ from pm_ros_common.cdr import read_fluid_pressure
 from pm_ros_common.parameters import declare_extra
 from pm_ros_common.qos import msg_type, qos_profile
 from pm_ros_common.reference_codec import message_to_trajectory
-from pm_ros_common.serialization import cdr_template
+from pm_ros_common.serialization import cdr_template, deserialize_or_none
 from pm_ros_common.stamps import stamp_ns
 
-from .plant_loop import PlantStart, TrialEnd, TrialEndError, trial_end
+from .plant_loop import PlantLoop, PlantStart, TrialEnd, TrialEndError, trial_end
 
 __all__ = ["PlantTopics", "declare_plant_start", "trial_end_from_message", "read_command",
            "wall_timers"]
@@ -49,7 +48,7 @@ class PlantTopics:
     ``state_cdr.pack(t, (x1, x2))`` and ``pressure_cdr.pack1(t, pa)`` are the
     contract's ``joint_states`` and ``pressure`` bytes, byte for byte, patched in
     place (:mod:`pm_ros_common.cdr`: rclpy's conversion was most of a publish).
-    ``pressure_command`` is taken raw (``read_command(data)``: its stamp and pressure).
+    ``pressure_command`` is taken raw (:meth:`command`: its stamp and pressure).
     """
 
     def __init__(self, node: Node, on_command: Callable[[bytes], None],
@@ -64,8 +63,9 @@ class PlantTopics:
         self.pressure_cdr = cdr_template(pressure, (_MARKER,))
         self.command_type = msg_type(PRESSURE_COMMAND)
         # (stamp_ns, pressure_pa) of a raw pressure_command; a partial: no Python frame more
-        self.read_command: Callable[[bytes], tuple[int, float]] = functools.partial(
+        self.read_command: Callable[[bytes], tuple[int, float] | None] = functools.partial(
             read_command, command_type=self.command_type)
+        self._node = node
         self.state_pub = node.create_publisher(js_type, STATE.name, qos_profile(STATE))
         self.pressure_pub = node.create_publisher(msg_type(PRESSURE), PRESSURE.name,
                                                   qos_profile(PRESSURE))
@@ -76,6 +76,20 @@ class PlantTopics:
                                                     raw=True)
         node.create_subscription(msg_type(REFERENCE_TRAJECTORY), REFERENCE_TRAJECTORY.name,
                                  on_reference, qos_profile(REFERENCE_TRAJECTORY))
+
+    def command(self, data: bytes, loop: PlantLoop) -> tuple[int, float] | None:
+        """Return ``(stamp_ns, pressure_pa)`` of a raw ``pressure_command``, or None.
+
+        None for bytes that do not decode: dropped, never applied, counted by
+        ``loop`` (sim_status ``malformed_commands``); the first is logged.
+        """
+        command = self.read_command(data)
+        if command is None and loop.on_malformed_command():
+            self._node.get_logger().warn(
+                f"dropped {len(data)} bytes on {PRESSURE_COMMAND.name} that do not decode as "
+                f"{PRESSURE_COMMAND.type_name} (counted in {SIM_STATUS.name} "
+                "malformed_commands)")
+        return command
 
     def gate_open(self, start: PlantStart) -> bool:
         """Return True when the start gate's readers and writers are matched."""
@@ -132,10 +146,13 @@ def trial_end_from_message(node: Node, msg: Any, dt_ns: int, iterations: int
     return end
 
 
-def read_command(data: bytes, command_type: Any) -> tuple[int, float]:
-    """Return ``(stamp_ns, pressure_pa)`` of a ``pressure_command`` as it came over the wire."""
+def read_command(data: bytes, command_type: Any) -> tuple[int, float] | None:
+    """Return ``(stamp_ns, pressure_pa)`` of a ``pressure_command`` as it came over the wire.
+
+    None when the bytes are no ``command_type`` message.
+    """
     fast = read_fluid_pressure(data)
     if fast is not None:
         return fast
-    msg = deserialize_message(data, command_type)
-    return stamp_ns(msg.header.stamp), msg.fluid_pressure
+    msg = deserialize_or_none(data, command_type)
+    return None if msg is None else (stamp_ns(msg.header.stamp), msg.fluid_pressure)

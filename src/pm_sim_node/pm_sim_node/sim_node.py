@@ -120,7 +120,7 @@ class PmSimNode(Node):
         self._sent = (b"", b"", b"")      # the last sample's (clock, pressure, state) bytes
         self._clock_pub = (None if self._realtime else
                            self.create_publisher(msg_type(CLOCK), CLOCK.name, qos_profile(CLOCK)))
-        self._pressure_pub, self._read_command = topics.pressure_pub, topics.read_command
+        self._pressure_pub, self._command = topics.pressure_pub, topics.command
         self._publish_state = topics.state_pub.publish
         self._publish_pressure = topics.pressure_pub.publish
         self._publish_clock = None if self._clock_pub is None else self._clock_pub.publish
@@ -178,8 +178,8 @@ class PmSimNode(Node):
 
     def _on_command_lockstep(self, data: bytes) -> None:
         """Step the plant on the answer to the awaited stamp and publish the next sample."""
-        stamp, pressure_pa = self._read_command(data)
-        u = self._loop.on_command(stamp, pressure_pa, time.monotonic_ns())
+        command = self._command(data, self._loop)   # None: undecodable, counted
+        u = None if command is None else self._loop.on_command(*command, time.monotonic_ns())
         if u is None:
             return
         self._held_pa = command_to_pressure(u, self._p0_kpa)
@@ -210,8 +210,9 @@ class PmSimNode(Node):
 
     def _on_command_realtime(self, data: bytes) -> None:
         """Hold the newest command (the loop thread applies it at the next tick)."""
-        stamp, pressure_pa = self._read_command(data)
-        self._loop.on_command(stamp, pressure_pa, time.monotonic_ns())
+        command = self._command(data, self._loop)   # None: undecodable, counted
+        if command is not None:
+            self._loop.on_command(*command, time.monotonic_ns())
 
     def _realtime_loop(self, start_ns: int) -> None:
         """Tick at ``start + k dt`` (monotonic): hold the latest command, step, publish k."""
