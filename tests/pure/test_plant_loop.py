@@ -5,7 +5,9 @@ from __future__ import annotations
 import pytest
 
 from pm_description.scenario import ScenarioError
-from pm_sim_node.plant_loop import (OK, WARN, DurationHistogram, LockstepLoop, PlantStart,
+from pm_description.interface import LEVEL_OK as OK
+from pm_description.interface import LEVEL_WARN as WARN
+from pm_sim_node.plant_loop import (DurationHistogram, LockstepLoop, PlantStart,
                                     RealtimeLoop, TrialEnd, TrialEndError, check_sim_settings,
                                     trial_end)
 

@@ -16,7 +16,8 @@ from pm_description.scenario import ScenarioError
 from pm_rig_driver import serial_protocol as proto
 from pm_rig_driver.device import DeviceDisconnected, DeviceError
 from pm_rig_driver.link import LinkSettings, RigLink
-from pm_sim_node.plant_loop import WARN, PlantStart, trial_end
+from pm_description.interface import LEVEL_WARN as WARN
+from pm_sim_node.plant_loop import PlantStart, trial_end
 
 DT = 1_000_000
 S = 1_000_000_000
@@ -184,6 +185,8 @@ def test_the_counter_maps_to_the_stamp_grid_and_commands_to_the_counter_they_ans
     assert values["samples_published"] == 3 and values["stale_commands"] == 1
     assert values["late_commands"] == 2 and values["missing_commands"] == 1   # sample 0
     assert values["link"] == "connected" and values["clock_mode"] == "realtime"
+    rig.link.loop.on_malformed_command()           # what the driver node counts for it
+    assert rig.status()[2]["malformed_commands"] == 1   # the rig reports it as pm_sim does
 
 
 def test_the_counter_wraps_at_2_to_the_32_without_a_gap():

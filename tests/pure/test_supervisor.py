@@ -434,7 +434,7 @@ def test_a_controller_restarted_mid_iteration_learns_on_from_its_saved_buffers()
         assert restarted.step(n) == expected.pressure(n, x1, x2), n
     interrupted, full = restarted.summaries
     assert interrupted.row["iteration"] == 2 and interrupted.partial
-    assert interrupted.severity == "warn"
+    assert interrupted.level == api.LEVEL_WARN
     assert dict(interrupted.values)["missing_samples_total"] == "700"
     assert "(partial: samples missing)" in interrupted.message
     assert full.row["iteration"] == 3 and not full.partial
@@ -450,7 +450,7 @@ def test_a_sample_missing_inside_an_iteration_keeps_the_previous_values_and_is_c
         x1, x2 = state_of(n)
         assert rig.step(n) == expected.pressure(n, x1, x2)
     (summary,) = rig.summaries
-    assert not summary.partial and summary.severity == "warn"
+    assert not summary.partial and summary.level == api.LEVEL_WARN
     assert dict(summary.values)["missing_samples_total"] == "3"
     assert same_values(rig.saved[0], expected.law.finish_iteration())
 

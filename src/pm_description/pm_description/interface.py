@@ -54,7 +54,8 @@ __all__ = [
     "JOINT_NAME", "QosSpec", "TopicSpec", "STATE", "PRESSURE", "PRESSURE_COMMAND", "CLOCK",
     "SIM_STATUS", "REFERENCE_TRAJECTORY", "REFERENCE", "CONTROLLER_STATE",
     "ITERATION_SUMMARY", "CONTROLLER_STATUS", "ServiceSpec", "RESET_FAULT", "SERVICES",
-    "CONTROLLER_MODES", "PLANT_FAULT_LEVEL", "REFERENCE_LIVELINESS_LEASE", "TOPICS",
+    "CONTROLLER_MODES", "LEVEL_OK", "LEVEL_WARN", "LEVEL_ERROR", "PLANT_FAULT_LEVEL",
+    "REFERENCE_LIVELINESS_LEASE", "TOPICS",
     "CONTROLLER_STATE_FIELDS", "NANOSECONDS_PER_SECOND",
     "PA_PER_KPA", "command_to_pressure", "pressure_to_command", "sample_period_ns",
     "PRESSURE_FRAME", "LOOP_TOPICS", "LOOP_HISTORY_DEPTH", "LOOP_CONSUMER_QOS", "markdown",
@@ -182,9 +183,11 @@ CONTROLLER_MODES: tuple[tuple[str, str], ...] = (
     ("done", "trial.iterations finished: P0"),
 )
 
-#: The ``sim_status`` level (diagnostic_msgs/DiagnosticStatus ERROR) at which a
-#: plant's status is a fault the controller latches.
-PLANT_FAULT_LEVEL = 2
+#: diagnostic_msgs/DiagnosticStatus levels, as the status topics carry them.
+LEVEL_OK, LEVEL_WARN, LEVEL_ERROR = 0, 1, 2
+
+#: The ``sim_status`` level at which a plant's status is a fault the controller latches.
+PLANT_FAULT_LEVEL = LEVEL_ERROR
 
 RESET_FAULT = ServiceSpec(
     "reset_fault", "std_srvs/srv/Trigger", "pm_ilc_controller",

@@ -51,7 +51,7 @@ from rclpy.parameter import Parameter
 from pm_description import interface as api
 from pm_description.scenario import CONTROLLER_NODE, ScenarioError
 from pm_ros_common.cdr import joint_names_bytes, read_joint_state
-from pm_ros_common.diagnostics import ERROR, OK, WARN, diagnostic_array
+from pm_ros_common.diagnostics import diagnostic_array
 from pm_ros_common.node_runner import run_node
 from pm_ros_common.parameters import declare_extra, declare_scenario
 from pm_ros_common.qos import msg_type, qos_profile, srv_type, with_liveliness
@@ -63,13 +63,12 @@ from .baselines import describe_law
 from .buffers import LearningBuffers
 from .persistence import LATEST_BUFFERS, BackgroundSaver, load_latest
 from .safety import SafetyConfig, safety_parameters
-from .supervisor import MODE_SEVERITY, ControllerSupervisor, IterationSummary, SafeCommand
+from .supervisor import MODE_LEVEL, ControllerSupervisor, IterationSummary, SafeCommand
 
 __all__ = ["IlcControllerNode", "main", "LATEST_BUFFERS"]
 
 _STATUS_PERIOD_S = 1.0
 _MARKER = 1.0e300      # a value no field of a template holds, to find the offsets to patch
-_LEVELS = {"ok": OK, "warn": WARN, "error": ERROR}
 
 
 class IlcControllerNode(Node):
@@ -231,13 +230,13 @@ class IlcControllerNode(Node):
     def _publish_summary(self, summary: IterationSummary) -> None:
         self._summary_pub.publish(diagnostic_array(
             summary.stamp_ns, f"{CONTROLLER_NODE}: iteration", CONTROLLER_NODE,
-            _LEVELS[summary.severity], summary.message, summary.values))
+            summary.level, summary.message, summary.values))
 
     def _publish_status(self) -> None:
         supervisor = self.supervisor
         self._status_pub.publish(diagnostic_array(
             self.get_clock().now().nanoseconds, f"{CONTROLLER_NODE}: safety", CONTROLLER_NODE,
-            _LEVELS[MODE_SEVERITY[supervisor.mode]], f"{supervisor.mode}: {supervisor.reason}",
+            MODE_LEVEL[supervisor.mode], f"{supervisor.mode}: {supervisor.reason}",
             supervisor.status_values()))
 
     # -- events, timers, services -----------------------------------------------------

@@ -57,11 +57,12 @@ from .metrics import COLUMNS, Limits, iteration_metrics
 from .safety import REJECTION_RULES, RejectionCounter, SafetyConfig, check_state, \
     check_values, describe_changes, runtime_change
 
-__all__ = ["ControllerSupervisor", "IterationSummary", "Log", "MODE_SEVERITY", "SafeCommand"]
+__all__ = ["ControllerSupervisor", "IterationSummary", "Log", "MODE_LEVEL", "SafeCommand"]
 
-#: Severity of each mode on ``controller_status`` ("ok", "warn", "error").
-MODE_SEVERITY: dict[str, str] = {"waiting": "warn", "running": "ok", "watchdog": "warn",
-                                 "fault": "error", "resuming": "warn", "done": "ok"}
+#: The ``controller_status`` level (DiagnosticStatus) of each mode.
+MODE_LEVEL: dict[str, int] = {"waiting": api.LEVEL_WARN, "running": api.LEVEL_OK,
+                              "watchdog": api.LEVEL_WARN, "fault": api.LEVEL_ERROR,
+                              "resuming": api.LEVEL_WARN, "done": api.LEVEL_OK}
 _RULE_MEANING = dict(REJECTION_RULES)
 _TRACE = ("x1", "x2", "e1", "e2", "gamma2", "u")
 
@@ -84,7 +85,7 @@ class IterationSummary:
     """One closed iteration, as ``iteration_summary`` carries it (values are strings)."""
 
     stamp_ns: int
-    severity: str               # "ok", or "warn" (barrier samples, missing samples, partial)
+    level: int                  # LEVEL_OK, or LEVEL_WARN (barrier or missing samples, partial)
     message: str
     values: tuple[tuple[str, str], ...]
     row: Mapping[str, Any]      # the metrics row (metrics.COLUMNS)
@@ -414,7 +415,7 @@ class ControllerSupervisor:
                    ("missing_samples_total", str(self.missing_samples)),
                    ("rejected_samples_total", str(self.rejections.total)),
                    ("partial", "true" if partial else "false")]
-        return IterationSummary(self._last_t_ns, "warn" if warn else "ok", message,
+        return IterationSummary(self._last_t_ns, api.LEVEL_WARN if warn else api.LEVEL_OK, message,
                                 tuple(values), row, partial)
 
     # -- modes, faults, the watchdog ---------------------------------------------

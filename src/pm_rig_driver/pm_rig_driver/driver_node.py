@@ -163,7 +163,7 @@ class PmRigDriverNode(Node):
     def _status_message(self) -> DiagnosticArray:
         level, message, values = self._link.status()
         return diagnostic_array(self.get_clock().now().nanoseconds, RIG_DRIVER_NODE,
-                                self._hardware_id, bytes([level]), message, values)
+                                self._hardware_id, level, message, values)
 
     def _publish_status(self) -> None:
         with self._status_lock:

@@ -46,9 +46,11 @@ import time
 from dataclasses import dataclass
 from typing import Any, Callable, Protocol
 
+from pm_description.interface import LEVEL_OK as OK
+from pm_description.interface import LEVEL_WARN as WARN
 from pm_description.interface import PLANT_FAULT_LEVEL
 from pm_description.scenario import ScenarioError
-from pm_sim_node.plant_loop import OK, WARN, PlantStart, RealtimeLoop
+from pm_sim_node.plant_loop import PlantStart, RealtimeLoop
 
 from . import serial_protocol as proto
 from .device import Device, DeviceDisconnected, DeviceError
@@ -439,22 +441,14 @@ class RigLink:
                 message = f"link {link} ({port})"
             else:
                 message = loop.status_message(self.start)
-        values = (("clock_mode", "realtime"), ("samples_published", loop.published()),
-                  ("commands_received", loop.commands_received),
-                  ("stale_commands", loop.stale_commands), ("late_commands", late),
-                  ("missing_commands", missing),
-                  ("sim_time", repr(max(loop.k, 0) * self.settings.dt_ns / 1e9)),
-                  ("trial_complete", "true" if loop.complete else "false"),
-                  ("samples_before_first_command", loop.samples_before_first_command),
-                  ("link", link), ("port", port),
-                  ("crc_errors", dev.crc_errors), ("frame_errors", dev.frame_errors),
-                  ("samples_lost", loop.samples_lost), ("link_timeouts", self.link_timeouts),
-                  ("disconnects", self.disconnects), ("reconnects", self.reconnects),
-                  ("board_faults", self.board_faults), ("board_flags", self.flags),
-                  ("board_restarts", self.board_restarts),
-                  ("counter_errors", self.counter_errors),
-                  ("write_errors", self.write_errors),
-                  ("faults", "; ".join(self.faults.values())))
+        values = loop.counts(repr(max(loop.k, 0) * self.settings.dt_ns / 1e9)) + (
+            ("link", link), ("port", port),
+            ("crc_errors", dev.crc_errors), ("frame_errors", dev.frame_errors),
+            ("samples_lost", loop.samples_lost), ("link_timeouts", self.link_timeouts),
+            ("disconnects", self.disconnects), ("reconnects", self.reconnects),
+            ("board_faults", self.board_faults), ("board_flags", self.flags),
+            ("board_restarts", self.board_restarts), ("counter_errors", self.counter_errors),
+            ("write_errors", self.write_errors), ("faults", "; ".join(self.faults.values())))
         return level, message, values
 
     def close(self) -> None:

@@ -13,25 +13,20 @@ from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus, KeyValue
 
 from .stamps import set_stamp
 
-__all__ = ["OK", "WARN", "ERROR", "STALE", "diagnostic_array"]
-
-OK = DiagnosticStatus.OK
-WARN = DiagnosticStatus.WARN
-ERROR = DiagnosticStatus.ERROR
-STALE = DiagnosticStatus.STALE
+__all__ = ["diagnostic_array"]
 
 
-def diagnostic_array(stamp_ns: int, name: str, hardware_id: str, level: Any, message: str,
+def diagnostic_array(stamp_ns: int, name: str, hardware_id: str, level: int, message: str,
                      values: Iterable[tuple[str, Any]]) -> DiagnosticArray:
     """Return a DiagnosticArray of one status; each value becomes ``str(value)``.
 
-    ``level`` is one of :data:`OK`, :data:`WARN`, :data:`ERROR`, :data:`STALE`
-    (a ``bytes`` of one byte, as the message field holds it).
+    ``level`` is a DiagnosticStatus level as an integer
+    (:data:`pm_description.interface.LEVEL_OK`, ``LEVEL_WARN``, ``LEVEL_ERROR``).
     """
     status = DiagnosticStatus()
     status.name = name
     status.hardware_id = hardware_id
-    status.level = level
+    status.level = bytes((level,))
     status.message = message
     status.values = [KeyValue(key=key, value=value if isinstance(value, str) else str(value))
                      for key, value in values]

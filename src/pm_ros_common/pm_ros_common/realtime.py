@@ -10,7 +10,7 @@ import os
 
 from pm_description.scenario import ScenarioError
 
-__all__ = ["PRIORITY_ENV", "apply_realtime_priority"]
+__all__ = ["PRIORITY_ENV", "apply_realtime_priority", "set_thread_timer_slack"]
 
 PRIORITY_ENV = "PM_ILC_RT_PRIORITY"
 
@@ -44,3 +44,18 @@ def apply_realtime_priority() -> str | None:
     except (OSError, AttributeError) as exc:
         return f"{PRIORITY_ENV}={priority}: SCHED_FIFO refused ({exc}); normal scheduling"
     return f"{PRIORITY_ENV}={priority}: running under SCHED_FIFO priority {priority}"
+
+
+def set_thread_timer_slack(ns: int = 1_000) -> bool:
+    """Set PR_SET_TIMERSLACK for the calling thread (Linux); return False where unavailable.
+
+    The default 1 us: a realtime loop that sleeps up to each deadline (rather
+    than spinning on sleep(0), which keeps retaking the GIL from the command
+    callback; docs/performance.md) wakes that close to it.
+    """
+    try:
+        import ctypes
+        libc = ctypes.CDLL(None, use_errno=True)
+        return libc.prctl(29, ctypes.c_ulong(ns), 0, 0, 0) == 0  # 29 = PR_SET_TIMERSLACK
+    except (OSError, AttributeError):
+        return False

@@ -37,28 +37,18 @@ from typing import Any, Callable, Iterable
 
 import numpy as np
 
+from pm_description.interface import LEVEL_OK as OK
+from pm_description.interface import LEVEL_WARN as WARN
 from pm_description.interface import PRESSURE_COMMAND, REFERENCE_TRAJECTORY, STATE
 from pm_description.scenario import ScenarioError
 
 __all__ = ["CLOCK_MODES", "DurationHistogram", "PlantStart", "TrialEnd", "TrialEndError",
-           "trial_end", "check_sim_settings", "PlantLoop", "LockstepLoop", "RealtimeLoop",
-           "set_thread_timer_slack", "OK", "WARN", "ERROR"]
+           "trial_end", "check_sim_settings", "PlantLoop", "LockstepLoop", "RealtimeLoop"]
 
 CLOCK_MODES = ("lockstep", "realtime")
-OK, WARN, ERROR = 0, 1, 2            # diagnostic_msgs/DiagnosticStatus levels
 SENT_RING = 4096                     # send times kept for the state-to-command latency
 RESEND_AFTER_NS = 1_000_000_000      # lockstep: a stall this long + a new controller: resend
 _NO_WINDOW = -(1 << 62)              # loop statistics from the first sample until t0 is known
-
-
-def set_thread_timer_slack(ns: int) -> bool:
-    """Set PR_SET_TIMERSLACK for the calling thread (Linux); return False where unavailable."""
-    try:
-        import ctypes
-        libc = ctypes.CDLL(None, use_errno=True)
-        return libc.prctl(29, ctypes.c_ulong(ns), 0, 0, 0) == 0  # 29 = PR_SET_TIMERSLACK
-    except (OSError, AttributeError):
-        return False
 
 
 def check_sim_settings(node_name: str, mode: str, stall_warning_s: float, spin_window_us: float,
@@ -289,6 +279,9 @@ class PlantLoop:
     def missing_commands(self) -> int:
         return 0
 
+    def freeze_missing(self) -> None:
+        """Fix the missing count at the trial's end (realtime only: lockstep misses none)."""
+
     def status_level(self) -> int:
         """Return WARN when a command came late or never, else OK."""
         return WARN if self.late_commands or self.missing_commands() else OK
@@ -299,8 +292,8 @@ class PlantLoop:
             return "trial complete"
         return "running" if self.started else start.waiting_text()
 
-    def status_values(self, sim_time: str) -> tuple[tuple[str, Any], ...]:
-        """Return the ``sim_status`` key/value pairs (see the module docstring)."""
+    def counts(self, sim_time: str) -> tuple[tuple[str, Any], ...]:
+        """Return the ``sim_status`` counts every plant reports (the simulator and the rig)."""
         return (("clock_mode", self.mode), ("samples_published", self.published()),
                 ("commands_received", self.commands_received),
                 ("stale_commands", self.stale_commands),
@@ -308,9 +301,12 @@ class PlantLoop:
                 ("late_commands", self.late_commands),
                 ("missing_commands", self.missing_commands()), ("sim_time", sim_time),
                 ("trial_complete", "true" if self.complete else "false"),
-                ("tick_overruns", self.tick_overruns),
-                ("samples_before_first_command", self.samples_before_first_command)
-                ) + self.loop_statistics()
+                ("samples_before_first_command", self.samples_before_first_command))
+
+    def status_values(self, sim_time: str) -> tuple[tuple[str, Any], ...]:
+        """Return the simulator's ``sim_status`` key/value pairs (see the module docstring)."""
+        return (self.counts(sim_time) + (("tick_overruns", self.tick_overruns),)
+                + self.loop_statistics())
 
     def loop_statistics(self) -> tuple[tuple[str, Any], ...]:
         """Return the loop statistics of ``sim_status`` (microseconds)."""

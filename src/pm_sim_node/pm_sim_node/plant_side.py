@@ -11,7 +11,6 @@ must do"), so bring-up starts either with the same ``start.*`` and
 
 from __future__ import annotations
 
-import functools
 from array import array
 from typing import Any, Callable
 
@@ -62,9 +61,6 @@ class PlantTopics:
         pressure.header.frame_id = PRESSURE_FRAME
         self.pressure_cdr = cdr_template(pressure, (_MARKER,))
         self.command_type = msg_type(PRESSURE_COMMAND)
-        # (stamp_ns, pressure_pa) of a raw pressure_command; a partial: no Python frame more
-        self.read_command: Callable[[bytes], tuple[int, float] | None] = functools.partial(
-            read_command, command_type=self.command_type)
         self._node = node
         self.state_pub = node.create_publisher(js_type, STATE.name, qos_profile(STATE))
         self.pressure_pub = node.create_publisher(msg_type(PRESSURE), PRESSURE.name,
@@ -83,12 +79,14 @@ class PlantTopics:
         None for bytes that do not decode: dropped, never applied, counted by
         ``loop`` (sim_status ``malformed_commands``); the first is logged.
         """
-        command = self.read_command(data)
-        if command is None and loop.on_malformed_command():
-            self._node.get_logger().warn(
-                f"dropped {len(data)} bytes on {PRESSURE_COMMAND.name} that do not decode as "
-                f"{PRESSURE_COMMAND.type_name} (counted in {SIM_STATUS.name} "
-                "malformed_commands)")
+        command = read_fluid_pressure(data)   # the usual command: no Python frame more
+        if command is None:
+            command = read_command(data, self.command_type)
+            if command is None and loop.on_malformed_command():
+                self._node.get_logger().warn(
+                    f"dropped {len(data)} bytes on {PRESSURE_COMMAND.name} that do not decode "
+                    f"as {PRESSURE_COMMAND.type_name} (counted in {SIM_STATUS.name} "
+                    "malformed_commands)")
         return command
 
     def gate_open(self, start: PlantStart) -> bool:

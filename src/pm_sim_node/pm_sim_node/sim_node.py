@@ -34,6 +34,7 @@ Start it alone::
 
 from __future__ import annotations
 
+import functools
 import sys
 import threading
 import time
@@ -55,15 +56,12 @@ from pm_ros_common.parameters import declare_extra, declare_scenario
 from pm_ros_common.qos import msg_type, qos_profile
 from pm_ros_common.serialization import cdr_template
 
-from .plant_loop import (CLOCK_MODES, LockstepLoop, RealtimeLoop, check_sim_settings,
-                         set_thread_timer_slack)
+from pm_ros_common.realtime import set_thread_timer_slack
+
+from .plant_loop import CLOCK_MODES, LockstepLoop, RealtimeLoop, check_sim_settings
 from .plant_side import PlantTopics, declare_plant_start, trial_end_from_message, wall_timers
 
 __all__ = ["PmSimNode", "main", "CLOCK_MODES"]
-
-# realtime: the loop sleeps up to each deadline (a spin on sleep(0) keeps retaking the GIL
-# from the command callback; docs/performance.md) with its timer slack set to 1 us.
-_TIMER_SLACK_NS = 1_000
 
 
 class PmSimNode(Node):
@@ -120,7 +118,9 @@ class PmSimNode(Node):
         self._sent = (b"", b"", b"")      # the last sample's (clock, pressure, state) bytes
         self._clock_pub = (None if self._realtime else
                            self.create_publisher(msg_type(CLOCK), CLOCK.name, qos_profile(CLOCK)))
-        self._pressure_pub, self._command = topics.pressure_pub, topics.command
+        # bound once: the command callbacks run per sample
+        self._command = functools.partial(topics.command, loop=self._loop)
+        self._loop_on_command, self._pressure_pub = self._loop.on_command, topics.pressure_pub
         self._publish_state = topics.state_pub.publish
         self._publish_pressure = topics.pressure_pub.publish
         self._publish_clock = None if self._clock_pub is None else self._clock_pub.publish
@@ -178,8 +178,9 @@ class PmSimNode(Node):
 
     def _on_command_lockstep(self, data: bytes) -> None:
         """Step the plant on the answer to the awaited stamp and publish the next sample."""
-        command = self._command(data, self._loop)   # None: undecodable, counted
-        u = None if command is None else self._loop.on_command(*command, time.monotonic_ns())
+        command = self._command(data)   # None: undecodable, counted
+        u = None if command is None else self._loop_on_command(command[0], command[1],
+                                                               time.monotonic_ns())
         if u is None:
             return
         self._held_pa = command_to_pressure(u, self._p0_kpa)
@@ -210,9 +211,9 @@ class PmSimNode(Node):
 
     def _on_command_realtime(self, data: bytes) -> None:
         """Hold the newest command (the loop thread applies it at the next tick)."""
-        command = self._command(data, self._loop)   # None: undecodable, counted
+        command = self._command(data)   # None: undecodable, counted
         if command is not None:
-            self._loop.on_command(*command, time.monotonic_ns())
+            self._loop_on_command(command[0], command[1], time.monotonic_ns())
 
     def _realtime_loop(self, start_ns: int) -> None:
         """Tick at ``start + k dt`` (monotonic): hold the latest command, step, publish k."""
@@ -227,7 +228,7 @@ class PmSimNode(Node):
         stop, monotonic_ns, sleep = self._stop, time.monotonic_ns, time.sleep
         sim_step, sim_hold = self._sim.step, self._sim.hold
         tick, at_end = self._loop.tick, self._loop.at_end
-        set_thread_timer_slack(_TIMER_SLACK_NS)
+        set_thread_timer_slack()   # 1 us: the loop sleeps up to each deadline
         k = 0
         while not stop.is_set():
             deadline = start_ns + k * dt
@@ -264,7 +265,7 @@ class PmSimNode(Node):
         loop = self._loop
         stamp = (self.get_clock().now().nanoseconds if self._realtime
                  else loop.epoch_ns + max(loop.k, 0) * self._dt_ns)
-        return diagnostic_array(stamp, SIM_NODE, SIM_NODE, bytes([loop.status_level()]),
+        return diagnostic_array(stamp, SIM_NODE, SIM_NODE, loop.status_level(),
                                 loop.status_message(self._start),
                                 loop.status_values(repr(self._sim.t)))
 
@@ -279,8 +280,7 @@ class PmSimNode(Node):
         if self._thread is not None:
             self._thread.join(timeout=2.0)
             self._thread = None
-        if isinstance(self._loop, RealtimeLoop):
-            self._loop.freeze_missing()
+        self._loop.freeze_missing()
         if self._loop.started:
             print("[pm_sim] loop statistics at close: " + self._loop.statistics_text(),
                   file=sys.stderr, flush=True)
