@@ -65,7 +65,7 @@ from .persistence import LATEST_BUFFERS, BackgroundSaver, load_latest
 from .safety import SafetyConfig, safety_parameters
 from .supervisor import MODE_LEVEL, ControllerSupervisor, IterationSummary, SafeCommand
 
-__all__ = ["IlcControllerNode", "main", "LATEST_BUFFERS"]
+__all__ = ["IlcControllerNode", "main"]
 
 _STATUS_PERIOD_S = 1.0
 _MARKER = 1.0e300      # a value no field of a template holds, to find the offsets to patch
@@ -97,7 +97,8 @@ class IlcControllerNode(Node):
         folder = Path(buffer_dir) if buffer_dir else None
         initial, sha256 = self._load_resume_buffers(folder, scenario.to_yaml()) if resume \
             else (None, "")
-        self._saver = BackgroundSaver(folder) if folder is not None else None
+        self._saver = (BackgroundSaver(folder, self._on_save_failed) if folder is not None
+                       else None)
 
         self._command_pub = self.create_publisher(
             msg_type(api.PRESSURE_COMMAND), api.PRESSURE_COMMAND.name,
@@ -241,8 +242,7 @@ class IlcControllerNode(Node):
 
     # -- events, timers, services -----------------------------------------------------
     def _check_watchdog(self) -> None:
-        if self._gate_open:
-            self._send(self.supervisor.check_watchdog(time.monotonic_ns()))
+        self._send(self.supervisor.check_watchdog(time.monotonic_ns()))   # none while waiting
 
     def _on_plant_status(self, msg: Any) -> None:
         self._send(self.supervisor.on_plant_status(
@@ -269,11 +269,16 @@ class IlcControllerNode(Node):
             {p.name: p.value for p in params})
         return SetParametersResult(successful=successful, reason=reason)
 
+    def _on_save_failed(self, buffers: LearningBuffers, exc: BaseException) -> None:
+        self.get_logger().error(f"saving the learning buffers of iteration {buffers.iteration} "
+                                f"failed: {exc}")
+
     def close(self) -> None:
         """Finish pending buffer saves (called by run_node before destroy_node)."""
-        if self._saver is not None:
-            for exc in self._saver.close():
-                self.get_logger().error(f"saving learning buffers failed: {exc}")
+        errors = self._saver.close() if self._saver is not None else []
+        if errors:
+            self.get_logger().error(f"{len(errors)} learning-buffer saves failed this trial; "
+                                    f"the last: {errors[-1]}")
 
 
 def main(args: list[str] | None = None) -> None:

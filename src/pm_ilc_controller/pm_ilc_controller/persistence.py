@@ -9,7 +9,7 @@ from __future__ import annotations
 
 from concurrent.futures import Future, ThreadPoolExecutor
 from pathlib import Path
-from typing import Any
+from typing import Any, Callable
 
 from pm_description.scenario import ScenarioError
 
@@ -36,24 +36,36 @@ def load_latest(folder: Path, scenario_yaml: str) -> LearningBuffers | None:
 
 
 class BackgroundSaver:
-    """Save each finished iteration's buffers into ``folder`` from one worker thread."""
+    """Save each finished iteration's buffers into ``folder`` from one worker thread.
 
-    def __init__(self, folder: Path) -> None:
+    A save that fails is reported to ``on_error`` as it fails (from the worker
+    thread) and kept: :meth:`close` returns every failure of the trial.
+    """
+
+    def __init__(self, folder: Path,
+                 on_error: Callable[[LearningBuffers, BaseException], None] | None = None
+                 ) -> None:
         self.folder = folder
+        self._on_error = on_error
         self._pool = ThreadPoolExecutor(max_workers=1, thread_name_prefix="buffer_saver")
         self._saves: list[Future[Any]] = []
+        self.errors: list[BaseException] = []
 
     def __call__(self, buffers: LearningBuffers) -> None:
         """Queue the save of ``buffers`` (iteration_NNNN.npz, then latest.npz)."""
         self._saves = [f for f in self._saves if not f.done()]
-        self._saves.append(self._pool.submit(self._save, buffers, self.folder))
+        self._saves.append(self._pool.submit(self._save, buffers))
 
-    @staticmethod
-    def _save(buffers: LearningBuffers, folder: Path) -> None:
-        buffers.save(folder / f"iteration_{buffers.iteration:04d}.npz")
-        buffers.save(folder / LATEST_BUFFERS)
+    def _save(self, buffers: LearningBuffers) -> None:
+        try:
+            buffers.save(self.folder / f"iteration_{buffers.iteration:04d}.npz")
+            buffers.save(self.folder / LATEST_BUFFERS)
+        except Exception as exc:  # noqa: BLE001 - any failure is the caller's to report
+            self.errors.append(exc)
+            if self._on_error is not None:
+                self._on_error(buffers, exc)
 
     def close(self) -> list[BaseException]:
-        """Wait for the pending saves; return the errors of those that failed."""
+        """Wait for the pending saves; return the errors of every save that failed."""
         self._pool.shutdown(wait=True)
-        return [exc for exc in (f.exception() for f in self._saves) if exc is not None]
+        return list(self.errors)

@@ -30,7 +30,7 @@ from pm_description.scenario import CONTROLLER_NODE, SCHEMA, Scenario, ScenarioE
 from .preconditions import check_preconditions
 
 __all__ = ["REJECTION_RULES", "FAULT_KINDS", "LATCHABLE_FAULTS", "SafetyLimits", "SafetyConfig",
-           "safety_parameters", "RejectionCounter", "check_state", "check_values",
+           "safety_parameters", "RejectionCounter", "check_layout", "check_state", "check_values",
            "runtime_change", "RUNTIME_PARAMETERS", "describe_changes"]
 
 #: Why a state sample is rejected: (rule, what it means).
@@ -76,17 +76,24 @@ class SafetyLimits:
                                 f"constraints.velocity_limit = {self.velocity_limit!r} m/s")
 
 
+def check_layout(names: Any, position: Any, velocity: Any, joint_names: list[str]
+                 ) -> str | None:
+    """Return the rule a sample's layout breaks (joint names, no values), or None."""
+    if names != joint_names:
+        return "wrong_joint"
+    if len(position) < 1 or len(velocity) < 1:
+        return "malformed"
+    return None
+
+
 def check_state(names: Any, position: Any, velocity: Any, joint_names: list[str],
                 limits: SafetyLimits) -> str | None:
     """Return the rejection rule a sample's content breaks, or None (stamps are checked apart).
 
     The common case -- a good sample -- costs one list compare and four float tests.
     """
-    if names != joint_names:
-        return "wrong_joint"
-    if len(position) < 1 or len(velocity) < 1:
-        return "malformed"
-    return check_values(position[0], velocity[0], limits)
+    return (check_layout(names, position, velocity, joint_names)
+            or check_values(position[0], velocity[0], limits))
 
 
 def check_values(x1: float, x2: float, limits: SafetyLimits) -> str | None:
@@ -101,12 +108,9 @@ def check_values(x1: float, x2: float, limits: SafetyLimits) -> str | None:
     return None
 
 
-#: The fault kinds a parameter ``faults.<kind>`` can switch off: (kind, what latches).
-LATCHABLE_FAULTS: tuple[tuple[str, str], ...] = (
-    ("constraint", "|x1| >= k_s1 or |x2| >= k_s2"),
-    ("barrier", "|e1| >= kb1 or |gamma2| >= kb2"),
-    ("valve_range", "a command outside the valve's range"),
-)
+#: The fault kinds a parameter ``faults.<kind>`` can switch off (a plant's fault always latches).
+LATCHABLE_FAULTS: tuple[tuple[str, str], ...] = tuple(
+    (kind, meaning) for kind, meaning in FAULT_KINDS if kind != "plant")
 
 
 def safety_parameters(scenario: Scenario) -> tuple[tuple[str, Any, str], ...]:

@@ -54,7 +54,7 @@ from .buffers import LearningBuffers
 from .law import IterativeLaw
 from .preconditions import check_preconditions
 from .metrics import COLUMNS, Limits, iteration_metrics
-from .safety import REJECTION_RULES, RejectionCounter, SafetyConfig, check_state, \
+from .safety import REJECTION_RULES, RejectionCounter, SafetyConfig, check_layout, \
     check_values, describe_changes, runtime_change
 
 __all__ = ["ControllerSupervisor", "IterationSummary", "Log", "MODE_LEVEL", "SafeCommand"]
@@ -109,7 +109,8 @@ class ControllerSupervisor:
                  initial_buffers: LearningBuffers | None = None,
                  resumed_sha256: str = "") -> None:
         self.safety = safety
-        self._limits = safety.limits
+        self._input_limits = safety.limits
+        self._joint_names = [api.JOINT_NAME]
         self._safe_pressure = safety.safe_pressure
         self._valve_range = safety.valve_range
         self._watchdog_ns = safety.watchdog_timeout_ns
@@ -235,7 +236,7 @@ class ControllerSupervisor:
                                                 else "stamp_backwards")
             self._reject(rule, f"stamp {t_ns} ns (last accepted {self._last_t_ns} ns)", now_ns)
             return None
-        rule = check_values(x1, x2, self._limits)
+        rule = check_values(x1, x2, self._input_limits)
         if rule is not None:
             self._reject(rule, f"position {x1!r}, velocity {x2!r} at {t_ns} ns", now_ns)
             return None
@@ -256,7 +257,7 @@ class ControllerSupervisor:
                     return self._safe_pressure
             else:   # waiting, fault, resuming inside an iteration, done
                 return self._safe_pressure
-        limits = self._limits
+        limits = self._input_limits
         if self._fault_on["constraint"] and (abs(x1) >= limits.position_limit
                                              or abs(x2) >= limits.velocity_limit):
             self._latch("constraint", f"state ({x1!r} m, {x2!r} m/s) at {t_ns} ns reaches a "
@@ -329,7 +330,8 @@ class ControllerSupervisor:
         """Return :meth:`on_state`'s answer for a fully decoded sample (any layout)."""
         n, off_grid = divmod(t_ns - self.t0_ns, self.dt_ns)
         if not off_grid and (self._last_n is None or n > self._last_n):
-            rule = check_state(names, position, velocity, [api.JOINT_NAME], self._limits)
+            # the layout here; the values (and everything else) in on_state, once
+            rule = check_layout(names, position, velocity, self._joint_names)
             if rule is not None:
                 self.law_sample_ready = False
                 self._reject(rule, f"name {list(names)!r}, position {list(position)!r}, "
@@ -487,7 +489,7 @@ class ControllerSupervisor:
             return f"the plant still reports a fault: {self._plant_fault}"
         if self._last_valid_ns is None or now_ns - self._last_valid_ns >= self._watchdog_ns:
             return f"no valid state for {self.safety.watchdog_timeout_s:g} s"
-        limits = self._limits
+        limits = self._input_limits
         if abs(self._last_x1) >= limits.position_limit or \
                 abs(self._last_x2) >= limits.velocity_limit:
             return (f"the state ({self._last_x1!r} m, {self._last_x2!r} m/s) is still at or "
