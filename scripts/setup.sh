@@ -98,6 +98,10 @@ say "installing requirements.txt (the ROS 2 wheels take a minute or two the firs
 "$PY" -m pip install --quiet -r "$ROOT/requirements.txt"
 editable=()
 for p in "${PACKAGES[@]}"; do editable+=(-e "src/$p"); done
+# The installed copies go first: when a console script moves from one package to
+# another (pm_bringup left pm_ilc_controller), pip would otherwise remove the old
+# package's script after writing the new one's.
+"$PY" -m pip uninstall --quiet --yes "${PACKAGES[@]}" >/dev/null 2>&1 || true
 say "installing ${PACKAGES[*]} (editable)"
 # setuptools' editable builds print warnings for every package: shown on failure only
 log="$VENV/pm-ilc-editable-install.log"
@@ -114,7 +118,6 @@ log="$VENV/pm-ilc-editable-install.log"
 register_ament_index() {
   "$PY" - "$ROOT" "${PACKAGES[@]}" <<'EOF_PY'
 import importlib.metadata as md
-import os
 import sys
 import sysconfig
 from pathlib import Path
@@ -156,14 +159,6 @@ say "registering ${PACKAGES[*]} in the venv's ament index"
 register_ament_index
 
 say "checking the installation"
-if ! verify; then
-  # An upgrade that moved console scripts between packages: pip removed the old
-  # package's scripts after writing the new one's.  Installing again restores them.
-  say "reinstalling the packages once (console scripts moved between packages)"
-  "$PY" -m pip install --quiet --no-deps --force-reinstall "${editable[@]}" >"$log" 2>&1 \
-    || { cat "$log"; say "error: installing the packages failed (log: $log)"; exit 1; }
-  register_ament_index
-  verify
-fi
+verify
 inputs_hash >"$STAMP"
 say "done: run the tests with  .venv/bin/python -m pytest tests"

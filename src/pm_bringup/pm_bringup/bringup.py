@@ -40,6 +40,7 @@ from pm_description.trajectory import TrajectoryError
 
 from pm_ilc_controller.preconditions import check_preconditions
 from pm_ilc_controller.metrics import COLUMNS, Limits, format_table, write_csv
+from pm_ros_common.realtime import PRIORITY_ENV
 
 __all__ = ["main", "TrialProcesses", "NodeProcess", "node_command", "trial_environment",
            "discovery_report"]
@@ -49,7 +50,8 @@ DISCOVERY_RANGE = "ROS_AUTOMATIC_DISCOVERY_RANGE"
 DEFAULT_DISCOVERY_RANGE = "LOCALHOST"
 
 #: how long bring-up waits, once the plant or the learned count says the trial is over, for
-#: what has not arrived yet (the plant's final status or the controller's last summaries)
+#: the controller's summaries while this process has not discovered their publisher yet
+#: (a loaded machine); once it has, 2 s (the plant is complete) or 5 s (it is not) suffice
 SUMMARY_GRACE_S = 10.0
 
 NODE_MODULES = {
@@ -164,7 +166,7 @@ class TrialProcesses:
         for node in self.nodes:
             node_env = env
             if rt_priority and node.name != "pm_recorder":
-                node_env = {**env, "PM_ILC_RT_PRIORITY": str(rt_priority)}
+                node_env = {**env, PRIORITY_ENV: str(rt_priority)}
             node.start(node_env)
 
     def exited(self) -> NodeProcess | None:
@@ -227,6 +229,7 @@ class _SummaryListener:
         self.node = rclpy.create_node("pm_bringup")
         self.rows: dict[int, dict[str, Any]] = {}
         self.sim_status: dict[str, str] = {}
+        self._summary_topic = api.ITERATION_SUMMARY.name
         self.node.create_subscription(DiagnosticArray, api.ITERATION_SUMMARY.name, self._on_summary,
                                       qos_profile(api.ITERATION_SUMMARY))
         self.node.create_subscription(DiagnosticArray, api.SIM_STATUS.name, self._on_sim_status,
@@ -246,6 +249,10 @@ class _SummaryListener:
     def _on_sim_status(self, msg: Any) -> None:
         for status in msg.status:
             self.sim_status = {kv.key: kv.value for kv in status.values}
+
+    def summary_publisher_matched(self) -> bool:
+        """Return True once this listener knows the controller's iteration_summary publisher."""
+        return self.node.count_publishers(self._summary_topic) > 0
 
     def spin_once(self, timeout: float) -> None:
         self._rclpy.spin_once(self.node, timeout_sec=timeout)
@@ -352,7 +359,9 @@ def run_trial(scenario: Scenario, scenario_path: Path, iterations: int, clock_mo
     processes = TrialProcesses(nodes)
     env = trial_environment(os.environ)
     print(discovery_report(os.environ, env), file=log)
-    # This process's own listener must discover the nodes under the same range.
+    # This process's own listener must discover the nodes under the same range (rclpy reads
+    # it from the environment at init); the caller's environment is restored after the trial.
+    caller_range = os.environ.get(DISCOVERY_RANGE)
     os.environ[DISCOVERY_RANGE] = env[DISCOVERY_RANGE]
     listener = _SummaryListener()
     started = time.monotonic()
@@ -394,8 +403,10 @@ def run_trial(scenario: Scenario, scenario_path: Path, iterations: int, clock_mo
                 # trial -- the summaries are latched (transient_local), so they still come.
                 if finished_at is None:
                     finished_at = time.monotonic()
+                grace = ((2.0 if complete else 5.0) if listener.summary_publisher_matched()
+                         else SUMMARY_GRACE_S)
                 if ((complete and len(rows) >= iterations)
-                        or time.monotonic() - finished_at > SUMMARY_GRACE_S):
+                        or time.monotonic() - finished_at > grace):
                     break
             failed = processes.exited()
             if failed is not None:
@@ -407,6 +418,10 @@ def run_trial(scenario: Scenario, scenario_path: Path, iterations: int, clock_mo
     finally:
         codes = processes.stop()
         listener.close()
+        if caller_range is None:
+            os.environ.pop(DISCOVERY_RANGE, None)
+        else:
+            os.environ[DISCOVERY_RANGE] = caller_range
         signal.signal(signal.SIGTERM, previous_sigterm)
         signal.signal(signal.SIGINT, previous_sigint)
     rows = [listener.rows[i] for i in sorted(listener.rows)]

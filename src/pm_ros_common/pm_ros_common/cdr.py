@@ -6,7 +6,7 @@ receive.  A node that publishes the same message layout at 1 kHz can instead
 serialize it once at start-up (with rclpy) into a template, patch the stamp and
 the values in place, and publish the bytes (4 us); a reader can pick the few
 values it needs out of the bytes.  Pure Python (struct), no rclpy: tested
-against rclpy's own serializer in tests/test_cdr.py.
+against rclpy's own serializer in tests/ros/test_cdr.py.
 
 Only little-endian CDR (encapsulation ``00 01``, what every DDS on x86/ARM
 writes) is read on the fast path; anything else makes :func:`read_joint_state`

@@ -14,6 +14,8 @@ from rclpy.duration import Duration
 from rclpy.qos import DurabilityPolicy, HistoryPolicy, LivelinessPolicy, QoSProfile, \
     ReliabilityPolicy
 
+from .serialization import message_class
+
 __all__ = ["qos_profile", "with_liveliness", "msg_type", "srv_type"]
 
 _RELIABILITY = {"reliable": ReliabilityPolicy.RELIABLE,
@@ -42,17 +44,11 @@ def with_liveliness(profile: QoSProfile, lease_s: float) -> QoSProfile:
     return profile
 
 
-def _rosidl_class(type_name: str, kind: str) -> Any:
-    package, _, name = type_name.split("/")
-    module = __import__(f"{package}.{kind}", fromlist=[name])
-    return getattr(module, name)
-
-
 def msg_type(spec: TopicSpec) -> Any:
     """Return the Python message class of a topic, imported from its rosidl name."""
-    return _rosidl_class(spec.type_name, "msg")
+    return message_class(spec.type_name)
 
 
 def srv_type(spec: ServiceSpec) -> Any:
     """Return the Python service class of a contract service, imported from its rosidl name."""
-    return _rosidl_class(spec.type_name, "srv")
+    return message_class(spec.type_name)
