@@ -226,3 +226,57 @@ def test_commands_in_the_readme_and_docs_run_from_a_checkout():
     assert not found, "\n".join(found)
     assert bare.match("PM_ILC_RT_PRIORITY=10 pm_bringup") and bare.match("python -m pm_bag")
     assert not bare.match(".venv/bin/pm_bringup") and not bare.match("scripts/rosns .venv/bin/x")
+
+
+# --- numbers copied into the pages from the committed CSVs ----------------------------------
+
+def _csv(path: Path) -> list[dict[str, str]]:
+    return list(csv.DictReader(path.open()))
+
+
+def _table_rows(text: str, first_cell: str) -> list[list[str]]:
+    """Return the cells of the markdown table rows whose first cell starts with ``first_cell``."""
+    rows = []
+    for line in text.splitlines():
+        cells = [c.strip() for c in re.split(r"(?<!\\)\|", line.strip().strip("|"))]
+        if line.startswith("|") and cells[0].startswith(first_cell):
+            rows.append(cells)
+    return rows
+
+
+def test_the_readme_comparison_table_is_the_committed_comparison_csv():
+    """Pin the README's headline table and ratios to docs/comparison/comparison.csv.
+
+    (test_baselines recomputes that CSV with pm_ilc_compare, so the chain ends in a command.)
+    """
+    names = {"blf_ilc": "BLF-ILC", "p_ilc": "P-type ILC", "pd": "PD"}
+    expected = [[names[r["law"]], f"{float(r['rms_e1_it1_m']):.3e} m",
+                 f"{float(r['rms_e1_it20_m']):.3e} m", f"{float(r['max_gamma2_over_kb2']):.3f}",
+                 r["constraints_held"], r["barrier_samples"]]
+                for r in _csv(ROOT / "docs" / "comparison" / "comparison.csv")]
+    readme = (ROOT / "README.md").read_text()
+    shown = [cells[1:] for cells in _table_rows(readme, "1") + _table_rows(readme, "2")]
+    assert shown == expected
+    by = {(r["case"], r["law"]): float(r["rms_e1_it20_m"])
+          for r in _csv(ROOT / "docs" / "comparison" / "comparison.csv")}
+    ratios = [round(by[(case, "pd")] / by[(case, "blf_ilc")]) for case in PAPER_CASES]
+    assert f"{ratios[0]} (case 1) and {ratios[1]} (case 2) times below the PD's error" in \
+        " ".join(readme.split())
+
+
+def test_the_offline_page_table_is_the_committed_iterations_csv():
+    """docs/offline.md's RMS e1 per iteration and largest |gamma2|/kb2: the offline CSVs."""
+    page = (ROOT / "docs" / "offline.md").read_text()
+    tables = {case: _csv(ROOT / "docs" / "offline" / case / "iterations.csv")
+              for case in PAPER_CASES}
+    for iteration in (1, 5, 10, 20):
+        (cells,) = [c for c in _table_rows(page, str(iteration)) if c[0] == str(iteration)]
+        assert cells[1:] == [f"{float(tables[c][iteration - 1]['rms_e1_m']):.3e} m"
+                             for c in PAPER_CASES]
+    (gamma,) = _table_rows(page, "largest")
+    for case, cell in zip(PAPER_CASES, gamma[1:]):
+        kb2 = load_scenario(paper_scenario_path(case)).controller().kb2
+        worst = max(range(len(tables[case])),
+                    key=lambda i: float(tables[case][i]["max_gamma2_mps"]))
+        ratio = float(tables[case][worst]["max_gamma2_mps"]) / kb2
+        assert cell == f"{ratio:.3f} (iteration {worst + 1})"

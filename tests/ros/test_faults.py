@@ -378,12 +378,11 @@ def test_runtime_parameters_are_checked_and_take_effect_at_the_next_iteration(ri
 
 
 def test_pm_ilc_ctl_shows_the_status_resets_and_sets_parameters_from_a_terminal(rig):
-    import os
     import subprocess
     import sys
     import threading
 
-    from support.node_processes import PYTHONPATH
+    from support.node_processes import child_env
 
     plant, start = rig
     start("watchdog.timeout:=30.0")
@@ -392,8 +391,7 @@ def test_pm_ilc_ctl_shows_the_status_resets_and_sets_parameters_from_a_terminal(
     x1 = SCENARIO.position_limit * 1.01
     plant.step(10, x1, 0.0)
     plant.spin_until(lambda: plant.status.get("mode") == "fault", 2.0, "fault")
-    env = dict(os.environ, PYTHONPATH=os.pathsep.join(
-        filter(None, [PYTHONPATH, os.environ.get("PYTHONPATH")])))
+    env = child_env()
 
     def ctl(*args: str) -> subprocess.CompletedProcess[str]:
         """Run pm_ilc_ctl while this process keeps answering the graph (spinning)."""

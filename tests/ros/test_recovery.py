@@ -41,7 +41,7 @@ from pm_ilc_controller.buffers import LearningBuffers  # noqa: E402
 from pm_bag import bag_info, read_bag, recover  # noqa: E402
 from pm_ilc_controller.simulation import simulate  # noqa: E402
 
-from support.node_processes import DT_NS, PARAMS, PYTHONPATH, Process  # noqa: E402
+from support.node_processes import DT_NS, PARAMS, Process, child_env  # noqa: E402
 
 pytestmark = pytest.mark.ros
 
@@ -230,11 +230,10 @@ def test_a_controller_killed_mid_iteration_resumes_from_its_saved_buffers(stack,
 # --- bring-up: clean stops, recorder crash, soak ----------------------------------------
 
 def bringup(bags: Path, trial: str, *extra: str) -> subprocess.Popen[str]:
-    env = dict(os.environ)
-    env["PYTHONPATH"] = os.pathsep.join(filter(None, [PYTHONPATH, env.get("PYTHONPATH")]))
     return subprocess.Popen([sys.executable, "-m", "pm_bringup.bringup", "--case",
                              "paper_case1", "--bags", str(bags), "--trial", trial, *extra],
-                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, env=env)
+                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
+                            env=child_env())
 
 
 def children(pid: int) -> list[int]:

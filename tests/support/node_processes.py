@@ -8,11 +8,15 @@ import subprocess
 import sys
 from pathlib import Path
 
+from pm_description.interface import sample_period_ns
+from pm_description.scenario import load_scenario
+
 ROOT = Path(__file__).resolve().parents[2]
 PARAMS = ROOT / "src" / "pm_description" / "config" / "paper_case1.yaml"
 #: every package of this tree (a folder of src/ with a package.xml), first on a child's path
 PYTHONPATH = os.pathsep.join(str(p.parent) for p in sorted((ROOT / "src").glob("*/package.xml")))
-DT_NS = 1_000_000
+#: the sample period of PARAMS [ns]
+DT_NS = sample_period_ns(load_scenario(PARAMS).sample_rate)
 
 
 def child_env() -> dict[str, str]:

@@ -9,9 +9,7 @@ from __future__ import annotations
 from pathlib import Path
 from typing import Any, Callable, Mapping
 
-import yaml
-
-from pm_bag import QosProfile, Rosbag2Writer
+from pm_bag import QosProfile, Rosbag2Writer, read_metadata_yaml
 
 T0 = 1_700_000_000_000_000_000  # a plausible epoch time in ns
 SCENARIO_YAML = "scenario:\n  name: paper_case1\n  trials: 30\n"
@@ -59,5 +57,5 @@ def write_reference_bag(folder: Path, topics: Mapping[str, tuple[str, Callable[[
 
 
 def load_metadata_yaml(folder: Path) -> dict:
-    """Return the rosbag2_bagfile_information of a bag's metadata.yaml."""
-    return yaml.safe_load((folder / "metadata.yaml").read_text())["rosbag2_bagfile_information"]
+    """Return the rosbag2_bagfile_information of a bag's metadata.yaml (pm_bag's reader)."""
+    return read_metadata_yaml(folder)

@@ -11,6 +11,7 @@ import pytest
 
 from pm_description import interface as api
 from pm_bag.rclpy_decode import iter_decoded
+from pm_ros_common.stamps import stamp_ns
 
 ROOT = Path(__file__).resolve().parents[2]
 
@@ -38,7 +39,7 @@ def decode(bag: Path) -> dict[str, list]:
 def by_stamp(messages: list) -> dict[int, object]:
     table = {}
     for msg in messages:
-        stamp = msg.header.stamp.sec * 10**9 + msg.header.stamp.nanosec
+        stamp = stamp_ns(msg.header.stamp)
         assert stamp not in table, f"duplicate sample at stamp {stamp} ns"
         table[stamp] = msg
     return table
@@ -46,7 +47,7 @@ def by_stamp(messages: list) -> dict[int, object]:
 
 def t0_of(topics: dict[str, list]) -> int:
     (trajectory,) = topics["/" + api.REFERENCE_TRAJECTORY.name]
-    return trajectory.header.stamp.sec * 10**9 + trajectory.header.stamp.nanosec
+    return stamp_ns(trajectory.header.stamp)
 
 
 def check_against_offline(topics: dict[str, list], offline, dt_ns: int, p0_kpa: float,
@@ -75,7 +76,7 @@ def check_against_offline(topics: dict[str, list], offline, dt_ns: int, p0_kpa: 
     # The reference stream labels each sample: time since t0, negative in the lead-in.
     for t in lead[:3] + learning[:3] + learning[-3:]:
         point = references[t].points[0]
-        tfs = point.time_from_start.sec * 10**9 + point.time_from_start.nanosec
+        tfs = stamp_ns(point.time_from_start)
         assert tfs == t - t0
     if lead_samples:
         lx1 = np.array([states[t].position[0] for t in lead])
