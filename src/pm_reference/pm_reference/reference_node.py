@@ -46,11 +46,11 @@ from trajectory_msgs.msg import JointTrajectoryPoint
 
 from pm_description.interface import (JOINT_NAME, REFERENCE,
                                       REFERENCE_TRAJECTORY, STATE, sample_period_ns)
-from pm_ros_common.cdr import CdrTemplate, find_double, find_time, read_stamp
+from pm_ros_common.cdr import read_stamp
 from pm_ros_common.node_runner import run_node
 from pm_ros_common.parameters import declare_extra, declare_scenario
 from pm_ros_common.qos import msg_type, qos_profile, with_liveliness
-from pm_ros_common.serialization import deserialize_or_none, serialize_exact
+from pm_ros_common.serialization import cdr_template, deserialize_or_none
 from pm_ros_common.stamps import stamp_ns
 from pm_description.scenario import REFERENCE_NODE, ScenarioError
 from pm_description.trajectory import PeriodicReference, TrajectoryError
@@ -93,14 +93,12 @@ class PmReferenceNode(Node):
         # (pm_ros_common.cdr): a one-point JointTrajectory, marker values to find.
         msg = traj_type()
         msg.joint_names = [JOINT_NAME]
-        markers = (1.0e300, 1.1e300, 1.2e300)
+        markers, duration = (1.0e300, 1.1e300, 1.2e300), (123456789, 987654321)
         msg.points = [JointTrajectoryPoint(positions=[markers[0]], velocities=[markers[1]],
                                            accelerations=[markers[2]],
-                                           time_from_start=Duration(sec=123456789,
-                                                                    nanosec=987654321))]
-        data = serialize_exact(msg)
-        self._template = CdrTemplate(data, [find_double(data, m) for m in markers],
-                                     duration_offset=find_time(data, 123456789, 987654321))
+                                           time_from_start=Duration(sec=duration[0],
+                                                                    nanosec=duration[1]))]
+        self._template = cdr_template(msg, markers, duration)
 
         lease = float(declare_extra(
             self, "liveliness.lease", REFERENCE_TRAJECTORY.qos.liveliness_lease,

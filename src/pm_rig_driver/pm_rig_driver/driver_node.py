@@ -157,8 +157,8 @@ class PmRigDriverNode(Node):
 
     def _on_reference_trajectory(self, msg: Any) -> None:
         end = trial_end_from_message(self, msg, self._dt_ns, self._start.iterations)
-        if end is not None and end.t_end_ns is not None:
-            self._link.loop.t_end_ns = end.t_end_ns
+        if end is not None:
+            self._link.loop.set_trial_end(end)
 
     def _status_message(self) -> DiagnosticArray:
         level, message, values = self._link.status()

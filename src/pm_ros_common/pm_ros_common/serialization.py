@@ -8,7 +8,7 @@ from typing import Any, Sequence
 
 from rclpy.serialization import deserialize_message, serialize_message
 
-from .cdr import CdrTemplate, find_double
+from .cdr import CdrTemplate, find_double, find_time
 
 __all__ = ["serialize_exact", "deserialize_or_none", "message_class", "cdr_template"]
 
@@ -49,16 +49,20 @@ def deserialize_or_none(data: bytes, kind: Any) -> Any | None:
         return None
 
 
-def cdr_template(msg: Any, markers: Sequence[float]) -> CdrTemplate:
+def cdr_template(msg: Any, markers: Sequence[float],
+                 duration_marker: tuple[int, int] | None = None) -> CdrTemplate:
     """Return the CDR template of ``msg`` whose patched fields hold the ``markers``.
 
     Set each field that changes per sample to a distinct marker value (a double
     that occurs nowhere else in the message), then call this once at start-up:
     the template's :meth:`~pm_ros_common.cdr.CdrTemplate.pack` writes the stamp
-    and the values at the markers' offsets, in the order given.
+    and the values at the markers' offsets, in the order given.  A Duration
+    field set to ``duration_marker`` (sec, nanosec) is patched by
+    :meth:`~pm_ros_common.cdr.CdrTemplate.pack_with_duration`.
     """
     data = serialize_exact(msg)
-    return CdrTemplate(data, [find_double(data, marker) for marker in markers])
+    duration_offset = None if duration_marker is None else find_time(data, *duration_marker)
+    return CdrTemplate(data, [find_double(data, marker) for marker in markers], duration_offset)
 
 
 @functools.lru_cache(maxsize=None)

@@ -470,15 +470,10 @@ class RealtimeLoop(PlantLoop):
         self.latest = (self._applied(pressure_pa), j, answered + 1)
         return j
 
-    def answer_due(self) -> tuple[float, int, int]:
-        """Count a late command when the last sample is unanswered as the next one is due.
-
-        Returns :attr:`latest` as it was read.
-        """
-        latest = self.latest
-        if self.k >= 0 and latest[1] != self.k:
+    def answer_due(self) -> None:
+        """Count a late command when the last sample is unanswered as the next one is due."""
+        if self.k >= 0 and self.latest[1] != self.k:
             self.late_commands += 1
-        return latest
 
     def tick(self, k: int, deadline_ns: int, tick_ns: int) -> float | None:
         """Account the simulator's tick k; return the value to hold, or None (hold still).
