@@ -87,7 +87,7 @@ class Log:
     def info(self, message: str) -> None:
         self.lines.append(("info", message))
 
-    def warn(self, message: str) -> None:
+    def warning(self, message: str) -> None:
         self.lines.append(("warn", message))
 
     def error(self, message: str) -> None:

@@ -41,12 +41,13 @@ from __future__ import annotations
 
 import array
 from dataclasses import dataclass
-from typing import Any, Callable, Iterable, Mapping, Protocol
+from typing import Any, Callable, Iterable, Mapping
 
 import numpy as np
 
 from pm_description import interface as api
 from pm_description.scenario import Scenario, ScenarioError
+from pm_ros_common.log import Log
 from pm_description.trajectory import TrajectoryError, plan_lead_in
 
 from .baselines import describe_law, make_law
@@ -57,7 +58,7 @@ from .metrics import COLUMNS, Limits, iteration_metrics
 from .safety import REJECTION_RULES, RejectionCounter, SafetyConfig, check_layout, \
     check_values, describe_changes, runtime_change
 
-__all__ = ["ControllerSupervisor", "IterationSummary", "Log", "MODE_LEVEL", "SafeCommand"]
+__all__ = ["ControllerSupervisor", "IterationSummary", "MODE_LEVEL", "SafeCommand"]
 
 #: The ``controller_status`` level (DiagnosticStatus) of each mode.
 MODE_LEVEL: dict[str, int] = {"waiting": api.LEVEL_WARN, "running": api.LEVEL_OK,
@@ -68,16 +69,6 @@ _TRACE = ("x1", "x2", "e1", "e2", "gamma2", "u")
 
 #: A command sent outside a sample's answer: (stamp ns, absolute pressure Pa).
 SafeCommand = tuple[int, float]
-
-
-class Log(Protocol):
-    """Where the supervisor's log lines go (an rclpy logger, or a test's recorder)."""
-
-    def info(self, message: str) -> Any: ...
-
-    def warning(self, message: str) -> Any: ...
-
-    def error(self, message: str) -> Any: ...
 
 
 @dataclass(frozen=True)

@@ -44,32 +44,23 @@ from __future__ import annotations
 import threading
 import time
 from dataclasses import dataclass
-from typing import Any, Callable, Protocol
+from typing import Any, Callable
 
 from pm_description.interface import LEVEL_OK as OK
 from pm_description.interface import LEVEL_WARN as WARN
 from pm_description.interface import PLANT_FAULT_LEVEL
 from pm_description.scenario import ScenarioError
+from pm_ros_common.log import Log
 from pm_sim_node.plant_loop import PlantStart, RealtimeLoop
 
 from . import serial_protocol as proto
 from .device import Device, DeviceDisconnected, DeviceError
 
-__all__ = ["LinkSettings", "RigLink", "Log", "REANCHOR_TOLERANCE_NS"]
+__all__ = ["LinkSettings", "RigLink", "REANCHOR_TOLERANCE_NS"]
 
 # A counter this far off the wall clock after a reconnect: the board restarted; re-anchor.
 REANCHOR_TOLERANCE_NS = 250_000_000
 _BAD_FRAME_WINDOW_NS = 1_000_000_000
-
-
-class Log(Protocol):
-    """The logger the link reports to (rclpy's node logger has these methods)."""
-
-    def info(self, message: str) -> Any: ...
-
-    def warn(self, message: str) -> Any: ...
-
-    def error(self, message: str) -> Any: ...
 
 
 @dataclass(frozen=True)
@@ -234,7 +225,7 @@ class RigLink:
         except DeviceDisconnected as exc:
             if self.link == "connecting" and self._lost_since_ns is None:
                 self._lost_since_ns = self._now()
-                self._log.warn(f"board not reachable yet: {exc}")
+                self._log.warning(f"board not reachable yet: {exc}")
             return False
         except DeviceError as exc:
             self.set_fault("handshake", str(exc))
@@ -281,7 +272,7 @@ class RigLink:
         if self._lost_since_ns is None:
             self._lost_since_ns = self._now()
         self.link = state
-        self._log.warn(f"link {state}: {reason}")
+        self._log.warning(f"link {state}: {reason}")
         self._notify()
 
     def _link_back(self) -> None:
