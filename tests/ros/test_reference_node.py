@@ -132,7 +132,9 @@ def test_on_orbit_first_state_needs_no_lead_in(launch, plant_for):
     scenario = load_scenario(PARAMS)
     ref = scenario.reference()
     n = ref.samples
-    plant = plant_for(launch())
+    # the node's reference writer must have matched this reader before the first state: the
+    # first reference is volatile (the reader side knowing the writer is not enough)
+    plant = plant_for(launch("start.min_reference_subscribers:=1"))
     plant.connect()
     x1_0, x2_0 = scenario.initial_state(ref)          # on_orbit: (x1r(0), x2r(0))
     plant.publish_state(T_FIRST, x1_0, x2_0)
@@ -166,7 +168,9 @@ def test_rest_first_state_gets_the_offline_lead_in(launch, plant_for):
     ref, expected = scenario.reference(), scenario.lead_in()
     assert expected is not None
     m, n = expected.samples, ref.samples
-    plant = plant_for(launch())
+    # the node's reference writer must have matched this reader before the first state: the
+    # first reference is volatile (the reader side knowing the writer is not enough)
+    plant = plant_for(launch("start.min_reference_subscribers:=1"))
     plant.connect()
     plant.publish_state(T_FIRST, *scenario.initial_state(ref))    # at rest: (0, 0)
     plant.spin_until(lambda: plant.trajectories and plant.references, 10.0,
