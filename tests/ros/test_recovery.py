@@ -191,18 +191,22 @@ def test_a_controller_killed_mid_iteration_resumes_from_its_saved_buffers(stack,
     ctl, ref, sim = start_loop(start, *args, iterations=iterations)
     # Kill it in the middle of an iteration after the third (the lockstep loop is fast,
     # and this process sees only some of its controller_state samples).
-    obs.spin_until(lambda: obs.position[0] >= 4 and 300 <= obs.position[1] <= 800, 60.0,
-                   "the middle of iteration 4 or later", (ctl, ref, sim))
+    # (and after a first save has landed: the saver is a background thread, and how far it
+    # trails the loop is the machine's timing, not something to assert)
+    obs.spin_until(lambda: obs.position[0] >= 4 and 300 <= obs.position[1] <= 800
+                   and (buffers / "latest.npz").exists(), 60.0,
+                   "the middle of iteration 4 or later, after a first save", (ctl, ref, sim))
     ctl.proc.kill()
     ctl.proc.wait(5.0)
     killed_in = obs.position[0]
     assert killed_in <= iterations - 2, "killed too late to see a full iteration after"
     saved = LearningBuffers.load(buffers / "latest.npz")
-    # The last finished iteration (or the one before, if its save was still being written).
-    assert killed_in - 2 <= saved.iteration <= killed_in - 1
+    # A finished iteration: the last one, or an earlier one when later saves were still
+    # queued (the loop does not wait for the disk).
+    assert 1 <= saved.iteration <= killed_in - 1
     assert saved.equals(LearningBuffers.load(buffers / f"iteration_{saved.iteration:04d}.npz"))
-    # Iterations are labelled by the count learned: when the last save had not landed,
-    # the resumed labels lag the plant's periods by one, and the trial ends a label early.
+    # Iterations are labelled by the count learned: when the last saves had not landed,
+    # the resumed labels lag the plant's periods by as many, and the trial ends as early.
     lag = killed_in - 1 - saved.iteration
     last = iterations - lag
     restarted = start(CONTROLLER, f"watchdog.timeout:={DEADLINE_S}",
