@@ -53,6 +53,9 @@ class _QuietListener:
     def spin_once(self, timeout: float) -> None:
         pass
 
+    def discovery_state(self) -> str:
+        return "no graph"
+
     def close(self) -> None:
         pass
 
@@ -82,3 +85,56 @@ def test_run_trial_starts_every_node_and_its_own_listener_with_local_discovery(
     assert seen_by_listener == ["LOCALHOST"]
     lines = [line for line in log.getvalue().splitlines() if "discovery range" in line]
     assert len(lines) == 1 and "LOCALHOST" in lines[0], log.getvalue()
+    # No summary ever arrived, and the (empty) trial folder holds no bag: both are said.
+    assert ("0 of 1 iteration summaries arrived here live (no graph); the trial has 0 of 1"
+            in log.getvalue()), log.getvalue()
+
+
+def _summary_message(iterations: list[int]) -> Any:
+    """Return the CDR of an ``iteration_summary`` as the controller publishes it (rosbags)."""
+    from rosbags.typesys import Stores, get_typestore
+
+    from pm_ilc_controller.metrics import COLUMNS
+
+    store = get_typestore(Stores.ROS2_JAZZY)
+    types = store.types
+
+    def status(i: int) -> Any:
+        values = [types["diagnostic_msgs/msg/KeyValue"](key="iteration", value=str(i))]
+        values += [types["diagnostic_msgs/msg/KeyValue"](key=name, value=f"{i * 1e-4 + k:.6g}")
+                   for k, (name, *_) in enumerate(COLUMNS[1:])]
+        values.append(types["diagnostic_msgs/msg/KeyValue"](key="barrier_samples", value=str(i)))
+        return types["diagnostic_msgs/msg/DiagnosticStatus"](
+            level=0, name="pm_ilc_controller: iteration", message="", hardware_id="pm",
+            values=values)
+
+    stamp = types["builtin_interfaces/msg/Time"](sec=0, nanosec=0)
+    header = types["std_msgs/msg/Header"](stamp=stamp, frame_id="")
+    msg = types["diagnostic_msgs/msg/DiagnosticArray"](header=header,
+                                                       status=[status(i) for i in iterations])
+    return bytes(store.serialize_cdr(msg, msg.__msgtype__))
+
+
+def test_summaries_the_listener_missed_are_read_from_the_trial_bag(tmp_path: Path):
+    """Bring-up's fallback when its own listener discovered the controller too late."""
+    from pm_bag import QosProfile, Rosbag2Writer
+    from pm_ilc_controller.metrics import COLUMNS
+
+    with Rosbag2Writer(tmp_path / "trial") as writer:
+        writer.add_topic("/iteration_summary", "diagnostic_msgs/msg/DiagnosticArray",
+                         QosProfile(durability="transient_local", depth=10))
+        writer.write("/iteration_summary", _summary_message([1]), 1_000)
+        writer.write("/iteration_summary", _summary_message([2, 3]), 2_000)
+    rows = bringup.recorded_summaries(tmp_path / "trial")
+    assert sorted(rows) == [1, 2, 3]
+    for i, row in rows.items():
+        assert row["iteration"] == i and row["barrier_samples"] == i
+        for k, (name, *_) in enumerate(COLUMNS[1:]):
+            assert row[name] == pytest.approx(i * 1e-4 + k, rel=1e-5)
+
+
+def test_an_unreadable_bag_gives_no_summaries_and_says_why(
+        tmp_path: Path, capsys: pytest.CaptureFixture[str]):
+    assert bringup.recorded_summaries(tmp_path / "no_bag_here") == {}
+    err = capsys.readouterr().err
+    assert "could not read the iteration summaries" in err and "no_bag_here" in err

@@ -31,7 +31,7 @@ import time
 from dataclasses import dataclass, field
 from datetime import datetime
 from pathlib import Path
-from typing import Any, Mapping, Sequence
+from typing import Any, Iterator, Mapping, Sequence
 
 
 from pm_description.scenario import PAPER_CASES, Scenario, ScenarioError, load_scenario, \
@@ -208,6 +208,40 @@ class TrialProcesses:
         return rss
 
 
+def summary_rows(msg: Any) -> Iterator[dict[str, Any]]:
+    """Yield the per-iteration rows of one ``iteration_summary`` DiagnosticArray."""
+    for status in msg.status:
+        values = {kv.key: kv.value for kv in status.values}
+        if "iteration" not in values:
+            continue
+        row: dict[str, Any] = {"iteration": int(values["iteration"])}
+        for name, *_ in COLUMNS[1:]:
+            row[name] = float(values[name])
+        row["barrier_samples"] = int(values.get("barrier_samples", "0"))
+        yield row
+
+
+def recorded_summaries(folder: Path) -> dict[int, dict[str, Any]]:
+    """Return the iteration summaries the recorder wrote to the trial's bag (iteration -> row).
+
+    Bring-up's own listener can miss the latched summaries when it discovers the
+    controller late on a loaded machine; the bag is the trial's record.  A bag
+    that cannot be read gives no rows (the caller reports what is missing).
+    """
+    from pm_bag.decode import iter_decoded
+    from pm_description import interface as api
+
+    rows: dict[int, dict[str, Any]] = {}
+    try:
+        for item in iter_decoded(folder, "/" + api.ITERATION_SUMMARY.name.lstrip("/")):
+            for row in summary_rows(item.message):
+                rows[row["iteration"]] = row
+    except Exception as exc:  # noqa: BLE001 -- any unreadable bag is reported, never raised
+        print(f"[pm_bringup] could not read the iteration summaries from the bag {folder}: "
+              f"{type(exc).__name__}: {exc}", file=sys.stderr)
+    return rows
+
+
 class _SummaryListener:
     """A small rclpy node in the bring-up that follows ``iteration_summary``."""
 
@@ -230,20 +264,14 @@ class _SummaryListener:
         self.rows: dict[int, dict[str, Any]] = {}
         self.sim_status: dict[str, str] = {}
         self._summary_topic = api.ITERATION_SUMMARY.name
-        self.node.create_subscription(DiagnosticArray, api.ITERATION_SUMMARY.name, self._on_summary,
-                                      qos_profile(api.ITERATION_SUMMARY))
+        self._summaries = self.node.create_subscription(
+            DiagnosticArray, api.ITERATION_SUMMARY.name, self._on_summary,
+            qos_profile(api.ITERATION_SUMMARY))
         self.node.create_subscription(DiagnosticArray, api.SIM_STATUS.name, self._on_sim_status,
                                       qos_profile(api.SIM_STATUS))
 
     def _on_summary(self, msg: Any) -> None:
-        for status in msg.status:
-            values = {kv.key: kv.value for kv in status.values}
-            if "iteration" not in values:
-                continue
-            row: dict[str, Any] = {"iteration": int(values["iteration"])}
-            for name, *_ in COLUMNS[1:]:
-                row[name] = float(values[name])
-            row["barrier_samples"] = int(values.get("barrier_samples", "0"))
+        for row in summary_rows(msg):
             self.rows[row["iteration"]] = row
 
     def _on_sim_status(self, msg: Any) -> None:
@@ -251,8 +279,18 @@ class _SummaryListener:
             self.sim_status = {kv.key: kv.value for kv in status.values}
 
     def summary_publisher_matched(self) -> bool:
-        """Return True once this listener knows the controller's iteration_summary publisher."""
-        return self.node.count_publishers(self._summary_topic) > 0
+        """Return True once the controller's iteration_summary writer is matched (DDS level).
+
+        The graph (``count_publishers``) can know the publisher before the reader is
+        matched with it; only a match delivers the latched summaries.
+        """
+        return self._summaries.get_publisher_count() > 0
+
+    def discovery_state(self) -> str:
+        """Say what this listener knows of the summaries' publisher (for a loss report)."""
+        return (f"iteration_summary publishers in the graph: "
+                f"{self.node.count_publishers(self._summary_topic)}, matched: "
+                f"{self._summaries.get_publisher_count()}")
 
     def spin_once(self, timeout: float) -> None:
         self._rclpy.spin_once(self.node, timeout_sec=timeout)
@@ -417,6 +455,7 @@ def run_trial(scenario: Scenario, scenario_path: Path, iterations: int, clock_mo
         interrupted = True
     finally:
         codes = processes.stop()
+        discovery = listener.discovery_state()
         listener.close()
         if caller_range is None:
             os.environ.pop(DISCOVERY_RANGE, None)
@@ -424,7 +463,17 @@ def run_trial(scenario: Scenario, scenario_path: Path, iterations: int, clock_mo
             os.environ[DISCOVERY_RANGE] = caller_range
         signal.signal(signal.SIGTERM, previous_sigterm)
         signal.signal(signal.SIGINT, previous_sigint)
-    rows = [listener.rows[i] for i in sorted(listener.rows)]
+    live = dict(listener.rows)
+    if len(live) < iterations:
+        recorded = recorded_summaries(folder) if record else {}
+        added = sorted(set(recorded) - set(live))
+        live.update({i: recorded[i] for i in added})
+        print(f"[pm_bringup] {len(live) - len(added)} of {iterations} iteration summaries "
+              f"arrived here live ({discovery})"
+              + (f"; iterations {', '.join(map(str, added))} read from the bag" if added else "")
+              + (f"; the trial has {len(live)} of {iterations}" if len(live) < iterations
+                 else ""), file=log)
+    rows = [live[i] for i in sorted(live)]
     if rows:
         write_csv(rows, folder / "summary.csv")
     if memory:
