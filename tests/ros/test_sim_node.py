@@ -251,8 +251,10 @@ def test_lockstep_trial_iterations_ends_at_t_end(launch, graph):
     traj_pub = node.create_publisher(msg_type(REFERENCE_TRAJECTORY), REFERENCE_TRAJECTORY.name,
                                      qos_profile(REFERENCE_TRAJECTORY))
     traj_pub.publish(trajectory_to_message(None, sinusoid(0.015, 0.1, 1000.0), 300 * DT_NS))
-    spin_until(lambda: traj_pub.get_subscription_count() >= 1, 10.0,
-               "the sim's reference_trajectory subscription", (sim,))
+    # Matched is not delivered: the latched trajectory can reach the sim after the first
+    # samples (then the trial ends late); the loop starts once the sim says it has t_end.
+    spin_until(lambda: "trial ends at t_end" in sim.output(), 15.0,
+               "the sim's reading of reference_trajectory", (sim,))
 
     cmd_type = msg_type(PRESSURE_COMMAND)
     pub = node.create_publisher(cmd_type, PRESSURE_COMMAND.name, qos_profile(PRESSURE_COMMAND))
