@@ -248,12 +248,15 @@ class ReplayNode(Node):
             now = time.monotonic_ns
             wait = self._stop.wait
             passes = 0
+            behind_ns = 0   # the most a group went out after its deadline
             started = base = now()
             while not self._stop.is_set():
                 for due, group in zip(deadlines, sends):
                     remaining = base + due - now()
                     if remaining > 0 and wait(remaining * 1e-9):
                         return
+                    if -remaining > behind_ns:
+                        behind_ns = -remaining
                     for publish, data in group:
                         publish(data)
                 passes += 1
@@ -263,7 +266,8 @@ class ReplayNode(Node):
             elapsed = (now() - started) * 1e-9
             self.get_logger().info(
                 f"replay done: {self.message_count * passes} messages in {elapsed:.3f} s "
-                f"(expected {self.span_ns * 1e-9 / self.rate:.3f} s)")
+                f"(expected {self.span_ns * 1e-9 / self.rate:.3f} s; at most "
+                f"{behind_ns * 1e-9:.3f} s behind the schedule)")
         except Exception as exc:  # noqa: BLE001 - report, then end the node with code 1
             if not self._stop.is_set() and self.context.ok():
                 self.failed = True
