@@ -130,6 +130,16 @@ class ControllerSettings:
     p_ilc_gain: float = 14.0
     pd_kp: float = 1.0e4
     pd_kd: float = 1.2e3
+    estimator: str = "none"
+    estimator_sensing: str = "length_velocity"
+    estimator_position_std: float = 0.0
+    estimator_velocity_std: float = 0.0
+    estimator_process_std: float = 0.01
+    estimator_stiffness: float = 4.01
+    estimator_damping: float = 0.705
+    estimator_input_gain: tuple[float, float, float] = (0.5e-4, 0.6e-2, 0.05)
+    #: not a parameter: ``1 / sample_rate`` of the scenario (the estimator's model step)
+    sample_period: float = 0.001
 
 
 CONTROLLER_PARAMETERS: tuple[tuple[str, str, str, str], ...] = (
@@ -161,10 +171,31 @@ CONTROLLER_PARAMETERS: tuple[tuple[str, str, str, str], ...] = (
      "converges at every frequency for 0 < L < 2 B/g (benchmark: 24.8), fastest at L = B/g"),
     ("pd.kp", "pd_kp", "kPa/m", "proportional gain of the PD baseline u = -(kp e1 + kd e2)"),
     ("pd.kd", "pd_kd", "kPa s/m", "derivative gain of the PD baseline u = -(kp e1 + kd e2)"),
+    ("estimator.kind", "estimator", "",
+     "state the law is given: none (the samples as measured, the paper's exact states) or "
+     "kalman (a steady-state Kalman filter on the model (2), docs/estimation.md)"),
+    ("estimator.sensing", "estimator_sensing", "",
+     "what the filter reads: length_velocity (x1 and x2 samples) or length (x1 only; the "
+     "velocity field of joint_states is ignored)"),
+    ("estimator.position_std", "estimator_position_std", "m",
+     "std of the length sensor's noise as the controller assumes it (0: exact); the filter's "
+     "R and the noise precondition use it"),
+    ("estimator.velocity_std", "estimator_velocity_std", "m/s",
+     "std of the velocity sensor's noise as the controller assumes it (0: exact)"),
+    ("estimator.process_std", "estimator_process_std", "m/s^2",
+     "std of the model's acceleration error held over a sample (the filter's Q)"),
+    ("estimator.model.stiffness", "estimator_stiffness", "1/s^2",
+     "nominal K of the filter's model (2) (benchmark: K above 330 kPa, where P0 lies)"),
+    ("estimator.model.damping", "estimator_damping", "1/s",
+     "nominal B of the filter's model (2) (benchmark: mean of inflation and deflation)"),
+    ("estimator.model.input_gain", "estimator_input_gain", "[m/(s kPa), 1/(s^2 kPa), m/(s^2 kPa)]",
+     "[a, b, c] of the filter's model (2): g(x) = a x2 + b x1 + c"),
 )
 
 #: String parameters of the controller with a fixed set of values.
-_CONTROLLER_CHOICES = {"switching": ("sign", "boundary_layer"), "law": LAWS}
+_CONTROLLER_CHOICES = {"switching": ("sign", "boundary_layer"), "law": LAWS,
+                       "estimator": ("none", "kalman"),
+                       "estimator_sensing": ("length_velocity", "length")}
 
 _BENCHMARK_UNITS = {"variation_frequency": "Hz", "nominal_pressure_kpa": "kPa",
                     "stiffness_switch_pressure_kpa": "kPa"}
@@ -428,7 +459,7 @@ class Scenario:
         for name, attr, _unit, _desc in CONTROLLER_PARAMETERS:
             value = self.get(name, CONTROLLER_NODE)
             kwargs[attr] = tuple(value) if isinstance(value, list) else value
-        return ControllerSettings(**kwargs)
+        return ControllerSettings(sample_period=self.dt, **kwargs)
 
     def with_values(self, **overrides: Any) -> Scenario:
         """Return a copy with parameters replaced.

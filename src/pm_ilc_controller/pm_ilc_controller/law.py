@@ -54,9 +54,10 @@ from typing import Any, Sequence
 import numpy as np
 
 from pm_description.numerics import ARRAY, SCALAR, Ops
-from pm_description.scenario import ControllerSettings
+from pm_description.scenario import ControllerSettings, ScenarioError
 
 from .buffers import LearningBuffers
+from .estimator import SteadyStateKalman, check_estimator_settings
 from .settings_check import check_settings
 
 __all__ = ["BlfIlcLaw", "IterativeLaw", "LawSample", "stabilizing_function",
@@ -238,6 +239,7 @@ class IterativeLaw:
         if len(batch_shape) > 1:
             raise ValueError(f"batch_shape = {batch_shape} must be () or (S,)")
         self._check(settings)
+        self._estimator = self._make_estimator(settings, None)
         self.settings = settings
         self.samples = int(samples_per_iteration)
         self.batch_shape = tuple(batch_shape)
@@ -279,8 +281,45 @@ class IterativeLaw:
         Called before the current buffers are packed.
         """
 
-    def alignment_step(self, x1: Any, x2: Any, x1r: Any, x2r: Any, x2r_dot: Any) -> LawSample:
+    def _alignment_step(self, x1: Any, x2: Any, x1r: Any, x2r: Any, x2r_dot: Any) -> LawSample:
         raise NotImplementedError
+
+    # -- the state the law is given ---------------------------------------
+    @staticmethod
+    def _make_estimator(settings: ControllerSettings,
+                        running: SteadyStateKalman | None) -> SteadyStateKalman | None:
+        """Return the filter ``settings`` ask for, carrying on ``running``'s estimate."""
+        problems = check_estimator_settings(settings)
+        if problems:
+            raise ScenarioError("estimator settings refused: " + "; ".join(problems))
+        if settings.estimator != "kalman":
+            return None
+        estimator = SteadyStateKalman(settings)
+        if running is not None:
+            estimator.carry_on(running)
+        return estimator
+
+    @property
+    def estimator(self) -> SteadyStateKalman | None:
+        """The state estimator in front of the law (None: the samples as measured)."""
+        return self._estimator
+
+    def _estimate(self, x1: Any, x2: Any, x1r: Any, x2r: Any, x2r_dot: Any) -> tuple[Any, Any]:
+        estimator = self._estimator
+        assert estimator is not None
+        if not self._ops.all_finite(x1, x2, x1r, x2r, x2r_dot):
+            require_finite(self._ops, x1, x2, x1r, x2r, x2r_dot)  # never into the filter
+        return estimator.update(x1, x2, x2r)
+
+    def alignment_step(self, x1: Any, x2: Any, x1r: Any, x2r: Any, x2r_dot: Any) -> LawSample:
+        """Run the law's lead-in step (its ``alignment_step``) on the state it is given."""
+        estimator = self._estimator
+        if estimator is None:
+            return self._alignment_step(x1, x2, x1r, x2r, x2r_dot)
+        x1, x2 = self._estimate(x1, x2, x1r, x2r, x2r_dot)
+        out = self._alignment_step(x1, x2, x1r, x2r, x2r_dot)
+        estimator.predict(out.u)
+        return out
 
     # -- settings ---------------------------------------------------------
     def _conv(self, value: Any) -> Any:
@@ -295,6 +334,7 @@ class IterativeLaw:
             raise RuntimeError("settings can change only between iterations "
                                "(call finish_iteration() first)")
         self._check(settings)
+        self._estimator = self._make_estimator(settings, self._estimator)
         self.settings = settings
         self._load_settings(settings)
 
@@ -362,7 +402,13 @@ class IterativeLaw:
         if k != self._visited:
             raise IndexError(f"sample k = {k} stepped out of order: expected k = {self._visited} "
                              f"of {self.samples}")
-        out = self._step(k, x1, x2, x1r, x2r, x2r_dot)
+        estimator = self._estimator
+        if estimator is None:
+            out = self._step(k, x1, x2, x1r, x2r, x2r_dot)
+        else:
+            x1, x2 = self._estimate(x1, x2, x1r, x2r, x2r_dot)
+            out = self._step(k, x1, x2, x1r, x2r, x2r_dot)
+            estimator.predict(out.u)
         self._visited = k + 1
         return out
 
@@ -380,6 +426,8 @@ class IterativeLaw:
         held = k - self._visited
         for j in range(self._visited, k):
             self._hold(j)
+            if self._estimator is not None:
+                self._estimator.coast()  # the plant held the last command
         self._visited = k
         return held
 
