@@ -83,8 +83,12 @@ def test_docs_analysis_table_is_the_offline_table_of_its_scenario():
                                scenario.velocity_limit))
     header = {name: f"{name}_{unit.replace('/', 'p')}" if unit else name
               for name, _, unit, _ in COLUMNS}
-    stored = [{name: float(row[header[name]]) for name, *_ in COLUMNS} for row in rows]
+    # The file was made before rms_e1_true existed; a bag holds no true state, so the
+    # analysis would write NaN there.  Every column the file has is compared.
+    made_with = [name for name, *_ in COLUMNS if header[name] in rows[0]]
+    assert set(header) - set(made_with) <= {"rms_e1_true"}
+    stored = [{name: float(row[header[name]]) for name in made_with} for row in rows]
     for row in stored:
         row["iteration"] = int(row["iteration"])
     assert len(rows) == 20
-    assert_rows_close(stored, fresh)
+    assert_rows_close(stored, fresh, columns=made_with[1:])

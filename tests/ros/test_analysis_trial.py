@@ -21,6 +21,7 @@ module and reused:
 from __future__ import annotations
 
 import csv
+import math
 import os
 import shutil
 import signal
@@ -35,7 +36,7 @@ import pytest
 
 from pm_description.scenario import load_scenario, paper_scenario_path
 from pm_ilc_tools.analysis import (BagAnalysisError, load_trial, rerun)
-from pm_ilc_controller.metrics import Limits, trial_table
+from pm_ilc_controller.metrics import COLUMNS, Limits, trial_table
 from pm_bag import Rosbag2Writer, bag_info, read_bag
 from pm_ilc_controller.simulation import simulate
 from support.analysis import assert_rows_close, run_cli
@@ -97,7 +98,13 @@ def test_table_from_the_bag_is_the_offline_table(recorded, offline_table):
     assert recorded.lead_in_samples == 0 and not recorded.truncated
     assert recorded.notes == []
     assert recorded.present.all()
-    assert_rows_close(recorded.table(), expected)
+    table = recorded.table()
+    # A bag holds the state the controller was sent, not the plant's own: no true error.
+    assert all(math.isnan(row["rms_e1_true"]) for row in table)
+    assert_rows_close(table, expected,
+                      columns=[name for name, *_ in COLUMNS[1:] if name != "rms_e1_true"])
+    assert [row["barrier_samples"] for row in table] == [0] * ITERATIONS \
+        == [row["barrier_samples"] for row in expected]
     for name in ("x1", "x2", "x1r", "x2r", "u", "u_ilc", "u_r", "e1", "gamma2"):
         np.testing.assert_allclose(recorded.signals[name], record.signals[name], rtol=0,
                                    atol=1e-9, err_msg=name)

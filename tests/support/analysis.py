@@ -11,11 +11,16 @@ from pm_ilc_tools import analyze_cli
 
 
 def assert_rows_close(rows: Sequence[Mapping[str, Any]], expected: Sequence[Mapping[str, Any]],
-                      rtol: float = 1e-9) -> None:
-    """Assert two per-iteration tables hold the same iterations and values (to ``rtol``)."""
+                      rtol: float = 1e-9, columns: Sequence[str] | None = None) -> None:
+    """Assert two per-iteration tables hold the same iterations and values (to ``rtol``).
+
+    ``columns``: the columns compared (default: every column of metrics.COLUMNS after
+    ``iteration``; NaN equals NaN).
+    """
     assert [r["iteration"] for r in rows] == [r["iteration"] for r in expected]
+    names = list(columns) if columns is not None else [name for name, *_ in COLUMNS[1:]]
     for row, want in zip(rows, expected):
-        for name, *_ in COLUMNS[1:]:
+        for name in names:
             np.testing.assert_allclose(row[name], want[name], rtol=rtol, atol=0.0,
                                        err_msg=f"iteration {row['iteration']}, {name}")
 

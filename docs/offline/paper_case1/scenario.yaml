@@ -17,6 +17,7 @@
       file: ''
     alignment:
       lead_in_duration: 1.0
+      dwell: 0.75
       position_tolerance: 1.0e-06
       velocity_tolerance: 1.0e-05
 pm_sim:
@@ -94,3 +95,16 @@ pm_ilc_controller:
     pd:
       kp: 10000.0
       kd: 1200.0
+    estimator:
+      kind: none
+      sensing: length_velocity
+      position_std: 0.0
+      velocity_std: 0.0
+      process_std: 0.01
+      model:
+        stiffness: 4.01
+        damping: 0.705
+        input_gain:
+        - 5.0e-05
+        - 0.006
+        - 0.05

@@ -2,6 +2,17 @@
 
 Computed from per-sample signals alone (``x1, x2, e1, e2, gamma2, u``), so the
 same function serves the offline simulation and recorded bags.
+
+``e1``, ``e2`` and ``gamma2`` are the law's: the errors of the state it was given
+(the samples as measured, or the estimator's x_hat, :mod:`.estimator`).  Where the
+plant is simulated the offline run also records ``e1_true = x1 - x1r`` of the
+plant's own state: ``rms_e1_true`` (NaN where no true state is known: a node, a
+bag).  ``barrier_samples`` counts the samples whose ``|e1|/kb1`` or
+``|gamma2|/kb2`` reached ``barrier.clamp_ratio`` (signal ``barrier_clamped``:
+the barrier terms no longer held their own value; a sample past the barrier is
+one of them); where only ``barrier_reached`` is recorded (a bag's
+controller_state) it counts those.  It is not in :data:`COLUMNS`: the
+controller's iteration_summary reports its own count under that name.
 """
 
 from __future__ import annotations
@@ -14,7 +25,7 @@ from typing import Any, Iterable, Mapping, Sequence
 
 import numpy as np
 
-__all__ = ["Limits", "COLUMNS", "iteration_metrics", "trial_table", "format_table",
+__all__ = ["Limits", "COLUMNS", "COUNTS", "iteration_metrics", "trial_table", "format_table",
            "write_csv"]
 
 
@@ -44,6 +55,14 @@ COLUMNS: tuple[tuple[str, str, str, str], ...] = (
     ("margin_kb2", "kb2-|g2|", "m/s", "smallest barrier margin kb2 - |gamma2|"),
     ("margin_ks1", "ks1-|x1|", "m", "smallest constraint margin ks1 - |x1|"),
     ("margin_ks2", "ks2-|x2|", "m/s", "smallest constraint margin ks2 - |x2|"),
+    ("rms_e1_true", "rms e1 true", "m",
+     "RMS of the plant's true x1 - x1r (offline; NaN where no true state is known)"),
+)
+
+#: Counts a row may carry besides :data:`COLUMNS` (module docstring), printed and written
+#: after them when every row has them: (column, header, unit, description).
+COUNTS: tuple[tuple[str, str, str, str], ...] = (
+    ("barrier_samples", "barrier", "", "samples at the barrier's clamp (or past the barrier)"),
 )
 
 
@@ -75,9 +94,23 @@ def iteration_metrics(signals: Mapping[str, Any], limits: Limits,
     row["margin_kb2"] = limits.kb2 - row["max_gamma2"]
     row["margin_ks1"] = limits.ks1 - row["max_x1"]
     row["margin_ks2"] = limits.ks2 - row["max_x2"]
+    true = signals.get("e1_true")
+    row["rms_e1_true"] = (_rms(np.asarray(true, dtype=float)) if true is not None
+                          else np.full(e1.shape[1:], math.nan))
+    flags = signals.get("barrier_clamped", signals.get("barrier_reached"))
+    if flags is not None:
+        row["barrier_samples"] = np.count_nonzero(np.asarray(flags, dtype=bool), axis=0)
     if e1.ndim == 1:
-        row = {k: (float(v) if k != "iteration" else int(v)) for k, v in row.items()}
+        row = {k: (float(v) if k not in _INTEGER else int(v)) for k, v in row.items()}
     return row
+
+
+_INTEGER = ("iteration", "barrier_samples")
+
+
+def _columns(rows: Sequence[Mapping[str, Any]]) -> list[tuple[str, str, str, str]]:
+    """Return :data:`COLUMNS` and the :data:`COUNTS` every row has."""
+    return list(COLUMNS) + [c for c in COUNTS if rows and all(c[0] in r for r in rows)]
 
 
 def trial_table(signals: Mapping[str, np.ndarray], limits: Limits,
@@ -100,8 +133,8 @@ def _fmt(value: Any) -> str:
 def format_table(rows: Sequence[Mapping[str, Any]], title: str = "",
                  columns: Iterable[str] | None = None) -> str:
     """Fixed-width text table with units in the header."""
-    wanted = list(columns) if columns is not None else [c[0] for c in COLUMNS]
-    meta = {c[0]: c for c in COLUMNS}
+    wanted = list(columns) if columns is not None else [c[0] for c in _columns(rows)]
+    meta = {c[0]: c for c in COLUMNS + COUNTS}
     headers = [meta[c][1] for c in wanted]
     units = [f"[{meta[c][2]}]" if meta[c][2] else "" for c in wanted]
     body = [[_fmt(r[c]) for c in wanted] for r in rows]
@@ -119,14 +152,15 @@ def format_table(rows: Sequence[Mapping[str, Any]], title: str = "",
 def write_csv(rows: Sequence[Mapping[str, Any]], path: Any = None,
               extra: Mapping[str, Any] | None = None) -> str:
     """CSV with a header of ``column_unit`` names; returns the text, writes it if ``path``."""
-    names = [c[0] for c in COLUMNS]
-    header = [f"{c[0]}_{c[2].replace('/', 'p')}" if c[2] else c[0] for c in COLUMNS]
+    columns = _columns(rows)
+    names = [c[0] for c in columns]
+    header = [f"{c[0]}_{c[2].replace('/', 'p')}" if c[2] else c[0] for c in columns]
     extra = dict(extra or {})
     buf = io.StringIO()
     writer = csv.writer(buf, lineterminator="\n")
     writer.writerow(list(extra) + header)
     for r in rows:
-        writer.writerow(list(extra.values()) + [r[n] if n == "iteration" else repr(float(r[n]))
+        writer.writerow(list(extra.values()) + [int(r[n]) if n in _INTEGER else repr(float(r[n]))
                                                 for n in names])
     text = buf.getvalue()
     if path is not None:

@@ -1,5 +1,10 @@
 """Offline closed-loop simulation: the same law object and plant as the nodes.
 
+``x1``, ``x2`` are the plant's true state; the law is given them with the
+scenario's sensor noise (``plant.noise.*``, drawn exactly as the simulator node
+draws it) and runs its estimator on that (``estimator.*``), so its ``e1``, ``e2``,
+``gamma2`` are the errors of the state it used; ``e1_true = x1 - x1r``.
+
 Sampled at the scenario's rate (1 kHz) with zero-order hold, under the
 alignment condition: iteration i starts where iteration i-1 ended (no reset).
 If the plant does not start on the reference orbit, a lead-in (the law's
@@ -30,7 +35,7 @@ from .preconditions import check_preconditions
 __all__ = ["TrialRecord", "simulate", "RECORDED_SIGNALS"]
 
 #: Signals recorded at every sample, each an array (iterations, N) [+ batch].
-RECORDED_SIGNALS = ("x1", "x2", "x1r", "x2r", "u", "u_ilc", "u_r", "e1", "e2", "gamma2",
+RECORDED_SIGNALS = ("x1", "x2", "x1r", "x2r", "e1_true", "u", "u_ilc", "u_r", "e1", "e2", "gamma2",
                     "sigma", "theta_hat_1", "theta_hat_2", "margin_e1", "margin_gamma2",
                     "barrier_reached", "barrier_clamped")
 _BOOLEAN_SIGNALS = ("barrier_reached", "barrier_clamped")
@@ -101,7 +106,7 @@ def simulate(scenario: Scenario, iterations: int, settings: ControllerSettings |
     valve_ops = SCALAR if batch_shape == () else ARRAY
     through_valve = valve.command_through_valve
     law_signals = tuple(name for name in RECORDED_SIGNALS
-                        if name not in ("x1", "x2", "x1r", "x2r"))
+                        if name not in ("x1", "x2", "x1r", "x2r", "e1_true"))
     read_sample = attrgetter(*law_signals)  # one C call: the LawSample fields, as a tuple
     started = time.perf_counter()
 
@@ -139,6 +144,8 @@ def simulate(scenario: Scenario, iterations: int, settings: ControllerSettings |
         put("x2", x2_column)
         put("x1r", x1r)
         put("x2r", x2r)
+        x1_true = np.asarray(x1_column, dtype=float)
+        put("e1_true", x1_true - x1r.reshape(x1r.shape + (1,) * (x1_true.ndim - 1)))
         for name, column in zip(law_signals, zip(*outputs)):
             put(name, column)
 

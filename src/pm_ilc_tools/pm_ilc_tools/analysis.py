@@ -199,6 +199,8 @@ class RecordedTrial:
             compared += 1
             for name, *_ in COLUMNS[1:]:
                 a, b = float(row[name]), recorded.get(name, math.nan)
+                if math.isnan(a) and math.isnan(b):
+                    continue   # neither knows it (rms_e1_true: no true state in a trial)
                 scale = max(abs(a), abs(b), 1e-300)
                 worst = max(worst, abs(a - b) / scale if math.isfinite(a - b) else math.inf)
         return (worst, compared) if compared else None
