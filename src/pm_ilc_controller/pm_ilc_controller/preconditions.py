@@ -18,16 +18,18 @@ from typing import Any
 import numpy as np
 
 from pm_description.numerics import ARRAY
-from pm_description.plant import BenchmarkPlant, PhysicalPlant
+from pm_description.plant import BenchmarkPlant, PhysicalPlant, SensorNoise
 from pm_description.scenario import ControllerSettings, ScenarioError
 from pm_description.trajectory import PeriodicReference
 
 from .baselines import PdFeedbackLaw, PTypeIlcLaw, unknown_law
+from .estimator import estimation_error_std
 from .law import HALF_PI, BlfIlcLaw, stabilizing_function
 from .settings_check import (check_settings, failing_set, format_values, pd_settings_problems,
                              p_ilc_settings_problems, require)
 
 __all__ = ["check_preconditions", "check_baseline_preconditions", "suggest_bounds",
+           "noise_problems", "NOISE_SIGMAS",
            "desired_input", "desired_input_profile", "max_stable_clamp_ratio",
            "damping_lower_bound", "p_ilc_gain_limit"]
 
@@ -117,11 +119,99 @@ def max_stable_clamp_ratio(sample_period: float, gain: Any, p: Any) -> Any:
     return ratio
 
 
+#: The estimation error is bounded by this many of its standard deviations: the largest
+#: of the 1e5 samples of a 100-iteration trial of a Gaussian error is about 4.9 sigma
+#: (4 sigma is passed about 6 times in 1e5 samples).
+NOISE_SIGMAS = 5.0
+
+
+def noise_problems(settings: ControllerSettings, reference: PeriodicReference,
+                   position_limit: float, velocity_limit: float,
+                   sensor_noise: SensorNoise | None = None) -> list[str]:
+    """Return why the barriers leave no room for the estimation error (empty if they do).
+
+    The law keeps the errors of the state it is *given* inside its barriers; the
+    plant's own errors are further out by the estimation error, bounded by
+    ``NOISE_SIGMAS`` times its std (:func:`pm_ilc_controller.estimator.estimation_error_std`:
+    the sensor noise itself without an estimator, the Kalman filter's steady-state
+    covariance with one).  With ``d1``, ``dg`` those bounds on e1 and gamma2:
+
+    * Remark 2 with the error: ``kb1 + d1 < ks1 - sup|x1r|`` and
+      ``kb2 + dg < ks2 - sup|x2r| - k1 (kb1 + d1)``;
+    * the error alone must not reach the barrier's clamp: ``d1 < rho kb1`` and
+      ``dg < rho kb2`` (``rho = barrier.clamp_ratio``; past it every sample is a
+      barrier sample even at perfect tracking).
+
+    ``sensor_noise`` (the simulated sensor's, offline) must not exceed the noise the
+    controller assumes (``estimator.position_std`` / ``velocity_std``): the bounds
+    are computed from the latter.
+    """
+    problems: list[str] = []
+    assumed = (float(settings.estimator_position_std), float(settings.estimator_velocity_std))
+    if sensor_noise is not None:
+        length_only = settings.estimator == "kalman" and settings.estimator_sensing == "length"
+        for name, actual, belief in (("position_std", sensor_noise.position_std, assumed[0]),
+                                     ("velocity_std", sensor_noise.velocity_std, assumed[1])):
+            if name == "velocity_std" and length_only:
+                continue  # the velocity samples are not read
+            if actual > belief:
+                problems.append(
+                    f"the sensor noise plant.noise.{name} = {actual:.6g} exceeds what the "
+                    f"controller assumes, estimator.{name} = {belief:.6g}: the noise "
+                    f"precondition would be checked against too little noise")
+    if assumed == (0.0, 0.0) and settings.estimator != "kalman":
+        return problems  # exact states: nothing to make room for
+    std = estimation_error_std(settings)
+    d1, dg = NOISE_SIGMAS * std.e1, NOISE_SIGMAS * std.gamma2
+    what = (f"the {NOISE_SIGMAS:g}-sigma error of the state the law is given "
+            + ("(steady-state Kalman filter, estimator.sensing = "
+               f"{settings.estimator_sensing})" if settings.estimator == "kalman"
+               else "(estimator.kind = none: the sensor noise itself)")
+            + f" is {d1:.3g} m on e1 and {dg:.3g} m/s on gamma2")
+    kb1 = np.asarray(settings.kb1, dtype=float)
+    kb2 = np.asarray(settings.kb2, dtype=float)
+    k1 = np.asarray(settings.k1, dtype=float)
+    rho = np.asarray(settings.barrier_clamp_ratio, dtype=float)
+    sup1, sup2 = reference.sup_position, reference.sup_velocity
+    room1 = position_limit - sup1
+    room2 = velocity_limit - sup2 - k1 * (kb1 + d1)
+
+    def first(bad: Any, *values: Any) -> tuple[float, ...]:
+        """Return the values of the first failing parameter set (floats)."""
+        i = int(np.flatnonzero(np.atleast_1d(bad))[0])
+        return tuple(float(np.atleast_1d(np.broadcast_to(v, np.shape(bad)))[i])
+                     if np.ndim(bad) else float(v) for v in values)
+
+    bad = kb1 + d1 >= room1
+    if np.any(bad):
+        (k,) = first(bad, kb1)
+        problems.append(f"{what}; Remark 2 with it requires kb1 + {d1:.3g} < ks1 - sup|x1r| "
+                        f"= {room1:.6g} m, but kb1 = {k:.6g} m{failing_set(bad)} leaves "
+                        f"{room1 - k:.3g} m")
+    bad = kb2 + dg >= room2
+    if np.any(bad):
+        k, g, kk, r = first(bad, kb2, k1, kb1, room2)
+        problems.append(f"{what}; Remark 2 with it requires kb2 + {dg:.3g} < ks2 - sup|x2r| - "
+                        f"k1 (kb1 + {d1:.3g}) = {velocity_limit:.6g} - {sup2:.6g} - {g:.6g} x "
+                        f"{kk + d1:.6g} = {r:.6g} m/s, but kb2 = {k:.6g} m/s{failing_set(bad)} "
+                        f"leaves {r - k:.3g} m/s")
+    for name, bound, kb, unit in (("e1", d1, kb1, "m"), ("gamma2", dg, kb2, "m/s")):
+        bad = bound >= rho * kb
+        if np.any(bad):
+            k, r = first(bad, kb, rho)
+            problems.append(f"{what}; it must stay below the barrier's clamp, but on {name} it "
+                            f"reaches {bound / k:.3g} of the barrier (kb = {k:.6g} {unit}) and "
+                            f"barrier.clamp_ratio = {r:.6g}{failing_set(bad)}: a lower noise, "
+                            "an estimator (estimator.kind = kalman) or a wider barrier")
+    return problems
+
+
 def check_preconditions(settings: ControllerSettings, reference: PeriodicReference,
                         position_limit: float, velocity_limit: float,
                         plant: BenchmarkPlant | PhysicalPlant | None = None,
                         initial_state: tuple[float, float] | None = None,
-                        sample_period: float | None = None) -> None:
+                        sample_period: float | None = None,
+                        sensor_noise: SensorNoise | None = None) -> None:
     """Refuse a scenario that breaks Remark 2 or another precondition of Theorem 1.
 
     Checks, each reported with its numbers:
@@ -134,7 +224,9 @@ def check_preconditions(settings: ControllerSettings, reference: PeriodicReferen
       (the barrier's domain, (8) and (19));
     * with the sample period known: ``barrier.clamp_ratio`` at most
       :func:`max_stable_clamp_ratio` (the sampled law near the barrier,
-      docs/paper_decisions.md, decision 8), using ``sup g`` of the plant if known, else g_min.
+      docs/paper_decisions.md, decision 8), using ``sup g`` of the plant if known, else g_min;
+    * the barriers leave room for the estimation error (:func:`noise_problems`, with
+      the simulated ``sensor_noise`` if known; docs/estimation.md).
 
     ``settings`` may hold arrays (a sweep); the first failing set is named.
 
@@ -227,6 +319,7 @@ def check_preconditions(settings: ControllerSettings, reference: PeriodicReferen
                 f"|gamma2(0)| = {format_values(np.abs(gamma2))} m/s "
                 f"(kb2 = {format_values(kb2)}); "
                 f"start on the orbit or use a lead-in (docs/paper_decisions.md, decision 7)")
+    problems += noise_problems(settings, reference, position_limit, velocity_limit, sensor_noise)
     if problems:
         raise ScenarioError("scenario refused: " + "; ".join(problems))
 

@@ -92,7 +92,7 @@ def simulate(scenario: Scenario, iterations: int, settings: ControllerSettings |
         check_preconditions(settings, reference, scenario.position_limit,
                             scenario.velocity_limit, plant,
                             initial_state=None if lead is not None else (x1_0, x2_0),
-                            sample_period=reference.dt)
+                            sample_period=reference.dt, sensor_noise=scenario.noise())
     n = reference.samples
     law = make_law(settings, n, batch_shape, initial_buffers=initial_buffers)
     if batch_shape:
