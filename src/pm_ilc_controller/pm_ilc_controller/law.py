@@ -228,7 +228,23 @@ class IterativeLaw:
     :meth:`alignment_step`; optionally ``_begin``/``_complete`` (run at the
     start and the end of an iteration).  The bookkeeping -- order of samples,
     iteration count, buffer layout for one system or a batch -- lives here only.
+
+    The state estimator (``estimator.kind``, :mod:`.estimator`) lives here too:
+    with ``kalman``, :meth:`step` and :meth:`alignment_step` take the *measured*
+    sample, hand the law the filter's estimate and feed the filter the input the
+    law computed; held samples advance it under the held input.  A law writes
+    ``_step`` and ``alignment_step`` in terms of the state it is given; the
+    ``alignment_step`` a subclass defines is run behind the estimator
+    (:meth:`__init_subclass__`).  With ``none`` the samples pass through untouched.
     """
+
+    def __init_subclass__(cls, **kwargs: Any) -> None:
+        """Put the estimator in front of a subclass's own ``alignment_step``."""
+        super().__init_subclass__(**kwargs)
+        own = cls.__dict__.get("alignment_step")
+        if own is not None:
+            cls._alignment_step = own  # type: ignore[method-assign]
+            cls.alignment_step = IterativeLaw.alignment_step  # type: ignore[method-assign]
 
     def __init__(self, settings: ControllerSettings, samples_per_iteration: int,
                  batch_shape: tuple[int, ...] = (),
