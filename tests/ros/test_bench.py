@@ -32,6 +32,13 @@ def test_offline_bench_prints_its_tables():
     assert "### Offline: gain sweep, 5 parameter sets x 2 iterations" in out
 
 
+def test_estimation_bench_prints_its_tables():
+    out = _run("estimation.py", "--quick")
+    assert "### Estimation: cost per sample" in out and "law step, estimator.kind = kalman" in out
+    assert "### Estimation: sensor noise, 2 iterations offline" in out
+    assert "| paper_case1_length_sensor |" in out and "refused" in out
+
+
 def test_run_all_writes_the_document_offline_parts(tmp_path):
     out_md = tmp_path / "performance.md"
     _run("run_all.py", "--quick", "--skip-ros", "--profile", "--out", str(out_md))
