@@ -144,7 +144,7 @@ def _noise(iterations: int) -> Section:
         markdown_table(["scenario", "sensing", "estimator", "noise (x1 / x2 std)",
                         "precondition", "barrier samples", "constraints held",
                         f"true rms e1 it {early} [m]", f"true rms e1 it {last} [m]",
-                        "max |u| [kPa]"], rows),
+                        "max \\|u\\| [kPa]"], rows),
         ["Barrier samples: samples of the state the law uses at the barrier's clamp "
          "(barrier.clamp_ratio), over every iteration.  Constraints: the plant's true "
          "|x1| < ks1, |x2| < ks2 throughout.  A refused run is run anyway (check=False) to "

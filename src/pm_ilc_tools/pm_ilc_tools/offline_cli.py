@@ -138,8 +138,10 @@ def main(argv: Sequence[str] | None = None) -> int:
             worst = max(r["max_gamma2"] for r in rows) / limits.kb2
             summaries.append(
                 f"{scenario.name}: rms e1 it 1 -> {args.iterations}: {rows[0]['rms_e1']:.3e} -> "
-                f"{rows[-1]['rms_e1']:.3e} m; largest |gamma2|/kb2 = {worst:.3f}; "
-                f"barrier reached at {int(np.sum(record.signals['barrier_reached']))} samples; "
+                f"{rows[-1]['rms_e1']:.3e} m (true {rows[-1]['rms_e1_true']:.3e} m); "
+                f"largest |gamma2|/kb2 = {worst:.3f}; "
+                f"{sum(r['barrier_samples'] for r in rows)} samples at the barrier's clamp, "
+                f"{int(np.sum(record.signals['barrier_reached']))} at or past the barrier; "
                 f"simulated {record.iterations * record.samples * record.dt:g} s in "
                 f"{record.wall_time:.2f} s wall; outputs in {out_dir}/")
         print()
