@@ -128,7 +128,11 @@ def _noise(iterations: int) -> Section:
                 velocity = 0.0
             told = (max(position, 1e-6), max(velocity, 1e-4)) if kind == "kalman" \
                 else (position, velocity)
-            sc = base.with_values(plant__noise__position_std=position,
+            # A first sample within 5 sigma of the noise counts as on the orbit (else the
+            # lead-in is planned from the noise: docs/estimation.md).
+            tolerances = dict(alignment__position_tolerance=max(5 * position, 1e-6),
+                              alignment__velocity_tolerance=max(5 * velocity, 1e-5))
+            sc = base.with_values(**tolerances, plant__noise__position_std=position,
                                   plant__noise__velocity_std=velocity, plant__noise__seed=1,
                                   estimator__kind=kind, estimator__position_std=told[0],
                                   estimator__velocity_std=told[1])

@@ -169,6 +169,7 @@ def test_the_scenario_schema_carries_the_estimator():
 def _noisy(case: str, kind: str, sensing: str = "length_velocity", position: float = 1e-5,
            velocity: float = 1e-3):
     return load_scenario(paper_scenario_path(case)).with_values(
+        alignment__position_tolerance=5 * position, alignment__velocity_tolerance=5 * velocity,
         plant__noise__position_std=position, plant__noise__velocity_std=velocity,
         plant__noise__seed=1, estimator__kind=kind, estimator__sensing=sensing,
         estimator__position_std=position, estimator__velocity_std=velocity)
@@ -193,7 +194,9 @@ def test_raw_samples_at_10_um_and_1_mm_per_s_leave_the_barriers_no_room():
 def test_the_filter_makes_room_at_the_paper_s_bounds(case, sensing):
     _check(_noisy(case, "kalman", sensing))
     std = estimation_error_std(_noisy(case, "kalman", sensing).controller())
-    assert 5 * std.gamma2 < 0.1 * 0.0045
+    raw = estimation_error_std(_noisy(case, "none").controller())
+    assert raw.gamma2 == pytest.approx(np.hypot(1e-3, 10 * 1e-5))
+    assert std.gamma2 < raw.gamma2 / 5 and std.e1 < raw.e1 / 2
 
 
 def test_a_sensor_noisier_than_the_controller_assumes_is_refused():

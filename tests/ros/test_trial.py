@@ -9,6 +9,10 @@
 * The bag reads back with ``rosbags`` (an independent implementation) and
   with ``mcap``; topic types, counts and time range match metadata.yaml.
 * A realtime trial of 2 iterations completes and reports its late-command count.
+* With sensor noise and the length-only Kalman filter (the shipped
+  paper_case1_length_sensor, from rest), the node's commands and the law's errors
+  are the offline run's sample for sample: the simulator draws the same noise and
+  the law carries the same estimator through the lead-in and the iterations.
 """
 
 from __future__ import annotations
@@ -21,6 +25,7 @@ import yaml
 
 from pm_description import interface as api
 from pm_description.scenario import load_scenario, paper_scenario_path
+from support.trials import by_stamp, t0_of
 from pm_bag import bag_info
 from pm_ilc_controller.simulation import simulate
 from support.trials import check_against_offline, decode, run_bringup
@@ -64,6 +69,36 @@ def test_lockstep_trial_from_rest_records_the_labelled_lead_in(tmp_path):
     topics = decode(tmp_path / "rest")
     check_against_offline(topics, offline, api.sample_period_ns(scenario.sample_rate),
                           scenario.nominal_pressure / 1000.0, lead_samples)
+
+
+def test_lockstep_trial_with_noise_and_the_length_estimator_is_the_offline_run(tmp_path):
+    path = paper_scenario_path("paper_case1_length_sensor")
+    scenario = load_scenario(path).with_values(initial_state__mode="rest")
+    iterations = 2
+    run_bringup(tmp_path, "noisy", "--scenario", str(path), "--iterations", str(iterations),
+                "--set", "initial_state.mode=rest")
+    offline = simulate(scenario, iterations)
+    lead = offline.lead_in["x1"].shape[0]
+    topics = decode(tmp_path / "noisy")
+    dt_ns, p0 = api.sample_period_ns(scenario.sample_rate), scenario.nominal_pressure / 1000.0
+    t0 = t0_of(topics)
+    stamps = [t0 + j * dt_ns for j in range(-lead, iterations * offline.samples)]
+    commands = by_stamp(topics["/" + api.PRESSURE_COMMAND.name])
+    law = by_stamp(topics["/" + api.CONTROLLER_STATE.name])
+    states = by_stamp(topics["/" + api.STATE.name])
+    assert sorted(commands) == stamps
+    e1_at = [f[0] for f in api.CONTROLLER_STATE_FIELDS].index("e1_m")
+    u = np.array([commands[t].fluid_pressure / 1000.0 - p0 for t in stamps])
+    e1 = np.array([law[t].position[e1_at] for t in stamps])
+    x1 = np.array([states[t].position[0] for t in stamps])
+    s = offline.signals
+    assert np.max(np.abs(u - np.concatenate([offline.lead_in["u"], s["u"].ravel()]))) < 1e-9
+    assert np.max(np.abs(e1 - np.concatenate([offline.lead_in["e1"], s["e1"].ravel()]))) < 1e-9
+    # the samples the node got are noisy (10 um); the law's e1 is the estimate's
+    true_x1 = np.concatenate([offline.lead_in["x1"], s["x1"].ravel()])
+    assert 5e-6 < np.std(x1 - true_x1) < 2e-5
+    assert np.max(np.abs(e1 - (x1 - np.concatenate([offline.lead_in["x1r"],
+                                                   s["x1r"].ravel()])))) > 1e-6
 
 
 def test_bag_reads_back_with_rosbags_and_matches_metadata(lockstep_trial):

@@ -100,7 +100,7 @@ pm_ilc_controller:
       sensing: length_velocity
       position_std: 0.0
       velocity_std: 0.0
-      process_std: 0.01
+      process_std: 0.015
       model:
         stiffness: 4.01
         damping: 0.705

@@ -23,7 +23,8 @@
       file: ''
     alignment:
       lead_in_duration: 1.0    # s; quintic to the orbit's slowest point, then the orbit to phase 0
-      position_tolerance: 1.0e-6  # m: a first state this close to x_r(0) needs no lead-in
+      position_tolerance: 5.0e-5  # m: 5 sigma of the length noise: a first *measured* state
+                                  # this close to x_r(0) is on the orbit (docs/estimation.md)
       velocity_tolerance: 1.0e-5  # m/s
 
 pm_sim:
@@ -85,7 +86,7 @@ pm_ilc_controller:
       sensing: length          # x1 only: x2 is estimated
       position_std: 1.0e-5     # m: the sensor's noise as the controller knows it
       velocity_std: 0.0        # not read with sensing = length
-      process_std: 0.01        # m/s^2: the model's acceleration error (Fig. 2's B(t), K(t))
+      process_std: 0.015       # m/s^2: the model's acceleration error (Fig. 2's B(t), K(t))
       model:                   # the controller's nominal model (2)
         stiffness: 4.01        # K above 330 kPa (P0 = 338.5 kPa lies there)
         damping: 0.705         # mean of inflation 0.69 and deflation 0.72

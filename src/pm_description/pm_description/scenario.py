@@ -134,7 +134,7 @@ class ControllerSettings:
     estimator_sensing: str = "length_velocity"
     estimator_position_std: float = 0.0
     estimator_velocity_std: float = 0.0
-    estimator_process_std: float = 0.01
+    estimator_process_std: float = 0.015
     estimator_stiffness: float = 4.01
     estimator_damping: float = 0.705
     estimator_input_gain: tuple[float, float, float] = (0.5e-4, 0.6e-2, 0.05)

@@ -86,8 +86,23 @@ def simulate(scenario: Scenario, iterations: int, settings: ControllerSettings |
     settings = settings if settings is not None else scenario.controller()
     reference = scenario.reference()
     plant = scenario.plant()
-    lead = scenario.lead_in(reference)
     x1_0, x2_0 = scenario.initial_state(reference)
+    noise = scenario.noise().source(batch_shape)
+    if batch_shape == () and scenario.noise().enabled:
+        # As pm_reference does, plan the lead-in from the first *measured* sample: with
+        # noise even a plant on the orbit is measured off it.  That sample's noise is the
+        # first draw, used again when sample 0 is measured (the simulator draws it once).
+        first = [noise()]
+        draw = noise
+
+        def noise() -> tuple[Any, Any]:
+            return first.pop() if first else draw()
+
+        lead = scenario.with_values(initial_state__mode="explicit",
+                                    initial_state__position=x1_0 + first[0][0],
+                                    initial_state__velocity=x2_0 + first[0][1]).lead_in(reference)
+    else:
+        lead = scenario.lead_in(reference)
     if check:
         check_preconditions(settings, reference, scenario.position_limit,
                             scenario.velocity_limit, plant,
@@ -99,7 +114,6 @@ def simulate(scenario: Scenario, iterations: int, settings: ControllerSettings |
         x1_0 = np.full(batch_shape, x1_0)
         x2_0 = np.full(batch_shape, x2_0)
     sim = PlantSimulator(plant, reference.dt, x1_0, x2_0, substeps=scenario.substeps)
-    noise = scenario.noise().source(batch_shape)
     # The plant receives what crossed the interface: (P0 + u) * 1000 Pa, within the valve's
     # range, back in kPa -- bit for bit what the simulator node applies.
     valve = scenario.valve()
