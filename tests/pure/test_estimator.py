@@ -246,3 +246,17 @@ def test_the_shipped_length_sensor_scenario_learns_inside_its_barriers():
     assert sum(r["barrier_samples"] for r in rows) == 0
     assert all(r["margin_ks1"] > 0 and r["margin_ks2"] > 0 for r in rows)
     assert rows[19]["rms_e1_true"] <= 5e-5
+
+
+def test_offline_plans_the_lead_in_from_the_first_measured_sample_as_pm_reference_does():
+    sc = load_scenario(paper_scenario_path("paper_case1_length_sensor")).with_values(
+        initial_state__mode="rest")
+    first = np.random.default_rng(1).standard_normal(2) * [1e-5, 0.0]
+    record = simulate(sc, 1)
+    assert record.lead_in["x1r"][0] == 0.0 + first[0] != 0.0   # the quintic starts there
+    # a plant on the orbit, measured within the alignment tolerance (5 sigma): no lead-in
+    on_orbit = simulate(load_scenario(paper_scenario_path("paper_case1_length_sensor")), 1)
+    assert on_orbit.lead_in == {}
+    # ... and measured off it with a tolerance below the noise: a lead-in from the noise
+    tight = sc.with_values(initial_state__mode="on_orbit", alignment__position_tolerance=1e-6)
+    assert simulate(tight, 1).lead_in["x1r"][0] == pytest.approx(first[0])

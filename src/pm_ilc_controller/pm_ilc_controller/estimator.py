@@ -218,6 +218,7 @@ class SteadyStateKalman:
         """
         if not self.started:
             self.started = True
+            # (the "+ 0.0 * other" terms broadcast a batch's estimate to its shape)
             x1 = z1 + 0.0 * x2_prior
             x2 = x2_prior + 0.0 * z1 if self.length_only else z2 + 0.0 * z1
         elif self.length_only:

@@ -87,22 +87,24 @@ def simulate(scenario: Scenario, iterations: int, settings: ControllerSettings |
     reference = scenario.reference()
     plant = scenario.plant()
     x1_0, x2_0 = scenario.initial_state(reference)
-    noise = scenario.noise().source(batch_shape)
+    draw_noise = scenario.noise().source(batch_shape)
+    first_noise: list[tuple[Any, Any]] = []
     if batch_shape == () and scenario.noise().enabled:
         # As pm_reference does, plan the lead-in from the first *measured* sample: with
         # noise even a plant on the orbit is measured off it.  That sample's noise is the
         # first draw, used again when sample 0 is measured (the simulator draws it once).
-        first = [noise()]
-        draw = noise
-
-        def noise() -> tuple[Any, Any]:
-            return first.pop() if first else draw()
-
+        # (A batch, a sweep, keeps the plan from the true state: one plan for all sets.)
+        first_noise.append(draw_noise())
+        n1, n2 = first_noise[0]
         lead = scenario.with_values(initial_state__mode="explicit",
-                                    initial_state__position=x1_0 + first[0][0],
-                                    initial_state__velocity=x2_0 + first[0][1]).lead_in(reference)
+                                    initial_state__position=x1_0 + n1,
+                                    initial_state__velocity=x2_0 + n2).lead_in(reference)
     else:
         lead = scenario.lead_in(reference)
+
+    def noise() -> tuple[Any, Any]:
+        return first_noise.pop() if first_noise else draw_noise()
+
     if check:
         check_preconditions(settings, reference, scenario.position_limit,
                             scenario.velocity_limit, plant,

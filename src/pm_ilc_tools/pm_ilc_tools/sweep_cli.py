@@ -61,8 +61,11 @@ SWEEP_COLUMNS: tuple[tuple[str, str, str], ...] = (
 )
 
 #: Scenario parameter name -> ControllerSettings field, numeric fields only.
+#: (The estimator's settings are one filter for every set, and sample_period is the
+#: scenario's: neither is swept.)
 _NUMERIC = {f.name for f in fields(ControllerSettings)
-            if f.type in ("float", float) and f.name != "law"}
+            if f.type in ("float", float) and f.name != "law"
+            and not f.name.startswith("estimator") and f.name != "sample_period"}
 _ALIASES = {name: attr for name, attr, _u, _d in CONTROLLER_PARAMETERS if attr in _NUMERIC}
 _UNITS = {attr: unit for _n, attr, unit, _d in CONTROLLER_PARAMETERS}
 
