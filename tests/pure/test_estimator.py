@@ -260,3 +260,33 @@ def test_offline_plans_the_lead_in_from_the_first_measured_sample_as_pm_referenc
     # ... and measured off it with a tolerance below the noise: a lead-in from the noise
     tight = sc.with_values(initial_state__mode="on_orbit", alignment__position_tolerance=1e-6)
     assert simulate(tight, 1).lead_in["x1r"][0] == pytest.approx(first[0])
+
+
+def test_the_docs_results_table_is_what_the_bench_computes_at_iteration_20():
+    """docs/estimation.md's table is bench/estimation.py's: its iteration-20 column, recomputed.
+
+    Each row is rebuilt by the rules the page states (the controller is told the noise it
+    runs at, the filter 1 um / 0.1 mm/s at noise 0; alignment tolerances 5 sigma; seed 1).
+    """
+    import re
+    from pathlib import Path
+
+    page = (Path(__file__).resolve().parents[2] / "docs" / "estimation.md").read_text()
+    rows = [[c.strip() for c in line.strip().strip("|").split("|")]
+            for line in page.splitlines() if re.match(r"\|\s+paper_case", line)]
+    assert len(rows) == 15
+    for case, sensing, kind, noise, *_, at20, _at100, _u in rows:
+        um, mm_per_s = re.findall(r"[\d.]+", noise)
+        position, velocity = float(f"{um}e-6"), float(f"{mm_per_s}e-3")  # the bench's floats
+        told = (max(position, 1e-6), max(velocity, 1e-4)) if kind == "kalman" else \
+            (position, velocity)
+        sc = load_scenario(paper_scenario_path(case)).with_values(
+            alignment__position_tolerance=max(5 * position, 1e-6),
+            alignment__velocity_tolerance=max(5 * velocity, 1e-5),
+            plant__noise__position_std=position, plant__noise__velocity_std=velocity,
+            plant__noise__seed=1, estimator__kind=kind, estimator__position_std=told[0],
+            estimator__velocity_std=told[1])
+        assert sc.controller().estimator_sensing == ("length" if sensing == "length"
+                                                     else "length_velocity")
+        _, table = _table(sc, 20, check=False)
+        assert f"{table[19]['rms_e1_true']:.3e}" == at20, (case, kind, noise)
