@@ -1,5 +1,10 @@
 """Offline closed-loop simulation: the same law object and plant as the nodes.
 
+``x1``, ``x2`` are the plant's true state; the law is given them with the
+scenario's sensor noise (``plant.noise.*``, drawn exactly as the simulator node
+draws it) and runs its estimator on that (``estimator.*``), so its ``e1``, ``e2``,
+``gamma2`` are the errors of the state it used; ``e1_true = x1 - x1r``.
+
 Sampled at the scenario's rate (1 kHz) with zero-order hold, under the
 alignment condition: iteration i starts where iteration i-1 ended (no reset).
 If the plant does not start on the reference orbit, a lead-in (the law's
@@ -30,7 +35,7 @@ from .preconditions import check_preconditions
 __all__ = ["TrialRecord", "simulate", "RECORDED_SIGNALS"]
 
 #: Signals recorded at every sample, each an array (iterations, N) [+ batch].
-RECORDED_SIGNALS = ("x1", "x2", "x1r", "x2r", "u", "u_ilc", "u_r", "e1", "e2", "gamma2",
+RECORDED_SIGNALS = ("x1", "x2", "x1r", "x2r", "e1_true", "u", "u_ilc", "u_r", "e1", "e2", "gamma2",
                     "sigma", "theta_hat_1", "theta_hat_2", "margin_e1", "margin_gamma2",
                     "barrier_reached", "barrier_clamped")
 _BOOLEAN_SIGNALS = ("barrier_reached", "barrier_clamped")
@@ -81,27 +86,43 @@ def simulate(scenario: Scenario, iterations: int, settings: ControllerSettings |
     settings = settings if settings is not None else scenario.controller()
     reference = scenario.reference()
     plant = scenario.plant()
-    lead = scenario.lead_in(reference)
     x1_0, x2_0 = scenario.initial_state(reference)
+    draw_noise = scenario.noise().source(batch_shape)
+    first_noise: list[tuple[Any, Any]] = []
+    if batch_shape == () and scenario.noise().enabled:
+        # As pm_reference does, plan the lead-in from the first *measured* sample: with
+        # noise even a plant on the orbit is measured off it.  That sample's noise is the
+        # first draw, used again when sample 0 is measured (the simulator draws it once).
+        # (A batch, a sweep, keeps the plan from the true state: one plan for all sets.)
+        first_noise.append(draw_noise())
+        n1, n2 = first_noise[0]
+        lead = scenario.with_values(initial_state__mode="explicit",
+                                    initial_state__position=x1_0 + n1,
+                                    initial_state__velocity=x2_0 + n2).lead_in(reference)
+    else:
+        lead = scenario.lead_in(reference)
+
+    def noise() -> tuple[Any, Any]:
+        return first_noise.pop() if first_noise else draw_noise()
+
     if check:
         check_preconditions(settings, reference, scenario.position_limit,
                             scenario.velocity_limit, plant,
                             initial_state=None if lead is not None else (x1_0, x2_0),
-                            sample_period=reference.dt)
+                            sample_period=reference.dt, sensor_noise=scenario.noise())
     n = reference.samples
     law = make_law(settings, n, batch_shape, initial_buffers=initial_buffers)
     if batch_shape:
         x1_0 = np.full(batch_shape, x1_0)
         x2_0 = np.full(batch_shape, x2_0)
     sim = PlantSimulator(plant, reference.dt, x1_0, x2_0, substeps=scenario.substeps)
-    noise = scenario.noise().source(batch_shape)
     # The plant receives what crossed the interface: (P0 + u) * 1000 Pa, within the valve's
     # range, back in kPa -- bit for bit what the simulator node applies.
     valve = scenario.valve()
     valve_ops = SCALAR if batch_shape == () else ARRAY
     through_valve = valve.command_through_valve
     law_signals = tuple(name for name in RECORDED_SIGNALS
-                        if name not in ("x1", "x2", "x1r", "x2r"))
+                        if name not in ("x1", "x2", "x1r", "x2r", "e1_true"))
     read_sample = attrgetter(*law_signals)  # one C call: the LawSample fields, as a tuple
     started = time.perf_counter()
 
@@ -139,6 +160,8 @@ def simulate(scenario: Scenario, iterations: int, settings: ControllerSettings |
         put("x2", x2_column)
         put("x1r", x1r)
         put("x2r", x2r)
+        x1_true = np.asarray(x1_column, dtype=float)
+        put("e1_true", x1_true - x1r.reshape(x1r.shape + (1,) * (x1_true.ndim - 1)))
         for name, column in zip(law_signals, zip(*outputs)):
             put(name, column)
 
