@@ -110,6 +110,11 @@ class ControllerSettings:
     also use ``u_ilc_bound`` (P-type projection) and ``k1``, ``kb1``, ``kb2``,
     ``barrier_clamp_ratio`` to *report* sigma, gamma2 and the barrier margins
     exactly as the BLF law computes them (not to enforce anything).
+
+    ``q_filter_cutoff_hz``, ``q_filter_order`` and ``forgetting`` (``learning.*``)
+    low-pass and shrink the learned input between iterations
+    (:mod:`pm_ilc_controller.learning_filter`, docs/learning.md); off by default,
+    as in the paper.
     """
 
     p: float = 100.0
@@ -130,6 +135,9 @@ class ControllerSettings:
     p_ilc_gain: float = 14.0
     pd_kp: float = 1.0e4
     pd_kd: float = 1.2e3
+    q_filter_cutoff_hz: float = 0.0
+    q_filter_order: int = 2
+    forgetting: float = 0.0
 
 
 CONTROLLER_PARAMETERS: tuple[tuple[str, str, str, str], ...] = (
@@ -161,6 +169,15 @@ CONTROLLER_PARAMETERS: tuple[tuple[str, str, str, str], ...] = (
      "converges at every frequency for 0 < L < 2 B/g (benchmark: 24.8), fastest at L = B/g"),
     ("pd.kp", "pd_kp", "kPa/m", "proportional gain of the PD baseline u = -(kp e1 + kd e2)"),
     ("pd.kd", "pd_kd", "kPa s/m", "derivative gain of the PD baseline u = -(kp e1 + kd e2)"),
+    ("learning.q_filter_cutoff_hz", "q_filter_cutoff_hz", "Hz",
+     "Q-filter: cutoff of the zero-phase (forward-backward, circular) Butterworth low-pass "
+     "applied to the learned input u_ilc at every iteration boundary; 0 = off (the paper's "
+     "law (5)); docs/learning.md"),
+    ("learning.q_filter_order", "q_filter_order", "",
+     "Q-filter: Butterworth order n (run forward and backward: |H|^2, zero phase)"),
+    ("learning.forgetting", "forgetting", "",
+     "forgetting factor lambda in [0, 1): the next iteration learns from (1 - lambda) Q[u_ilc]; "
+     "0 = off (the paper's law (5))"),
 )
 
 #: String parameters of the controller with a fixed set of values.

@@ -278,12 +278,17 @@ def unknown_law(law: Any) -> ScenarioError:
 
 
 def make_law(settings: ControllerSettings, samples: int, batch_shape: tuple[int, ...] = (),
-             initial_buffers: LearningBuffers | None = None) -> IterativeLaw:
-    """Build the law ``settings.law`` names (``blf_ilc``, ``p_ilc`` or ``pd``), ready to run."""
+             initial_buffers: LearningBuffers | None = None,
+             sample_period: float | None = None) -> IterativeLaw:
+    """Build the law ``settings.law`` names (``blf_ilc``, ``p_ilc`` or ``pd``), ready to run.
+
+    ``sample_period`` (s) is needed when ``learning.q_filter_cutoff_hz`` is set.
+    """
     cls = LAW_CLASSES.get(settings.law)
     if cls is None:
         raise unknown_law(settings.law)
-    return cls(settings, samples, batch_shape, initial_buffers=initial_buffers)
+    return cls(settings, samples, batch_shape, initial_buffers=initial_buffers,
+               sample_period=sample_period)
 
 
 def describe_law(settings: ControllerSettings) -> str:

@@ -57,6 +57,7 @@ from pm_description.numerics import ARRAY, SCALAR, Ops
 from pm_description.scenario import ControllerSettings
 
 from .buffers import LearningBuffers
+from .learning_filter import LearningFilter
 from .settings_check import check_settings
 
 __all__ = ["BlfIlcLaw", "IterativeLaw", "LawSample", "stabilizing_function",
@@ -227,11 +228,18 @@ class IterativeLaw:
     :meth:`alignment_step`; optionally ``_begin``/``_complete`` (run at the
     start and the end of an iteration).  The bookkeeping -- order of samples,
     iteration count, buffer layout for one system or a batch -- lives here only.
+
+    With ``learning.q_filter_cutoff_hz`` or ``learning.forgetting`` set, the
+    finished ``u_ilc`` is filtered at the iteration boundary before the next
+    iteration learns from it (:class:`LearningFilter`; it needs
+    ``sample_period``, the law's dt in s); off, the buffers are the law's own,
+    bit for bit.
     """
 
     def __init__(self, settings: ControllerSettings, samples_per_iteration: int,
                  batch_shape: tuple[int, ...] = (),
-                 initial_buffers: LearningBuffers | None = None) -> None:
+                 initial_buffers: LearningBuffers | None = None,
+                 sample_period: float | None = None) -> None:
         if int(samples_per_iteration) != samples_per_iteration or samples_per_iteration < 2:
             raise ValueError(f"samples_per_iteration = {samples_per_iteration!r} must be a "
                              "whole number >= 2")
@@ -241,7 +249,10 @@ class IterativeLaw:
         self.settings = settings
         self.samples = int(samples_per_iteration)
         self.batch_shape = tuple(batch_shape)
+        self.sample_period = sample_period
         self._ops: Ops = SCALAR if self.batch_shape == () else ARRAY
+        self._learning_filter = LearningFilter(settings, self.samples, sample_period,
+                                               self.batch_shape)
         self._load_settings(settings)
         if initial_buffers is None:
             initial_buffers = LearningBuffers.zeros(self.samples, self.batch_shape)
@@ -295,7 +306,10 @@ class IterativeLaw:
             raise RuntimeError("settings can change only between iterations "
                                "(call finish_iteration() first)")
         self._check(settings)
+        learning_filter = LearningFilter(settings, self.samples, self.sample_period,
+                                         self.batch_shape)
         self.settings = settings
+        self._learning_filter = learning_filter
         self._load_settings(settings)
 
     # -- learning buffers -------------------------------------------------
@@ -334,7 +348,11 @@ class IterativeLaw:
         self._begin()
 
     def finish_iteration(self) -> LearningBuffers:
-        """Close the iteration: its buffers become the ones the next iteration learns from."""
+        """Close the iteration: its buffers become the ones the next iteration learns from.
+
+        With a Q-filter (or forgetting) set they are the filtered ones, and so is what is
+        returned and saved: a trial resumed from them continues exactly.
+        """
         if not self.in_iteration:
             raise RuntimeError("finish_iteration() without start_iteration()")
         if self._visited != self.samples:
@@ -350,6 +368,7 @@ class IterativeLaw:
         buffers = LearningBuffers(u_ilc=u, theta_hat=th,
                                   iteration=self.finished.iteration + 1,
                                   scenario_yaml=self.finished.scenario_yaml)
+        buffers = self._learning_filter.apply(buffers)  # the Q-filter, when one is set
         self.in_iteration = False
         self._set_finished(buffers)
         return buffers

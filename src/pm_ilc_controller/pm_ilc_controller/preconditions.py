@@ -24,6 +24,7 @@ from pm_description.trajectory import PeriodicReference
 
 from .baselines import PdFeedbackLaw, PTypeIlcLaw, unknown_law
 from .law import HALF_PI, BlfIlcLaw, stabilizing_function
+from .learning_filter import learning_filter_problems
 from .settings_check import (check_settings, failing_set, format_values, pd_settings_problems,
                              p_ilc_settings_problems, require)
 
@@ -140,8 +141,12 @@ def check_preconditions(settings: ControllerSettings, reference: PeriodicReferen
 
     All of this is about the BLF law.  For a baseline (``settings.law`` other
     than ``blf_ilc``) only what applies to it is checked, by
-    :func:`check_baseline_preconditions`.
+    :func:`check_baseline_preconditions`.  Every law: ``learning.*`` (the
+    Q-filter's cutoff below Nyquist, the forgetting in [0, 1)).
     """
+    learning = learning_filter_problems(settings, sample_period)
+    if learning:
+        raise ScenarioError("scenario refused: " + "; ".join(learning))
     if settings.law != BlfIlcLaw.name:
         check_baseline_preconditions(settings, reference, position_limit, velocity_limit, plant)
         return

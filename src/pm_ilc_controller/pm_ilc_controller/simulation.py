@@ -89,7 +89,8 @@ def simulate(scenario: Scenario, iterations: int, settings: ControllerSettings |
                             initial_state=None if lead is not None else (x1_0, x2_0),
                             sample_period=reference.dt)
     n = reference.samples
-    law = make_law(settings, n, batch_shape, initial_buffers=initial_buffers)
+    law = make_law(settings, n, batch_shape, initial_buffers=initial_buffers,
+                   sample_period=reference.dt)
     if batch_shape:
         x1_0 = np.full(batch_shape, x1_0)
         x2_0 = np.full(batch_shape, x2_0)

@@ -177,7 +177,8 @@ class ControllerSupervisor:
             initial = initial.with_scenario(self._scenario_yaml)
         else:
             initial = LearningBuffers.zeros(reference.samples, scenario_yaml=self._scenario_yaml)
-        self.law = make_law(self.settings, reference.samples, initial_buffers=initial)
+        self.law = make_law(self.settings, reference.samples, initial_buffers=initial,
+                            sample_period=self.dt_ns * 1e-9)
         self.t0_ns = t0_ns
         self.samples = n = reference.samples
         self.reference = reference
@@ -433,7 +434,8 @@ class ControllerSupervisor:
         if law is not None and law.in_iteration:
             # The iteration in progress is abandoned: learning resumes, after a reset,
             # from the last finished iteration's buffers.
-            self.law = make_law(self.settings, self.samples, initial_buffers=law.finished)
+            self.law = make_law(self.settings, self.samples, initial_buffers=law.finished,
+                                sample_period=law.sample_period)
             self._iteration_index = None
             self.iteration_complete = False
         self._log.error(f"FAULT ({kind}): {reason}; commanding the safe pressure "

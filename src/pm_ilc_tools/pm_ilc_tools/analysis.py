@@ -656,7 +656,7 @@ def rerun(trial: RecordedTrial) -> RerunReport:
             f"{trial.bag}: re-run needs iterations 1, 2, ... in sequence (the learned input "
             f"carries over); the bag has {trial.iterations.tolist()}")
     # The law the trial ran (controller.law: the paper's or a baseline), as the node builds it.
-    law = make_law(trial.scenario.controller(), trial.samples)
+    law = make_law(trial.scenario.controller(), trial.samples, sample_period=trial.dt)
     rows = []
     lead = trial.lead_in
     if lead["sample"].size:
