@@ -78,7 +78,8 @@ def run(iterations: int = 300, cutoff: float = 20.0, forgetting: float = 0.0,
                              f"{100 * spread:.1f} %", barrier, "yes" if ok else "no"])
     table = markdown_table(
         ["case", "gains", "learning filter", "rms e1 it 1 (m)", "it 20", "min", f"it {iterations}",
-         "max rise over running min", "max|u| it 20 (kPa)", "max|u| all", "max|u| vs it 20",
+         "max rise over running min", "max\\|u\\| it 20 (kPa)", "max\\|u\\| all",
+         "max\\|u\\| vs it 20",
          "barrier samples", "targets met"], rows)
     first = Section(f"Learning over {iterations} iterations (load {load_average()})", table, [
         "Targets: rise over the running minimum of RMS e1 <= 10 %, max|u| within 10 % of "

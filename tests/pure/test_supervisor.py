@@ -53,8 +53,15 @@ class RecordingLog:
 
 
 def safety_config(scenario: Any = SCENARIO, **values: Any) -> SafetyConfig:
+    """Return the safety settings of these tests.
+
+    The states fed here are scripted, not a plant's: the fault answer is the plain safe
+    pressure (``hold.mode = safe_pressure``) so that each test can name it exactly.  The
+    default hold (a PD regulator) is tested on the plant model, in test_hold.py.
+    """
     defaults = {name: default for name, default, _ in safety_parameters(scenario)}
-    defaults.update({"watchdog.timeout": WATCHDOG_S, "watchdog.safe_pressure": SAFE_PA})
+    defaults.update({"watchdog.timeout": WATCHDOG_S, "watchdog.safe_pressure": SAFE_PA,
+                     "hold.mode": "safe_pressure"})
     defaults.update({name.replace("__", "."): v for name, v in values.items()})
     return SafetyConfig.from_values(scenario, defaults)
 

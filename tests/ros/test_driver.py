@@ -554,8 +554,8 @@ def test_the_controller_latches_a_board_fault_and_commands_its_safe_pressure(sta
     spin_until(lambda: seen["plant"] and seen["plant"][-1] < PLANT_FAULT_LEVEL, 3.0,
                "the driver's fault to clear")
     assert seen["modes"][-1] == "fault", "the controller keeps the fault until reset_fault"
-    # The reset is refused while the state is past a constraint: the muscle, held at the
-    # safe pressure, settles slowly (damping ratio ~0.15), so the operator tries again.
+    # The reset is refused while the state is past a constraint: once the board's fault
+    # clears, the controller's hold brings the muscle to rest; the operator tries again.
     deadline = time.monotonic() + 15.0
     while not call_reset().success:
         assert time.monotonic() < deadline, "reset_fault refused for 15 s after the clear"

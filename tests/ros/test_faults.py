@@ -34,6 +34,7 @@ from pm_description import interface as api  # noqa: E402
 from pm_ros_common.qos import msg_type, qos_profile, with_liveliness  # noqa: E402
 from pm_ros_common.stamps import set_stamp, stamp_ns  # noqa: E402
 from pm_description.scenario import CONTROLLER_NODE  # noqa: E402
+from pm_ilc_controller.hold import HoldSettings, SafeHold  # noqa: E402
 from pm_ros_common.reference_codec import trajectory_to_message  # noqa: E402
 
 from support.fault_script import (N, REFERENCE, SAFE_PA, SCENARIO, WATCHDOG_S,  # noqa: E402
@@ -156,8 +157,10 @@ def rig(context, tmp_path):
     procs: list[Process] = []
 
     def start_controller(*overrides: str) -> Process:
+        # The scripted states are no plant's: a fault is answered with the plain safe
+        # pressure so that each test names it; the hold has its own test (hold.mode:=regulate).
         args = ["--ros-args", "--params-file", str(PARAMS), "-p", f"watchdog.timeout:={WATCHDOG_S}",
-                "-p", f"watchdog.safe_pressure:={SAFE_PA}"]
+                "-p", f"watchdog.safe_pressure:={SAFE_PA}", "-p", "hold.mode:=safe_pressure"]
         for o in overrides:
             args += ["-p", o]
         proc = Process("pm_ilc_controller.controller_node", args, tmp_path)
@@ -296,6 +299,37 @@ def test_a_constraint_breach_latches_until_reset_and_resumes_at_the_boundary(rig
     plant.spin_until(lambda: plant.status.get("mode") == "running", 2.0, "running")
     assert plant.status["faults_latched"] == "1"
     assert "FAULT (constraint)" in controller.output()
+
+
+def test_the_hold_answers_a_fault_and_a_reset_returns_to_the_law(rig):
+    plant, start = rig
+    start("hold.mode:=regulate")
+    for n in range(100):
+        plant.step(n)
+    valve = SCENARIO.valve()
+    hold = SafeHold(HoldSettings(), SCENARIO.plant(), SCENARIO.nominal_pressure,
+                    (valve.min_pressure, valve.max_pressure), DT_NS * 1e-9, REFERENCE.period,
+                    SCENARIO.position_limit)
+    x1 = SCENARIO.position_limit * 1.01            # past k_s1
+    hold.start(x1)
+    assert plant.step(100, x1, 0.05) == pytest.approx(hold.command(x1, 0.05), rel=1e-9)
+    plant.spin_until(lambda: plant.status.get("mode") == "fault", 2.0, "fault")
+    assert plant.status["fault_kind"] == "constraint"
+    # Latched: every sample is answered by the hold (it brakes the velocity, ramps to rest).
+    for n in range(101, 150):
+        x = (x1 * (150 - n) / 50, 0.05 * (150 - n) / 50)
+        pressure = plant.step(n, *x)
+        assert pressure == pytest.approx(hold.command(*x), rel=1e-9) and pressure != SAFE_PA
+    assert plant.step(150, 0.0, 0.0) == pytest.approx(hold.command(0.0, 0.0), rel=1e-9)
+    accepted = plant.reset()
+    assert accepted.success, accepted.message
+    plant.spin_until(lambda: plant.status.get("mode") == "resuming", 2.0, "resuming")
+    for n in range(151, N):                          # the hold until the boundary
+        assert plant.step(n, 0.0, 0.0) == pytest.approx(hold.command(0.0, 0.0), rel=1e-9)
+    # At the boundary, at rest: a one-period lead-in, then learning at the next boundary.
+    plant.step(N, 0.0, 0.0)
+    plant.spin_until(lambda: plant.status.get("mode") == "running", 2.0, "running")
+    assert f"lead-in of {N} samples" in plant.status["reason"]
 
 
 def test_a_barrier_crossing_latches_a_fault_and_is_answered_with_the_safe_pressure(rig):

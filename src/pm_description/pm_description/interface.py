@@ -176,8 +176,9 @@ CONTROLLER_MODES: tuple[tuple[str, str], ...] = (
     ("running", "the law's command P0 + u"),
     ("watchdog", "no valid state within watchdog.timeout: the safe pressure, until "
                  "valid samples return"),
-    ("fault", "a latched fault: the safe pressure until reset_fault is called"),
-    ("resuming", "reset accepted: the safe pressure until the next iteration boundary, then "
+    ("fault", "a latched fault: the hold (a ramped PD regulator to rest, docs/faults.md; "
+              "hold.mode = safe_pressure: the safe pressure) until reset_fault is called"),
+    ("resuming", "reset accepted: the hold until the next iteration boundary, then "
                  "a lead-in from the measured state and learning from the last finished "
                  "iteration's buffers"),
     ("done", "trial.iterations finished: P0"),

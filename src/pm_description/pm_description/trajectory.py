@@ -228,7 +228,8 @@ def lead_in(start_position: float, start_velocity: float, target: tuple[float, f
 
 def plan_lead_in(reference: PeriodicReference, position: float, velocity: float,
                  duration: float, sample_rate: float, position_tolerance: float,
-                 velocity_tolerance: float, dwell: float = 0.0) -> PeriodicReference | None:
+                 velocity_tolerance: float, dwell: float = 0.0,
+                 shortest: bool = False) -> PeriodicReference | None:
     """Return the lead-in from a measured state onto the orbit, or None if the state is on it.
 
     "On the orbit" means within the tolerances of ``(x1r(0), x2r(0))``.
@@ -238,6 +239,9 @@ def plan_lead_in(reference: PeriodicReference, position: float, velocity: float,
     to the end of the period: learning iteration 1 then starts at phase 0 on
     the orbit.  The quintic is lengthened so that the whole lead-in is a whole
     number of periods (1.25 s + 0.75 s for the paper's sinusoid and 1 s).
+    ``shortest=True`` enters at the slowest sample that gives the shortest
+    whole lead-in instead (the re-entry after a reset, docs/faults.md: from rest
+    with a 0.5 s quintic, the sinusoid's trough, one period in all).
     A plant at rest (``|velocity| <= velocity_tolerance``) first dwells
     ``dwell`` seconds where it is: a controller that takes over a little after
     the state the lead-in was planned from (a realtime start) meets a reference
@@ -260,19 +264,24 @@ def plan_lead_in(reference: PeriodicReference, position: float, velocity: float,
     speed = np.abs(reference.x2)
     slowest = np.flatnonzero(speed <= speed.min() + 1e-12 * max(1.0, float(speed.max())))
     entry = int(slowest[np.argmin(np.abs(reference.x1[slowest] - position))])
+    if not (dwell >= 0.0 and math.isfinite(dwell)):
+        raise TrajectoryError(f"alignment.dwell = {dwell!r} s must be a finite time >= 0")
+    n = reference.samples
+    hold = samples_per_period(dwell, sample_rate) if dwell > 0.0 and \
+        abs(velocity) <= velocity_tolerance else 0
+    approach_samples = samples_per_period(duration, sample_rate)
+    if shortest:
+        whole = [-(-(hold + approach_samples + n - int(k)) // n) for k in slowest]
+        best = min(whole)
+        ties = slowest[[w == best for w in whole]]
+        entry = int(ties[np.argmin(np.abs(reference.x1[ties] - position))])
     target = (float(reference.x1[entry]), float(reference.x2[entry]),
               float(reference.x2_dot[entry]))
     # Stretch the quintic so the whole lead-in spans whole periods: learning then
     # starts at a time that is a multiple of T, and a plant whose parameters vary
     # with the period (Fig. 2's B(t), K(t)) is in the paper's phase at t = 0 of
     # every iteration.
-    if not (dwell >= 0.0 and math.isfinite(dwell)):
-        raise TrajectoryError(f"alignment.dwell = {dwell!r} s must be a finite time >= 0")
-    n = reference.samples
     tail = n - entry
-    hold = samples_per_period(dwell, sample_rate) if dwell > 0.0 and \
-        abs(velocity) <= velocity_tolerance else 0
-    approach_samples = samples_per_period(duration, sample_rate)
     approach_samples += (-(hold + approach_samples + tail)) % n
     approach = lead_in(position, velocity, target, approach_samples / sample_rate, sample_rate)
     x1 = np.concatenate([np.full(hold, position), approach.x1, reference.x1[entry:]])

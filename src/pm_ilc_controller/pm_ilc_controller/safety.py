@@ -27,6 +27,7 @@ from pm_description.interface import REFERENCE_LIVELINESS_LEASE
 from pm_description.scenario import CONTROLLER_NODE, SCHEMA, Scenario, ScenarioError, \
     check_value
 
+from .hold import HoldSettings, hold_parameters
 from .preconditions import check_preconditions
 
 __all__ = ["REJECTION_RULES", "FAULT_KINDS", "LATCHABLE_FAULTS", "SafetyLimits", "SafetyConfig",
@@ -132,7 +133,7 @@ def safety_parameters(scenario: Scenario) -> tuple[tuple[str, Any, str], ...]:
         ("input.velocity_range", 2.0,
          "|x2| beyond this is not a reading of the rig: rejected [m/s]"),
     ) + tuple((f"faults.{kind}", True, f"latch a fault on: {meaning}")
-              for kind, meaning in LATCHABLE_FAULTS)
+              for kind, meaning in LATCHABLE_FAULTS) + hold_parameters()
 
 
 @dataclass(frozen=True)
@@ -144,6 +145,7 @@ class SafetyConfig:
     limits: SafetyLimits
     valve_range: tuple[float, float]          # Pa, absolute
     fault_on: Mapping[str, bool]              # kind of LATCHABLE_FAULTS -> latch it
+    hold: HoldSettings = HoldSettings()       # what answers samples in a latched fault
 
     @property
     def watchdog_timeout_ns(self) -> int:
@@ -163,8 +165,9 @@ class SafetyConfig:
         limits = SafetyLimits(float(values["input.position_range"]),
                               float(values["input.velocity_range"]),
                               scenario.position_limit, scenario.velocity_limit)
+        hold = HoldSettings(*(values.get(name, default) for name, default, _ in hold_parameters()))
         return cls(timeout, safe, limits, (valve.min_pressure, valve.max_pressure),
-                   {kind: bool(values[f"faults.{kind}"]) for kind, _ in LATCHABLE_FAULTS})
+                   {kind: bool(values[f"faults.{kind}"]) for kind, _ in LATCHABLE_FAULTS}, hold)
 
 
 @dataclass

@@ -26,11 +26,12 @@ What it decides (docs/faults.md; the rules are
   closes at its last (or at the first sample of the next: a partial
   iteration, its missing samples held by ``hold_until``); a closed iteration
   gives a metrics row and its buffers go to the injected saver;
-* **latched faults** (constraint, barrier, valve range, plant) -> the safe
-  pressure until :meth:`~ControllerSupervisor.reset_fault` (refused while the
-  cause persists), then ``resuming``: the safe pressure to the next boundary, a
-  lead-in planned from the measured state, learning on from the last finished
-  buffers;
+* **latched faults** (constraint, barrier, valve range, plant) -> the hold
+  (:class:`~pm_ilc_controller.hold.SafeHold`: a ramped PD regulator to rest at
+  the plant's equilibrium; ``hold.mode = safe_pressure``: the safe pressure)
+  until :meth:`~ControllerSupervisor.reset_fault` (refused while the cause
+  persists), then ``resuming``: the hold to the next boundary, a lead-in
+  planned from the measured state, learning on from the last finished buffers;
 * the **watchdog** (:meth:`~ControllerSupervisor.check_watchdog`, asked on a
   timer) and the reference's **liveliness**: the safe pressure until valid
   samples (and the reference) return;
@@ -52,6 +53,7 @@ from pm_description.trajectory import TrajectoryError, plan_lead_in
 
 from .baselines import describe_law, make_law
 from .buffers import LearningBuffers
+from .hold import SafeHold
 from .law import IterativeLaw
 from .preconditions import check_preconditions
 from .metrics import COLUMNS, Limits, iteration_metrics
@@ -119,6 +121,7 @@ class ControllerSupervisor:
 
         self.law: IterativeLaw | None = None
         self.reference: Any = None
+        self._hold: SafeHold | None = None   # the fault hold (hold.mode = regulate)
         #: controller_state's values of the newest sample answered by the law
         #: (api.CONTROLLER_STATE_FIELDS order); fresh when law_sample_ready.
         self.law_values = array.array("d", [0.0] * len(api.CONTROLLER_STATE_FIELDS))
@@ -179,6 +182,12 @@ class ControllerSupervisor:
             initial = LearningBuffers.zeros(reference.samples, scenario_yaml=self._scenario_yaml)
         self.law = make_law(self.settings, reference.samples, initial_buffers=initial,
                             sample_period=self.dt_ns * 1e-9)
+        if self.safety.hold.regulates:
+            valve = self.scenario.valve()
+            self._hold = SafeHold(self.safety.hold, self.scenario.plant(),
+                                  self.scenario.nominal_pressure,
+                                  (valve.min_pressure, valve.max_pressure), self.dt_ns * 1e-9,
+                                  reference.period, self.scenario.position_limit)
         self.t0_ns = t0_ns
         self.samples = n = reference.samples
         self.reference = reference
@@ -246,8 +255,10 @@ class ControllerSupervisor:
             elif mode == "resuming" and n % self.samples == 0:
                 self._reenter(n, x1, x2)
                 if self.mode != "running":
-                    return self._safe_pressure
-            else:   # waiting, fault, resuming inside an iteration, done
+                    return self._held(x1, x2)
+            elif mode in ("fault", "resuming"):
+                return self._held(x1, x2)
+            else:   # waiting, done
                 return self._safe_pressure
         limits = self._input_limits
         if self._fault_on["constraint"] and (abs(x1) >= limits.position_limit
@@ -255,7 +266,7 @@ class ControllerSupervisor:
             self._latch("constraint", f"state ({x1!r} m, {x2!r} m/s) at {t_ns} ns reaches a "
                         f"constraint |x1| < {limits.position_limit:g} m, "
                         f"|x2| < {limits.velocity_limit:g} m/s")
-            return self._safe_pressure
+            return self._held(x1, x2)
         law = self.law
         values = self.law_values
         if n < self._learn_from_n:
@@ -295,13 +306,13 @@ class ControllerSupervisor:
             self._latch("barrier", f"sample at {t_ns} ns at or beyond a barrier: e1 = "
                         f"{out.e1!r} m (kb1 {self.limits.kb1:g}), gamma2 = {out.gamma2!r} m/s "
                         f"(kb2 {self.limits.kb2:g})")
-            pressure = self._safe_pressure
+            pressure = self._held(x1, x2)
         else:
             low, high = self._valve_range
             if not (low <= pressure <= high) and self._fault_on["valve_range"]:
                 self._latch("valve_range", f"command {pressure!r} Pa at {t_ns} ns outside the "
                             f"valve range [{low:g}, {high:g}] Pa")
-                pressure = self._safe_pressure
+                pressure = self._held(x1, x2)
         values[2] = out.u
         values[3] = out.u_ilc
         values[4] = out.u_r
@@ -438,20 +449,47 @@ class ControllerSupervisor:
                                 sample_period=law.sample_period)
             self._iteration_index = None
             self.iteration_complete = False
-        self._log.error(f"FAULT ({kind}): {reason}; commanding the safe pressure "
-                        f"{self.safety.safe_pressure:g} Pa until {api.RESET_FAULT.name}")
+        if self._hold is not None:
+            self._hold.start(self._last_x1)
+            held = (f"holding the muscle (a ramped PD hold to rest at x = "
+                    f"{self._hold.rest_position:.4g} m, {self._hold.rest_pressure:g} Pa)")
+        else:
+            held = f"commanding the safe pressure {self.safety.safe_pressure:g} Pa"
+        self._log.error(f"FAULT ({kind}): {reason}; {held} until {api.RESET_FAULT.name}")
         self._set_mode("fault", f"{kind}: {reason}")
         return True
 
+    def _held(self, x1: float, x2: float) -> float:
+        """Return the answer to a sample in a fault: the hold's command, or the safe pressure.
+
+        While the plant reports a fault it applies no command of ours (a board in fault
+        holds its own safe pressure): the safe pressure then, the hold once it clears.
+        """
+        hold = self._hold
+        if hold is None or self._plant_fault:
+            return self._safe_pressure
+        return hold.command(x1, x2)
+
     def _reenter(self, n: int, x1: float, x2: float) -> None:
-        """After a reset, at an iteration boundary: a lead-in from the measured state."""
+        """After a reset, at an iteration boundary: a lead-in from the measured state.
+
+        With the hold, the muscle is already under control: no dwell, a quintic of
+        ``hold.reentry_duration``, the shortest entry onto the orbit.
+        """
         s = self.scenario
+        hold = self._hold
         try:
-            lead = plan_lead_in(self.reference, x1, x2,
-                                float(s.get("alignment.lead_in_duration")), s.sample_rate,
-                                float(s.get("alignment.position_tolerance")),
-                                float(s.get("alignment.velocity_tolerance")),
-                                float(s.get("alignment.dwell")))
+            if hold is not None:
+                lead = plan_lead_in(self.reference, x1, x2, hold.settings.reentry_duration,
+                                    s.sample_rate, float(s.get("alignment.position_tolerance")),
+                                    float(s.get("alignment.velocity_tolerance")), 0.0,
+                                    shortest=True)
+            else:
+                lead = plan_lead_in(self.reference, x1, x2,
+                                    float(s.get("alignment.lead_in_duration")), s.sample_rate,
+                                    float(s.get("alignment.position_tolerance")),
+                                    float(s.get("alignment.velocity_tolerance")),
+                                    float(s.get("alignment.dwell")))
         except TrajectoryError as exc:
             self._latch("constraint", f"no lead-in back onto the orbit: {exc}")
             return
@@ -470,9 +508,10 @@ class ControllerSupervisor:
             message = f"refused: {persists}"
             self._log.warning(f"{api.RESET_FAULT.name} {message}")
             return False, message
-        message = (f"fault '{self.fault_kind}' cleared; the safe pressure until the next "
-                   "iteration boundary, then a lead-in and learning from the last finished "
-                   "iteration")
+        message = (f"fault '{self.fault_kind}' cleared; "
+                   + ("the hold" if self._hold is not None else "the safe pressure")
+                   + " until the next iteration boundary, then a lead-in and learning from "
+                   "the last finished iteration")
         self._log.info(f"{api.RESET_FAULT.name}: {message}")
         self._set_mode("resuming", message)
         return True, message
@@ -536,6 +575,8 @@ class ControllerSupervisor:
                         self._latch("plant", f"the plant reports: {text}"):
                     return self._command_safe(now_ns)
                 return None
+        if self._plant_fault and self._hold is not None and self.mode in ("fault", "resuming"):
+            self._hold.start(self._last_x1)   # the hold takes over from where the muscle is
         self._plant_fault = ""
         return None
 
