@@ -114,7 +114,8 @@ class ControllerSettings:
     ``q_filter_cutoff_hz``, ``q_filter_order`` and ``forgetting`` (``learning.*``)
     low-pass and shrink the learned input between iterations
     (:mod:`pm_ilc_controller.learning_filter`, docs/learning.md); off by default,
-    as in the paper.
+    as in the paper.  ``initial_input`` is u_ilc_0
+    (:func:`pm_ilc_controller.preconditions.initial_learned_input`; zero, the paper's).
     """
 
     p: float = 100.0
@@ -138,6 +139,7 @@ class ControllerSettings:
     q_filter_cutoff_hz: float = 0.0
     q_filter_order: int = 2
     forgetting: float = 0.0
+    initial_input: str = "zero"
 
 
 CONTROLLER_PARAMETERS: tuple[tuple[str, str, str, str], ...] = (
@@ -178,10 +180,16 @@ CONTROLLER_PARAMETERS: tuple[tuple[str, str, str, str], ...] = (
     ("learning.forgetting", "forgetting", "",
      "forgetting factor lambda in [0, 1): the next iteration learns from (1 - lambda) Q[u_ilc]; "
      "0 = off (the paper's law (5))"),
+    ("learning.initial_input", "initial_input", "",
+     "u_ilc_0, what iteration 1 learns from when no saved buffers are resumed: zero (the "
+     "paper), nominal_model (the desired input of the plant model linearised at P0: the "
+     "normalized model (2) with constant coefficients) or plant_model (the desired input of "
+     "the scenario's plant model itself)"),
 )
 
 #: String parameters of the controller with a fixed set of values.
-_CONTROLLER_CHOICES = {"switching": ("sign", "boundary_layer"), "law": LAWS}
+_CONTROLLER_CHOICES = {"switching": ("sign", "boundary_layer"), "law": LAWS,
+                       "initial_input": ("zero", "nominal_model", "plant_model")}
 
 _BENCHMARK_UNITS = {"variation_frequency": "Hz", "nominal_pressure_kpa": "kPa",
                     "stiffness_switch_pressure_kpa": "kPa"}
@@ -558,7 +566,7 @@ def load_scenario(path: str | Path) -> Scenario:
 
 
 def paper_scenario_path(case: str) -> Path:
-    """Path of a shipped scenario (``paper_case1``, ``paper_case2``)."""
+    """Path of a shipped scenario (``paper_case1``, ``paper_case2``, ``physical``)."""
     here = Path(__file__).resolve().parent
     candidates = [here.parent / "config" / f"{case}.yaml",  # source tree, editable install
                   Path(sys.prefix) / "share" / "pm_description" / "config" / f"{case}.yaml"]

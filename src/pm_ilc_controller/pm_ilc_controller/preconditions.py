@@ -17,7 +17,7 @@ from typing import Any
 
 import numpy as np
 
-from pm_description.numerics import ARRAY
+from pm_description.numerics import ARRAY, SCALAR
 from pm_description.plant import BenchmarkPlant, PhysicalPlant
 from pm_description.scenario import ControllerSettings, ScenarioError
 from pm_description.trajectory import PeriodicReference
@@ -30,7 +30,11 @@ from .settings_check import (check_settings, failing_set, format_values, pd_sett
 
 __all__ = ["check_preconditions", "check_baseline_preconditions", "suggest_bounds",
            "desired_input", "desired_input_profile", "max_stable_clamp_ratio",
-           "damping_lower_bound", "p_ilc_gain_limit"]
+           "damping_lower_bound", "p_ilc_gain_limit", "linearised_coefficients",
+           "nominal_desired_input", "initial_learned_input", "INITIAL_INPUTS"]
+
+#: ``learning.initial_input``: where u_ilc_0 comes from (:func:`initial_learned_input`).
+INITIAL_INPUTS = ("zero", "nominal_model", "plant_model")
 
 
 def _desired_input_on_branch(plant: BenchmarkPlant | PhysicalPlant, reference: PeriodicReference,
@@ -69,6 +73,66 @@ def desired_input_profile(plant: BenchmarkPlant | PhysicalPlant,
         by_inflation.append(np.where(plant.is_high_pressure(high, ARRAY), high, low))
     rising = by_inflation[0] - np.roll(by_inflation[0], 1) > 0.0
     return np.where(rising, by_inflation[0], by_inflation[1])
+
+
+def linearised_coefficients(plant: BenchmarkPlant | PhysicalPlant,
+                            period: float) -> dict[str, float]:
+    """Return the constant coefficients of (2) that fit the plant at rest at P0, inflating.
+
+    ``x'' = -B x' - K x + (a x' + b x + c) u`` (2) with ``-K = da/dx``, ``-B = da/dx'``,
+    ``c = da/du``, ``b = d2a/dx du``, ``a = d2a/dx' du`` of the plant's acceleration at
+    ``x = x' = u = 0`` on its inflation branch and P0's pressure branch, averaged over one
+    period (the benchmark's B(t), K(t) vary).  For the physical model (1) in one branch
+    that is bilinear in (x, P): exactly its :meth:`~PhysicalParameters.normalized` values.
+    """
+    high = bool(plant.is_high_pressure(0.0, SCALAR))
+    f = plant.dynamics(True, high, SCALAR)
+    h, du = 1e-4, 1.0
+    times = np.linspace(0.0, period, 16, endpoint=False)
+
+    def mean(fn: Any) -> float:
+        return float(np.mean([fn(t) for t in times]))
+
+    def d_u(t: float, x: float, v: float) -> float:
+        return (f(t, x, v, du) - f(t, x, v, -du)) / (2 * du)
+
+    return {
+        "K": -mean(lambda t: (f(t, h, 0.0, 0.0) - f(t, -h, 0.0, 0.0)) / (2 * h)),
+        "B": -mean(lambda t: (f(t, 0.0, h, 0.0) - f(t, 0.0, -h, 0.0)) / (2 * h)),
+        "c": mean(lambda t: d_u(t, 0.0, 0.0)),
+        "b": mean(lambda t: (d_u(t, h, 0.0) - d_u(t, -h, 0.0)) / (2 * h)),
+        "a": mean(lambda t: (d_u(t, 0.0, h) - d_u(t, 0.0, -h)) / (2 * h)),
+    }
+
+
+def nominal_desired_input(plant: BenchmarkPlant | PhysicalPlant,
+                          reference: PeriodicReference) -> np.ndarray:
+    """Return u_r(t) of the linearised model (2) (:func:`linearised_coefficients`), kPa.
+
+    ``u = (x2r' + B x2r + K x1r) / (a x2r + b x1r + c)``: the desired input an identified
+    model at the operating point gives, blind to the plant's inflation/deflation and
+    pressure branches.
+    """
+    m = linearised_coefficients(plant, reference.period)
+    return ((reference.x2_dot + m["B"] * reference.x2 + m["K"] * reference.x1)
+            / (m["a"] * reference.x2 + m["b"] * reference.x1 + m["c"]))
+
+
+def initial_learned_input(kind: str, plant: BenchmarkPlant | PhysicalPlant,
+                          reference: PeriodicReference) -> np.ndarray:
+    """Return u_ilc_0 (kPa, shape (N,)) for ``learning.initial_input = kind``.
+
+    ``zero``: the paper's; ``nominal_model``: :func:`nominal_desired_input`;
+    ``plant_model``: :func:`desired_input_profile` of the plant model itself.
+    """
+    if kind == "zero":
+        return np.zeros(reference.samples)
+    if kind == "nominal_model":
+        return nominal_desired_input(plant, reference)
+    if kind == "plant_model":
+        return desired_input_profile(plant, reference)
+    raise ScenarioError(f"learning.initial_input = {kind!r} must be one of "
+                        f"{', '.join(INITIAL_INPUTS)}")
 
 
 def suggest_bounds(plant: BenchmarkPlant | PhysicalPlant, reference: PeriodicReference,

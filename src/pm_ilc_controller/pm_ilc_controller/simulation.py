@@ -25,7 +25,7 @@ from pm_description.trajectory import PeriodicReference
 
 from .baselines import make_law
 from .buffers import LearningBuffers
-from .preconditions import check_preconditions
+from .preconditions import check_preconditions, initial_learned_input
 
 __all__ = ["TrialRecord", "simulate", "RECORDED_SIGNALS"]
 
@@ -75,6 +75,8 @@ def simulate(scenario: Scenario, iterations: int, settings: ControllerSettings |
     ``signals[name]`` then has one row; ``progress`` still sees every iteration):
     a large sweep needs ``N x sets`` values per signal instead of
     ``iterations x N x sets``.
+    Without ``initial_buffers`` the law starts from ``learning.initial_input``
+    (zero, the paper's, by default).
     """
     if int(iterations) != iterations or iterations < 1:
         raise ValueError(f"iterations = {iterations!r} must be a whole number >= 1")
@@ -89,6 +91,10 @@ def simulate(scenario: Scenario, iterations: int, settings: ControllerSettings |
                             initial_state=None if lead is not None else (x1_0, x2_0),
                             sample_period=reference.dt)
     n = reference.samples
+    if initial_buffers is None and settings.initial_input != "zero":
+        u0 = initial_learned_input(settings.initial_input, plant, reference)
+        initial_buffers = LearningBuffers(np.broadcast_to(u0, batch_shape + (n,)).copy(),
+                                          np.zeros(batch_shape + (n, 2)))
     law = make_law(settings, n, batch_shape, initial_buffers=initial_buffers,
                    sample_period=reference.dt)
     if batch_shape:

@@ -55,7 +55,7 @@ from .baselines import describe_law, make_law
 from .buffers import LearningBuffers
 from .hold import SafeHold
 from .law import IterativeLaw
-from .preconditions import check_preconditions
+from .preconditions import check_preconditions, initial_learned_input
 from .metrics import COLUMNS, Limits, iteration_metrics
 from .safety import REJECTION_RULES, RejectionCounter, SafetyConfig, check_layout, \
     check_values, describe_changes, runtime_change
@@ -178,6 +178,11 @@ class ControllerSupervisor:
                                 f"the reference {reference.samples}")
         if initial is not None:
             initial = initial.with_scenario(self._scenario_yaml)
+        elif self.settings.initial_input != "zero":   # learning.initial_input: u_ilc_0
+            u0 = initial_learned_input(self.settings.initial_input, self.scenario.plant(),
+                                       reference)
+            initial = LearningBuffers(u0, np.zeros((reference.samples, 2)), 0,
+                                      self._scenario_yaml)
         else:
             initial = LearningBuffers.zeros(reference.samples, scenario_yaml=self._scenario_yaml)
         self.law = make_law(self.settings, reference.samples, initial_buffers=initial,
