@@ -23,8 +23,8 @@ from pm_description.scenario import (LAWS, SCHEMA, ControllerSettings, ScenarioE
                                      load_scenario, paper_scenario_path, parse_scenario)
 from pm_description.trajectory import sinusoid
 from pm_ilc_tools import compare_cli
-from pm_ilc_controller.baselines import (LAW_CLASSES, PdFeedbackLaw, PTypeIlcLaw, describe_law,
-                                         make_law)
+from pm_ilc_controller.baselines import (LAW_CLASSES, PdFeedbackLaw, PdIlcLaw, PTypeIlcLaw,
+                                         describe_law, make_law)
 from pm_ilc_controller.buffers import LearningBuffers
 from pm_ilc_controller.law import BlfIlcLaw, IterativeLaw, settings_from_arrays
 from pm_ilc_controller.preconditions import check_preconditions
@@ -206,11 +206,11 @@ def test_the_laws_share_one_bookkeeping():
     """Share, don't copy: iteration and buffer bookkeeping live in IterativeLaw only."""
     shared = ("start_iteration", "finish_iteration", "_set_finished", "update_settings",
               "completed_iterations", "visited")
-    for cls in (BlfIlcLaw, PTypeIlcLaw, PdFeedbackLaw):
+    for cls in (BlfIlcLaw, PTypeIlcLaw, PdFeedbackLaw, PdIlcLaw):
         assert issubclass(cls, IterativeLaw)
         for name in shared:
             assert name not in vars(cls), f"{cls.__name__} redefines {name}"
-    assert tuple(LAW_CLASSES) == LAWS == ("blf_ilc", "p_ilc", "pd")
+    assert tuple(LAW_CLASSES) == LAWS == ("blf_ilc", "p_ilc", "pd", "pd_ilc")
 
 
 # -- batch form ---------------------------------------------------------------------------
@@ -382,7 +382,8 @@ def test_new_parameters_are_in_the_schema_and_the_shipped_files_keep_the_paper_l
         text = paper_scenario_path(name).read_text()
         assert re.search(r"^ +law: blf_ilc +#", text, re.M)
         s = load_scenario(paper_scenario_path(name)).controller()
-        assert (s.law, s.p_ilc_gain, s.pd_kp, s.pd_kd) == ("blf_ilc", 14.0, 1.0e4, 1.2e3)
+        assert (s.law, s.p_ilc_gain, s.pd_kp, s.pd_kd, s.pd_ilc_gain) == (
+            "blf_ilc", 14.0, 1.97e6, 1.26e4, 0.5)
         assert s == replace(ControllerSettings(), kb1=s.kb1, kb2=s.kb2)
 
 
@@ -414,32 +415,34 @@ def test_baseline_preconditions_check_what_applies_only():
 # -- pm_ilc_compare ------------------------------------------------------------------------
 
 #: case, law, the numeric columns before "held", held (yes/no), barrier samples
-TABLE_ROW = re.compile(r"^(paper_case[12])\s+(BLF-ILC|P-type ILC|PD)\s+((?:\S+\s+)+?)(yes|no)"
+TABLE_ROW = re.compile(r"^(paper_case[12])\s+(BLF-ILC|P-type ILC|PD \+ P-type ILC|PD)\s+"
+                       r"((?:\S+\s+)+?)(yes|no)"
                        r"\s+(\d+)\s+\S+$", re.M)
 
 
-def test_compare_cli_prints_one_table_of_six_rows_and_writes_csv_and_figure(tmp_path, capsys):
+def test_compare_cli_prints_one_table_of_eight_rows_and_writes_csv_and_figure(tmp_path, capsys):
     assert compare_cli.main(["--iterations", "5", "--out", str(tmp_path), "--quiet"]) == 0
     out = capsys.readouterr().out
     rows = TABLE_ROW.findall(out)
     assert [(r[0], r[1]) for r in rows] == [(c, law) for c in ("paper_case1", "paper_case2")
-                                            for law in ("BLF-ILC", "P-type ILC", "PD")]
+                                            for law in ("BLF-ILC", "P-type ILC", "PD",
+                                                        "PD + P-type ILC")]
     assert "rms e1 it 1" in out and "rms e1 it 5" in out and "max|e1| it 5" in out
     assert all(len(r[2].split()) == 4 for r in rows)  # rms it 1, it 5, max|e1|, g2/kb2
     held = {(r[0], r[1]): r[3] for r in rows}
     assert held[("paper_case1", "BLF-ILC")] == "yes" and held[("paper_case1", "P-type ILC")] == "no"
     barrier = {(r[0], r[1]): int(r[4]) for r in rows}
-    assert barrier[("paper_case1", "BLF-ILC")] == 0 and barrier[("paper_case2", "PD")] > 0
+    assert barrier[("paper_case1", "BLF-ILC")] == 0 and barrier[("paper_case1", "P-type ILC")] > 0
     figure = tmp_path / "fig_comparison.png"
     assert figure.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
     table = list(csv.DictReader((tmp_path / "comparison.csv").open()))
-    assert len(table) == 6 and table[0]["law"] == "blf_ilc"
+    assert len(table) == 8 and table[0]["law"] == "blf_ilc"
     # the table's numbers are the offline run's
     record = simulate(case(), 5)
     assert float(table[0]["rms_e1_it5_m"]) == pytest.approx(rms(record.signals["e1"])[4],
                                                             rel=1e-12)
     per_iteration = list(csv.DictReader((tmp_path / "iterations.csv").open()))
-    assert len(per_iteration) == 6 * 5
+    assert len(per_iteration) == 8 * 5
 
 
 def test_compare_cli_refuses_what_does_not_apply(tmp_path, capsys):
@@ -454,7 +457,7 @@ def test_docs_comparison_is_what_pm_ilc_compare_computes_now():
     stored = list(csv.DictReader((ROOT / "docs" / "comparison" / "comparison.csv").open()))
     scenarios = [load_scenario(paper_scenario_path(c)) for c in ("paper_case1", "paper_case2")]
     fresh = compare_cli.run_offline(scenarios, LAWS, 20, log=None)
-    assert len(stored) == len(fresh) == 6
+    assert len(stored) == len(fresh) == 8
     for row, now in zip(stored, fresh):
         assert (row["case"], row["law"]) == (now.case, now.law)
         for i in (1, 5, 20):
@@ -467,3 +470,46 @@ def test_docs_comparison_is_what_pm_ilc_compare_computes_now():
 
 
 # -- through ROS ---------------------------------------------------------------------------
+
+
+# -- the tuned PD and PD + P-type learning (issue 12, item 8) --------------------------------
+
+def test_the_shipped_pd_gains_follow_the_stated_tuning_rule():
+    """A double closed-loop pole at -wc, wc = 2 pi fs / 20 (docs/baselines.md)."""
+    wc = 2 * PI * 1000.0 / 20
+    K, B, c = 4.6, 0.7, 0.05
+    assert PD.pd_kp == pytest.approx((wc * wc - K) / c, rel=2e-3)
+    assert PD.pd_kd == pytest.approx((2 * wc - B) / c, rel=5e-3)
+
+
+def test_pd_ilc_adds_a_learned_share_of_the_feedback_one_sample_ahead():
+    s = replace(ControllerSettings(), law="pd_ilc", pd_kp=100.0, pd_kd=10.0, pd_ilc_gain=0.5)
+    law = make_law(s, 3)
+    assert isinstance(law, PdIlcLaw)
+    law.start_iteration()
+    fb = [-(100.0 * e1 + 10.0 * e2) for e1, e2 in ((0.01, 0.0), (0.02, 0.1), (0.0, -0.1))]
+    outs = [law.step(k, e1, e2, 0.0, 0.0, 0.0).u
+            for k, (e1, e2) in enumerate(((0.01, 0.0), (0.02, 0.1), (0.0, -0.1)))]
+    assert outs == pytest.approx(fb, rel=1e-14)          # iteration 1: the PD alone
+    buffers = law.finish_iteration()
+    # u_ilc_2(k) = gamma u_fb_1(k+1) for k < N-1; the last sample waits for e(N)
+    assert buffers.u_ilc.tolist() == pytest.approx([0.5 * fb[1], 0.5 * fb[2], 0.0])
+    law.start_iteration()
+    out = law.step(0, 0.0, 0.0, 0.0, 0.0, 0.0)
+    assert out.u == pytest.approx(0.5 * fb[1]) and out.u_r == 0.0
+
+
+def test_pd_ilc_starts_as_the_pd_and_learns_the_rest():
+    pd = simulate(case(controller__law="pd"), 20)
+    both = simulate(case(controller__law="pd_ilc"), 20)
+    r_pd, r_both = rms(pd.signals["e1"]), rms(both.signals["e1"])
+    assert r_both[0] == r_pd[0]                     # iteration 1: nothing learned yet
+    assert r_both[19] < 1e-2 * r_pd[19]             # then the learning takes the error over
+    assert np.all(np.diff(r_both[:10]) < 0)
+    assert not both.signals["barrier_reached"].any()
+
+
+def test_pd_ilc_gain_is_refused_outside_its_range():
+    for gain, rule in ((2.0, "pd_ilc.gain = 2 must be < 2"), (0.0, "pd_ilc.gain = 0 must be > 0")):
+        with pytest.raises(ScenarioError, match=re.escape(rule)):
+            make_law(replace(ControllerSettings(), law="pd_ilc", pd_ilc_gain=gain), 3)

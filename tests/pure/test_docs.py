@@ -249,7 +249,7 @@ def test_the_readme_comparison_table_is_the_committed_comparison_csv():
 
     (test_baselines recomputes that CSV with pm_ilc_compare, so the chain ends in a command.)
     """
-    names = {"blf_ilc": "BLF-ILC", "p_ilc": "P-type ILC", "pd": "PD"}
+    names = {"blf_ilc": "BLF-ILC", "p_ilc": "P-type ILC", "pd": "PD", "pd_ilc": "PD + P-type ILC"}
     expected = [[names[r["law"]], f"{float(r['rms_e1_it1_m']):.3e} m",
                  f"{float(r['rms_e1_it20_m']):.3e} m", f"{float(r['max_gamma2_over_kb2']):.3f}",
                  r["constraints_held"], r["barrier_samples"]]
@@ -259,9 +259,9 @@ def test_the_readme_comparison_table_is_the_committed_comparison_csv():
     assert shown == expected
     by = {(r["case"], r["law"]): float(r["rms_e1_it20_m"])
           for r in _csv(ROOT / "docs" / "comparison" / "comparison.csv")}
-    ratios = [round(by[(case, "pd")] / by[(case, "blf_ilc")]) for case in PAPER_CASES]
-    assert f"{ratios[0]} (case 1) and {ratios[1]} (case 2) times below the PD's error" in \
-        " ".join(readme.split())
+    ratios = [by[(case, "blf_ilc")] / by[(case, "pd")] for case in PAPER_CASES]
+    assert (f"error is {ratios[0]:.1f} (case 1) and {ratios[1]:.1f} (case 2) times below the "
+            "BLF-ILC's at iteration 20") in " ".join(readme.split())
 
 
 def test_the_offline_page_table_is_the_committed_iterations_csv():

@@ -57,7 +57,7 @@ pm_sim:
 pm_ilc_controller:
   ros__parameters:
     controller:
-      law: blf_ilc             # the paper's BLF-ILC; p_ilc | pd: the baselines (docs/baselines.md)
+      law: blf_ilc             # the paper's BLF-ILC; p_ilc | pd | pd_ilc: the baselines (docs/baselines.md)
     gains:
       p: 100.0
       q: 100.0
@@ -78,11 +78,13 @@ pm_ilc_controller:
       theta_bound: [10.0, 1.0] # >= sup|K(t)| = 5.80, sup|B(t)| = 0.792
     barrier:
       clamp_ratio: 0.97       # <= 0.977 keeps the sampled learning step from overshooting
-    # The baselines' gains (used only with controller.law = p_ilc / pd; derived in
+    # The baselines' gains (used only with controller.law = p_ilc / pd / pd_ilc; derived in
     # pm_ilc_controller/baselines.py). They report sigma, gamma2 and the margins with
     # k1, kb1, kb2 above, and P-type ILC projects onto projection.u_ilc_bound.
     p_ilc:
       gain: 14.0               # L (kPa s/m) = B/c at B = 0.7 1/s; converges for 0 < L < 2 B/g = 24.8
+    pd_ilc:
+      gain: 0.5                # share of the PD's effort learned per iteration (PD + P-type ILC)
     pd:
-      kp: 10000.0              # kPa/m: (k1 k2 - K)/c, the closed-loop poles -k1, -k2 of the BLF law's linear part
-      kd: 1200.0               # kPa s/m: (k1 + k2 - B)/c
+      kp: 1970000.0            # kPa/m: (wc^2 - K)/c, a double closed-loop pole at -wc, wc = 2 pi fs / 20 = 314 1/s
+      kd: 12600.0              # kPa s/m: (2 wc - B)/c (docs/baselines.md, the tuning rule)

@@ -92,6 +92,8 @@ pm_ilc_controller:
       initial_input: nominal_model  # u_ilc_0: the desired input of (2) at P0
     p_ilc:
       gain: 14.0
-    pd:
-      kp: 10000.0
-      kd: 1200.0
+    pd_ilc:
+      gain: 0.5
+    pd:                        # the rule of docs/baselines.md on model (1): (wc^2 - K)/c;
+      kp: 170000.0             # 2 wc < B (the muscle's own damping is larger): kd minimal
+      kd: 1.0

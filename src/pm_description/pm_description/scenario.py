@@ -57,9 +57,9 @@ SECTIONS = (SHARED, SIM_NODE, REFERENCE_NODE, CONTROLLER_NODE)
 PAPER_CASES = ("paper_case1", "paper_case2")
 
 #: The control laws the controller runs (``controller.law``): the paper's BLF-ILC
-#: (the default) and two baselines to compare against it
+#: (the default) and three baselines to compare against it
 #: (:mod:`pm_ilc_controller.baselines`).
-LAWS = ("blf_ilc", "p_ilc", "pd")
+LAWS = ("blf_ilc", "p_ilc", "pd", "pd_ilc")
 
 
 class ScenarioError(ValueError):
@@ -104,9 +104,10 @@ class ControllerSettings:
     leaves open") and :func:`pm_ilc_controller.preconditions.suggest_bounds`.
 
     ``law`` selects the controller (:data:`LAWS`; the paper's ``blf_ilc`` by
-    default).  The baselines' own gains are ``p_ilc_gain`` (P-type ILC) and
-    ``pd_kp``, ``pd_kd`` (PD feedback); their defaults are derived from the
-    benchmark model in :mod:`pm_ilc_controller.baselines`.  The baselines
+    default).  The baselines' own gains are ``p_ilc_gain`` (P-type ILC),
+    ``pd_kp``, ``pd_kd`` (PD feedback) and ``pd_ilc_gain`` (PD + P-type
+    learning); their defaults are derived from the benchmark model in
+    :mod:`pm_ilc_controller.baselines`.  The baselines
     also use ``u_ilc_bound`` (P-type projection) and ``k1``, ``kb1``, ``kb2``,
     ``barrier_clamp_ratio`` to *report* sigma, gamma2 and the barrier margins
     exactly as the BLF law computes them (not to enforce anything).
@@ -134,8 +135,9 @@ class ControllerSettings:
     barrier_clamp_ratio: float = 0.97
     law: str = "blf_ilc"
     p_ilc_gain: float = 14.0
-    pd_kp: float = 1.0e4
-    pd_kd: float = 1.2e3
+    pd_kp: float = 1.97e6
+    pd_kd: float = 1.26e4
+    pd_ilc_gain: float = 0.5
     q_filter_cutoff_hz: float = 0.0
     q_filter_order: int = 2
     forgetting: float = 0.0
@@ -165,12 +167,16 @@ CONTROLLER_PARAMETERS: tuple[tuple[str, str, str, str], ...] = (
      "so a sample at or past a barrier never divides by ~0 (docs/paper_decisions.md, decision 8)"),
     ("controller.law", "law", "",
      "control law: blf_ilc (the paper's BLF-ILC (4)-(6), default), p_ilc (baseline: P-type "
-     "Arimoto ILC, no feedback) or pd (baseline: fixed-gain PD feedback, no learning)"),
+     "Arimoto ILC, no feedback), pd (baseline: fixed-gain PD feedback, no learning) or pd_ilc "
+     "(baseline: the PD plus P-type learning of its effort)"),
     ("p_ilc.gain", "p_ilc_gain", "kPa s/m",
      "learning gain L of the P-type ILC u_i(k) = proj(u_{i-1}(k)) - L e2_{i-1}(k+1); "
      "converges at every frequency for 0 < L < 2 B/g (benchmark: 24.8), fastest at L = B/g"),
     ("pd.kp", "pd_kp", "kPa/m", "proportional gain of the PD baseline u = -(kp e1 + kd e2)"),
     ("pd.kd", "pd_kd", "kPa s/m", "derivative gain of the PD baseline u = -(kp e1 + kd e2)"),
+    ("pd_ilc.gain", "pd_ilc_gain", "",
+     "share gamma of the PD feedback that the PD + P-type learning baseline learns per "
+     "iteration: u_ilc_i(k) = proj(u_ilc_(i-1)(k)) + gamma u_fb_(i-1)(k+1); in (0, 2)"),
     ("learning.q_filter_cutoff_hz", "q_filter_cutoff_hz", "Hz",
      "Q-filter: cutoff of the zero-phase (forward-backward, circular) Butterworth low-pass "
      "applied to the learned input u_ilc at every iteration boundary; 0 = off (the paper's "

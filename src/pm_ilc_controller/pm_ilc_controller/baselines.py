@@ -1,17 +1,17 @@
 """Baseline controllers to compare the BLF-ILC law against, and the law factory.
 
-Two classic controllers on the same plant, the same topics and the same
+Three classic controllers on the same plant, the same topics and the same
 interface as :class:`pm_ilc_controller.law.BlfIlcLaw` (both are
 :class:`~pm_ilc_controller.law.IterativeLaw`, so iteration and buffer
 bookkeeping are shared, and both are written once against
 :mod:`pm_description.numerics`, so they also run a batch of parameter sets).
 The scenario parameter ``controller.law`` chooses (:func:`make_law`):
-``blf_ilc`` (the paper's law, the default), ``p_ilc`` or ``pd``.
+``blf_ilc`` (the paper's law, the default), ``p_ilc``, ``pd`` or ``pd_ilc``.
 
 Errors as everywhere in the stack: ``e1 = x1 - x1r``, ``e2 = x2 - x2r``; ``u``
 in kPa (``u = P - P0``).
 
-**Reported, not enforced.**  Both baselines fill every :class:`LawSample`
+**Reported, not enforced.**  The baselines fill every :class:`LawSample`
 field: ``sigma``, ``sigma'`` and ``gamma2 = x2 - sigma`` are computed exactly
 as the BLF law computes them (:func:`pm_ilc_controller.law.barrier_terms`,
 with the scenario's ``k1``, ``kb1``, ``kb2`` and clamp ratio), and so are the
@@ -95,16 +95,36 @@ carried over unchanged)::
 
 Near the orbit the tracking error obeys
 ``e1'' + (B + g kd) e1' + (K + g kp) e1 = -g u_d`` (frozen K, B, g).  The
-shipped gains give this the closed-loop poles of the BLF law's own linear
-feedback, ``-k1`` and ``-k2`` (``gamma2 ~ e2 + k1 e1`` driven by
-``-k2 gamma2 / g_min``), i.e. ``s^2 + (k1 + k2) s + k1 k2``:
-``kp = (k1 k2 - K) / c = (500 - 4.6) / 0.05 ~ 1.0e4 kPa/m`` and
-``kd = (k1 + k2 - B) / c = (60 - 0.7) / 0.05 ~ 1.2e3 kPa s/m``: the same
-feedback stiffness, without the learning and without the barrier.  The
+shipped gains follow a stated rule, the usual one for a digital loop: a double
+closed-loop pole at ``-wc`` with the bandwidth a twentieth of the sample rate,
+``wc = 2 pi fs / 20 = 314 rad/s`` (the zero-order hold costs ``wc dt / 2``,
+9 degrees), i.e. ``s^2 + 2 wc s + wc^2``:
+``kp = (wc^2 - K) / c = (98696 - 4.6) / 0.05 ~ 1.97e6 kPa/m`` and
+``kd = (2 wc - B) / c = (628.3 - 0.7) / 0.05 ~ 1.26e4 kPa s/m``.  The
 periodic error it leaves is ``E1 = -X1r D(jw) / (K + g kp - w^2 + j (B + g kd) w)``
-at each harmonic: ``|e1| ~ 0.015 x 35 / 600 = 0.9 mm`` at the fundamental, the
-same in every iteration.  Any positive gains are stable for the frozen model
-(both coefficients of the characteristic polynomial are positive).
+at each harmonic: ``|e1| ~ 0.015 x 35 / 98700 = 5.3 um`` at the fundamental
+(3.8 um RMS), the same in every iteration.  Any positive gains are stable for the
+frozen continuous-time model; sampled at 1 kHz, ``wc = 1000 rad/s`` already
+crosses the barrier.  (Until issue 12 the gains gave the BLF law's own linear
+poles, -10 and -50: 0.9 mm, a comparison that flattered the BLF law.)
+
+PD plus P-type learning (``pd_ilc``)
+====================================
+
+The same PD within the iteration, and a P-type update of a feed-forward that
+takes over a share ``gamma`` (``pd_ilc.gain``) of the feedback effort, one
+sample ahead and with the P-type law's buffers and projection::
+
+    u = u_ilc + u_fb,   u_fb = -(kp e1 + kd e2),
+    u_ilc_i(k) = proj(u_ilc_{i-1}(k)) + gamma u_fb_{i-1}(k+1)
+
+With the loop's complementary sensitivity ``T(s) = g (kp + kd s) / (s^2 + (B +
+g kd) s + K + g kp)``, the input error at ``w`` is multiplied per iteration by
+``|1 - gamma T(jw)|``: about ``|1 - gamma|`` up to ``wc`` (``T ~ 1``), so
+``0 < gamma < 2`` converges there and ``gamma = 1`` would move the whole
+feedback into ``u_ilc`` in one iteration; the shipped 0.5 halves the error per
+iteration.  Above ``wc``, ``T -> 0`` and learning stops (``|1 - gamma T| -> 1``)
+rather than diverging.  Iteration 1 is the PD's, not open loop.
 """
 
 from __future__ import annotations
@@ -117,9 +137,10 @@ from pm_description.scenario import LAWS, ControllerSettings, ScenarioError
 
 from .buffers import LearningBuffers
 from .law import BlfIlcLaw, IterativeLaw, LawSample, barrier_terms, report_barriers, require_finite
-from .settings_check import pd_settings_problems, p_ilc_settings_problems
+from .settings_check import pd_ilc_settings_problems, pd_settings_problems, \
+    p_ilc_settings_problems
 
-__all__ = ["PTypeIlcLaw", "PdFeedbackLaw", "LAW_CLASSES", "make_law", "describe_law",
+__all__ = ["PTypeIlcLaw", "PdFeedbackLaw", "PdIlcLaw", "LAW_CLASSES", "make_law", "describe_law",
            "unknown_law"]
 
 
@@ -266,9 +287,63 @@ class PdFeedbackLaw(_BaselineLaw):
         return self._feedback(x1, x2, x1r, x2r, x2r_dot)
 
 
+class PdIlcLaw(PTypeIlcLaw):
+    """PD feedback plus P-type learning of its effort: ``u = u_ilc + u_fb``.
+
+    ``u_fb = -(kp e1 + kd e2)`` (``pd.kp``, ``pd.kd``, as :class:`PdFeedbackLaw`) within
+    the iteration, and between iterations the learned input takes over a share
+    ``gamma`` (``pd_ilc.gain``) of the feedback it needed, one sample ahead as the
+    P-type law (same buffers, same projection ``projection.u_ilc_bound``)::
+
+        u_ilc_i(k) = proj(u_ilc_{i-1}(k)) + gamma u_fb_{i-1}(k+1)
+
+    See the module docstring ("PD plus learning") for the convergence condition.
+    """
+
+    name = "pd_ilc"
+
+    @staticmethod
+    def _check(settings: ControllerSettings) -> None:
+        problems = pd_ilc_settings_problems(settings)
+        if problems:
+            raise ScenarioError("controller settings refused: " + "; ".join(problems))
+
+    def _load_settings(self, s: ControllerSettings) -> None:
+        super()._load_settings(s)
+        self._gain = self._conv(s.pd_ilc_gain)
+        self._kp = self._conv(s.pd_kp)
+        self._kd = self._conv(s.pd_kd)
+
+    def _step(self, k: int, x1: Any, x2: Any, x1r: Any, x2r: Any, x2r_dot: Any) -> LawSample:
+        out = self._report(x1, x2, x1r, x2r, x2r_dot)
+        u_fb = -(self._kp * out.e1 + self._kd * out.e2)
+        learned = self._gain * u_fb  # gamma u_fb_i(k): the lead error of sample k-1
+        if k == 0:
+            if self.finished.iteration > 0:
+                self._tail = learned
+        else:
+            self._current_u[k - 1] = self._ops.clip(self._prev_u[k - 1], -self._u_bar,
+                                                    self._u_bar) + learned
+        u_ilc = self._prev_u[k] if k < self.samples - 1 else self._prev_u[k] + self._tail
+        out.u_ilc = u_ilc
+        out.u_r = u_fb
+        out.u = u_ilc + u_fb
+        return out
+
+    def alignment_step(self, x1: Any, x2: Any, x1r: Any, x2r: Any, x2r_dot: Any) -> LawSample:
+        """Return the PD feedback alone, storing nothing (the lead-in is tracked, not learned)."""
+        out = self._report(x1, x2, x1r, x2r, x2r_dot)
+        u_fb = -(self._kp * out.e1 + self._kd * out.e2)
+        out.u_ilc = self._zero
+        out.u_r = u_fb
+        out.u = u_fb
+        return out
+
+
 #: ``controller.law`` value -> law class.
 LAW_CLASSES: dict[str, type[IterativeLaw]] = {
-    BlfIlcLaw.name: BlfIlcLaw, PTypeIlcLaw.name: PTypeIlcLaw, PdFeedbackLaw.name: PdFeedbackLaw}
+    BlfIlcLaw.name: BlfIlcLaw, PTypeIlcLaw.name: PTypeIlcLaw, PdFeedbackLaw.name: PdFeedbackLaw,
+    PdIlcLaw.name: PdIlcLaw}
 assert tuple(LAW_CLASSES) == LAWS, "scenario.LAWS and LAW_CLASSES must list the same laws"
 
 
@@ -305,4 +380,9 @@ def describe_law(settings: ControllerSettings) -> str:
     if s.law == PdFeedbackLaw.name:
         return (f"PD feedback law (baseline, no learning): u = -(kp e1 + kd e2), "
                 f"kp={s.pd_kp:g} kPa/m, kd={s.pd_kd:g} kPa s/m; {report}")
+    if s.law == PdIlcLaw.name:
+        return (f"PD + P-type learning (baseline): u = u_ilc + u_fb, u_fb = -(kp e1 + kd e2), "
+                f"u_ilc_i(k) = proj(u_ilc_(i-1)(k)) + gamma u_fb_(i-1)(k+1), kp={s.pd_kp:g} "
+                f"kPa/m, kd={s.pd_kd:g} kPa s/m, gamma={s.pd_ilc_gain:g}, "
+                f"u_bar={s.u_ilc_bound:g} kPa; {report}")
     raise unknown_law(s.law)

@@ -22,11 +22,11 @@ from pm_description.plant import BenchmarkPlant, PhysicalPlant
 from pm_description.scenario import ControllerSettings, ScenarioError
 from pm_description.trajectory import PeriodicReference
 
-from .baselines import PdFeedbackLaw, PTypeIlcLaw, unknown_law
+from .baselines import PdFeedbackLaw, PdIlcLaw, PTypeIlcLaw, unknown_law
 from .law import HALF_PI, BlfIlcLaw, stabilizing_function
 from .learning_filter import learning_filter_problems
-from .settings_check import (check_settings, failing_set, format_values, pd_settings_problems,
-                             p_ilc_settings_problems, require)
+from .settings_check import (check_settings, failing_set, format_values, pd_ilc_settings_problems,
+                             pd_settings_problems, p_ilc_settings_problems, require)
 
 __all__ = ["check_preconditions", "check_baseline_preconditions", "suggest_bounds",
            "desired_input", "desired_input_profile", "max_stable_clamp_ratio",
@@ -351,6 +351,8 @@ def check_baseline_preconditions(settings: ControllerSettings, reference: Period
                     "(pm_ilc_controller.preconditions)")
     elif s.law == PdFeedbackLaw.name:
         problems = pd_settings_problems(s)
+    elif s.law == PdIlcLaw.name:
+        problems = pd_ilc_settings_problems(s)
     else:
         raise unknown_law(s.law)
     if problems:

@@ -15,7 +15,8 @@ import numpy as np
 from pm_description.scenario import ControllerSettings, ScenarioError
 
 __all__ = ["require", "require_positive", "check_report_settings", "check_settings",
-           "format_values", "failing_set", "p_ilc_settings_problems", "pd_settings_problems"]
+           "format_values", "failing_set", "p_ilc_settings_problems", "pd_settings_problems",
+           "pd_ilc_settings_problems"]
 
 
 def failing_set(v: Any) -> str:
@@ -104,5 +105,17 @@ def pd_settings_problems(s: ControllerSettings) -> list[str]:
     """Return what is wrong with the PD baseline's own settings (kp, kd)."""
     problems: list[str] = []
     require_positive(problems, ("pd.kp", s.pd_kp), ("pd.kd", s.pd_kd))
+    check_report_settings(s, problems)
+    return problems
+
+
+def pd_ilc_settings_problems(s: ControllerSettings) -> list[str]:
+    """Return what is wrong with the PD + P-type learning baseline's settings."""
+    problems: list[str] = []
+    require_positive(problems, ("pd.kp", s.pd_kp), ("pd.kd", s.pd_kd),
+                     ("pd_ilc.gain", s.pd_ilc_gain), ("projection.u_ilc_bound", s.u_ilc_bound))
+    gain = np.asarray(s.pd_ilc_gain, dtype=float)
+    require(problems, "pd_ilc.gain", gain, gain < 2.0,
+            "< 2 (the learned share of the feedback; 1 takes it all over in one iteration)")
     check_report_settings(s, problems)
     return problems

@@ -1,7 +1,8 @@
 """``pm_ilc_compare``: the BLF-ILC law against the baselines -- one table, one figure.
 
 Offline (the default) it runs every law (``controller.law``: ``blf_ilc``, the
-paper's; ``p_ilc``, P-type ILC; ``pd``, PD feedback -- see
+paper's; ``p_ilc``, P-type ILC; ``pd``, PD feedback; ``pd_ilc``, PD plus P-type
+learning -- see
 :mod:`pm_ilc_controller.baselines`) on both of the paper's bound cases, for N
 iterations each (20), on the same plant from the same initial condition, and
 prints one table, a row per case and law:
@@ -53,7 +54,8 @@ __all__ = ["main", "ComparisonRow", "summarize", "run_offline", "load_bags", "fo
            "comparison_csv", "iterations_csv", "draw_comparison", "LAW_LABELS"]
 
 #: How each law is named in the table and the figure.
-LAW_LABELS = {"blf_ilc": "BLF-ILC", "p_ilc": "P-type ILC", "pd": "PD"}
+LAW_LABELS = {"blf_ilc": "BLF-ILC", "p_ilc": "P-type ILC", "pd": "PD",
+              "pd_ilc": "PD + P-type ILC"}
 
 #: The iterations whose RMS e1 the table shows (the last one is added).
 TABLE_ITERATIONS = (1, 5)
@@ -251,7 +253,8 @@ def draw_comparison(results: Sequence[ComparisonRow], path: Path) -> Path:
 def _build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(
         prog="pm_ilc_compare",
-        description="Compare the paper's BLF-ILC law with the P-type ILC and PD baselines: one "
+        description="Compare the paper's BLF-ILC law with the P-type ILC, PD and PD + P-type "
+                    "ILC baselines: one "
                     "table (printed, and CSV) and one figure. Offline by default (both paper "
                     "bound cases, every law); --bags computes the same from recorded trials.")
     parser.add_argument("--bags", nargs="+", type=Path, metavar="BAG",
