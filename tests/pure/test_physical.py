@@ -21,6 +21,8 @@ from pm_ilc_controller.preconditions import (desired_input_profile, initial_lear
                                              linearised_coefficients, nominal_desired_input)
 from pm_ilc_controller.simulation import simulate
 
+from support.hold_loop import ClosedLoop
+
 PHYSICAL = paper_scenario_path("physical")
 
 
@@ -102,3 +104,25 @@ def test_the_physical_page_quotes_what_the_scenario_gives():
     text = (Path(__file__).resolve().parents[2] / "docs" / "physical.md").read_text()
     _record, table = _run(load_scenario(PHYSICAL))
     assert f"{table[0]['rms_e1']:.3e}" in text and f"{table[19]['rms_e1']:.3e}" in text
+
+
+def test_the_supervisor_runs_the_physical_scenario_as_the_offline_run_does():
+    """The node's path: u_ilc_0 from learning.initial_input, the Q-filter, then the hold."""
+    scenario = load_scenario(PHYSICAL)
+    loop = ClosedLoop(scenario)
+    n = scenario.reference().samples
+    loop.run(3 * n)
+    offline = simulate(scenario, 3)
+    pressures = np.array([row[4] for row in loop.trace])
+    expected = (scenario.nominal_pressure / 1000.0 + offline.signals["u"].reshape(-1)) * 1000.0
+    assert loop.sup.mode == "running" and loop.sup.faults_latched == 0
+    assert np.max(np.abs(pressures - expected)) < 1e-6 * scenario.nominal_pressure
+    # A fault: the hold brings the stiff muscle to rest at x = 0 (P0) inside its limits;
+    # after the 1 s ramp it settles with the muscle's own slow pole, K/B ~ 8.6 1/s.
+    loop.sup.on_plant_status([(2, "test fault")], loop.now)
+    loop.sup.on_plant_status([(0, "ok")], loop.now)
+    loop.run(2 * n)
+    held = loop.since(loop.n - 2 * n)
+    assert np.all(np.abs(held[:, 0]) < scenario.position_limit)
+    assert np.max(np.abs(held[-200:, 0])) < 1e-4
+    assert abs(held[-1, 2] - scenario.nominal_pressure) < 500.0

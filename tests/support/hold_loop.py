@@ -48,11 +48,12 @@ class ClosedLoop:
         self.log = Log()
         self.sup = ControllerSupervisor(scenario, SafetyConfig.from_values(scenario, values),
                                         self.log, lambda: None, lambda summary: None)
-        self.sup.set_reference(None, REFERENCE, 0, DT_NS)
+        reference = scenario.reference()
+        self.sup.set_reference(None, reference, 0, DT_NS)
         self.sup.start()
         self.valve = scenario.valve()
-        self.sim = PlantSimulator(scenario.plant(), DT, float(REFERENCE.x1[0]),
-                                  float(REFERENCE.x2[0]))
+        self.sim = PlantSimulator(scenario.plant(), DT, float(reference.x1[0]),
+                                  float(reference.x2[0]))
         self.n = 0
         self.now = 10**9
         self.trace: list[tuple[int, str, float, float, float, float]] = []
