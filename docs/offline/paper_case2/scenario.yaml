@@ -93,8 +93,15 @@ pm_ilc_controller:
     p_ilc:
       gain: 14.0
     pd:
-      kp: 10000.0
-      kd: 1200.0
+      kp: 1970000.0
+      kd: 12600.0
+    pd_ilc:
+      gain: 0.5
+    learning:
+      q_filter_cutoff_hz: 0.0
+      q_filter_order: 2
+      forgetting: 0.0
+      initial_input: zero
     estimator:
       kind: none
       sensing: length_velocity

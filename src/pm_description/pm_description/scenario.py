@@ -57,9 +57,9 @@ SECTIONS = (SHARED, SIM_NODE, REFERENCE_NODE, CONTROLLER_NODE)
 PAPER_CASES = ("paper_case1", "paper_case2")
 
 #: The control laws the controller runs (``controller.law``): the paper's BLF-ILC
-#: (the default) and two baselines to compare against it
+#: (the default) and three baselines to compare against it
 #: (:mod:`pm_ilc_controller.baselines`).
-LAWS = ("blf_ilc", "p_ilc", "pd")
+LAWS = ("blf_ilc", "p_ilc", "pd", "pd_ilc")
 
 
 class ScenarioError(ValueError):
@@ -104,12 +104,19 @@ class ControllerSettings:
     leaves open") and :func:`pm_ilc_controller.preconditions.suggest_bounds`.
 
     ``law`` selects the controller (:data:`LAWS`; the paper's ``blf_ilc`` by
-    default).  The baselines' own gains are ``p_ilc_gain`` (P-type ILC) and
-    ``pd_kp``, ``pd_kd`` (PD feedback); their defaults are derived from the
-    benchmark model in :mod:`pm_ilc_controller.baselines`.  The baselines
+    default).  The baselines' own gains are ``p_ilc_gain`` (P-type ILC),
+    ``pd_kp``, ``pd_kd`` (PD feedback) and ``pd_ilc_gain`` (PD + P-type
+    learning); their defaults are derived from the benchmark model in
+    :mod:`pm_ilc_controller.baselines`.  The baselines
     also use ``u_ilc_bound`` (P-type projection) and ``k1``, ``kb1``, ``kb2``,
     ``barrier_clamp_ratio`` to *report* sigma, gamma2 and the barrier margins
     exactly as the BLF law computes them (not to enforce anything).
+
+    ``q_filter_cutoff_hz``, ``q_filter_order`` and ``forgetting`` (``learning.*``)
+    low-pass and shrink the learned input between iterations
+    (:mod:`pm_ilc_controller.learning_filter`, docs/learning.md); off by default,
+    as in the paper.  ``initial_input`` is u_ilc_0
+    (:func:`pm_ilc_controller.preconditions.initial_learned_input`; zero, the paper's).
     """
 
     p: float = 100.0
@@ -128,8 +135,13 @@ class ControllerSettings:
     barrier_clamp_ratio: float = 0.97
     law: str = "blf_ilc"
     p_ilc_gain: float = 14.0
-    pd_kp: float = 1.0e4
-    pd_kd: float = 1.2e3
+    pd_kp: float = 1.97e6
+    pd_kd: float = 1.26e4
+    pd_ilc_gain: float = 0.5
+    q_filter_cutoff_hz: float = 0.0
+    q_filter_order: int = 2
+    forgetting: float = 0.0
+    initial_input: str = "zero"
     estimator: str = "none"
     estimator_sensing: str = "length_velocity"
     estimator_position_std: float = 0.0
@@ -165,12 +177,30 @@ CONTROLLER_PARAMETERS: tuple[tuple[str, str, str, str], ...] = (
      "so a sample at or past a barrier never divides by ~0 (docs/paper_decisions.md, decision 8)"),
     ("controller.law", "law", "",
      "control law: blf_ilc (the paper's BLF-ILC (4)-(6), default), p_ilc (baseline: P-type "
-     "Arimoto ILC, no feedback) or pd (baseline: fixed-gain PD feedback, no learning)"),
+     "Arimoto ILC, no feedback), pd (baseline: fixed-gain PD feedback, no learning) or pd_ilc "
+     "(baseline: the PD plus P-type learning of its effort)"),
     ("p_ilc.gain", "p_ilc_gain", "kPa s/m",
      "learning gain L of the P-type ILC u_i(k) = proj(u_{i-1}(k)) - L e2_{i-1}(k+1); "
      "converges at every frequency for 0 < L < 2 B/g (benchmark: 24.8), fastest at L = B/g"),
     ("pd.kp", "pd_kp", "kPa/m", "proportional gain of the PD baseline u = -(kp e1 + kd e2)"),
     ("pd.kd", "pd_kd", "kPa s/m", "derivative gain of the PD baseline u = -(kp e1 + kd e2)"),
+    ("pd_ilc.gain", "pd_ilc_gain", "",
+     "share gamma of the PD feedback that the PD + P-type learning baseline learns per "
+     "iteration: u_ilc_i(k) = proj(u_ilc_(i-1)(k)) + gamma u_fb_(i-1)(k+1); in (0, 2)"),
+    ("learning.q_filter_cutoff_hz", "q_filter_cutoff_hz", "Hz",
+     "Q-filter: cutoff of the zero-phase (forward-backward, circular) Butterworth low-pass "
+     "applied to the learned input u_ilc at every iteration boundary; 0 = off (the paper's "
+     "law (5)); docs/learning.md"),
+    ("learning.q_filter_order", "q_filter_order", "",
+     "Q-filter: Butterworth order n (run forward and backward: |H|^2, zero phase)"),
+    ("learning.forgetting", "forgetting", "",
+     "forgetting factor lambda in [0, 1): the next iteration learns from (1 - lambda) Q[u_ilc]; "
+     "0 = off (the paper's law (5))"),
+    ("learning.initial_input", "initial_input", "",
+     "u_ilc_0, what iteration 1 learns from when no saved buffers are resumed: zero (the "
+     "paper), nominal_model (the desired input of the plant model linearised at P0: the "
+     "normalized model (2) with constant coefficients) or plant_model (the desired input of "
+     "the scenario's plant model itself)"),
     ("estimator.kind", "estimator", "",
      "state the law is given: none (the samples as measured, the paper's exact states) or "
      "kalman (a steady-state Kalman filter on the model (2), docs/estimation.md)"),
@@ -195,7 +225,8 @@ CONTROLLER_PARAMETERS: tuple[tuple[str, str, str, str], ...] = (
 #: String parameters of the controller with a fixed set of values.
 _CONTROLLER_CHOICES = {"switching": ("sign", "boundary_layer"), "law": LAWS,
                        "estimator": ("none", "kalman"),
-                       "estimator_sensing": ("length_velocity", "length")}
+                       "estimator_sensing": ("length_velocity", "length"),
+                       "initial_input": ("zero", "nominal_model", "plant_model")}
 
 _BENCHMARK_UNITS = {"variation_frequency": "Hz", "nominal_pressure_kpa": "kPa",
                     "stiffness_switch_pressure_kpa": "kPa"}
@@ -572,7 +603,7 @@ def load_scenario(path: str | Path) -> Scenario:
 
 
 def paper_scenario_path(case: str) -> Path:
-    """Path of a shipped scenario (``paper_case1``, ``paper_case2``)."""
+    """Path of a shipped scenario (``paper_case1``, ``paper_case2``, ``physical``)."""
     here = Path(__file__).resolve().parent
     candidates = [here.parent / "config" / f"{case}.yaml",  # source tree, editable install
                   Path(sys.prefix) / "share" / "pm_description" / "config" / f"{case}.yaml"]

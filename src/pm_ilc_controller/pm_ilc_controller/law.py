@@ -58,6 +58,7 @@ from pm_description.scenario import ControllerSettings, ScenarioError
 
 from .buffers import LearningBuffers
 from .estimator import SteadyStateKalman, check_estimator_settings
+from .learning_filter import LearningFilter
 from .settings_check import check_settings
 
 __all__ = ["BlfIlcLaw", "IterativeLaw", "LawSample", "stabilizing_function",
@@ -236,6 +237,12 @@ class IterativeLaw:
     ``_step`` and ``alignment_step`` in terms of the state it is given; the
     ``alignment_step`` a subclass defines is run behind the estimator
     (:meth:`__init_subclass__`).  With ``none`` the samples pass through untouched.
+
+    With ``learning.q_filter_cutoff_hz`` or ``learning.forgetting`` set, the
+    finished ``u_ilc`` is filtered at the iteration boundary before the next
+    iteration learns from it (:class:`LearningFilter`; it needs
+    ``sample_period``, the law's dt in s); off, the buffers are the law's own,
+    bit for bit.
     """
 
     def __init_subclass__(cls, **kwargs: Any) -> None:
@@ -248,7 +255,8 @@ class IterativeLaw:
 
     def __init__(self, settings: ControllerSettings, samples_per_iteration: int,
                  batch_shape: tuple[int, ...] = (),
-                 initial_buffers: LearningBuffers | None = None) -> None:
+                 initial_buffers: LearningBuffers | None = None,
+                 sample_period: float | None = None) -> None:
         if int(samples_per_iteration) != samples_per_iteration or samples_per_iteration < 2:
             raise ValueError(f"samples_per_iteration = {samples_per_iteration!r} must be a "
                              "whole number >= 2")
@@ -259,7 +267,10 @@ class IterativeLaw:
         self.settings = settings
         self.samples = int(samples_per_iteration)
         self.batch_shape = tuple(batch_shape)
+        self.sample_period = sample_period
         self._ops: Ops = SCALAR if self.batch_shape == () else ARRAY
+        self._learning_filter = LearningFilter(settings, self.samples, sample_period,
+                                               self.batch_shape)
         self._load_settings(settings)
         if initial_buffers is None:
             initial_buffers = LearningBuffers.zeros(self.samples, self.batch_shape)
@@ -350,8 +361,11 @@ class IterativeLaw:
             raise RuntimeError("settings can change only between iterations "
                                "(call finish_iteration() first)")
         self._check(settings)
+        learning_filter = LearningFilter(settings, self.samples, self.sample_period,
+                                         self.batch_shape)
         self._estimator = self._make_estimator(settings, self._estimator)
         self.settings = settings
+        self._learning_filter = learning_filter
         self._load_settings(settings)
 
     # -- learning buffers -------------------------------------------------
@@ -390,7 +404,11 @@ class IterativeLaw:
         self._begin()
 
     def finish_iteration(self) -> LearningBuffers:
-        """Close the iteration: its buffers become the ones the next iteration learns from."""
+        """Close the iteration: its buffers become the ones the next iteration learns from.
+
+        With a Q-filter (or forgetting) set they are the filtered ones, and so is what is
+        returned and saved: a trial resumed from them continues exactly.
+        """
         if not self.in_iteration:
             raise RuntimeError("finish_iteration() without start_iteration()")
         if self._visited != self.samples:
@@ -406,6 +424,7 @@ class IterativeLaw:
         buffers = LearningBuffers(u_ilc=u, theta_hat=th,
                                   iteration=self.finished.iteration + 1,
                                   scenario_yaml=self.finished.scenario_yaml)
+        buffers = self._learning_filter.apply(buffers)  # the Q-filter, when one is set
         self.in_iteration = False
         self._set_finished(buffers)
         return buffers
