@@ -40,14 +40,18 @@ def test_docs_offline_tables_are_what_pm_ilc_offline_computes_now(case):
 
 
 def _fault_table() -> list[str]:
-    """Return the rows, header first, of the docs/faults.md table headed "| fault |"."""
+    """Return the rows, one header first, of every docs/faults.md table headed "| fault |"."""
     lines = (ROOT / "docs" / "faults.md").read_text().splitlines()
-    start = next(i for i, line in enumerate(lines) if line.startswith("| fault |"))
-    rows = []
-    for line in lines[start:]:
-        if not line.startswith("| "):
-            break
-        if "---" not in line:
+    rows: list[str] = []
+    in_table = False
+    for line in lines:
+        if line.startswith("| fault |"):
+            in_table = True
+            if not rows:
+                rows.append(line)
+        elif not line.startswith("| "):
+            in_table = False
+        elif in_table and "---" not in line:
             rows.append(line)
     return rows
 

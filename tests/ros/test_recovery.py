@@ -288,6 +288,91 @@ def test_a_signal_to_bringup_stops_every_process_and_leaves_a_complete_bag(tmp_p
     assert info["topics"]["/joint_states"]["message_count"] >= 2000
 
 
+def wait_gone(nodes: list[int], timeout: float) -> list[int]:
+    """Wait until every pid in ``nodes`` has exited; return those still alive at the timeout."""
+    deadline = time.monotonic() + timeout
+    while any(alive(p) for p in nodes) and time.monotonic() < deadline:
+        time.sleep(0.02)
+    return [p for p in nodes if alive(p)]
+
+
+def test_bringup_killed_with_sigkill_takes_its_nodes_with_it_and_the_bag_is_complete(tmp_path):
+    proc = bringup(tmp_path, "orphans", "--iterations", "50")
+    folder = tmp_path / "orphans"
+    wait_for_iterations(folder, proc, 2, 60.0)
+    nodes = children(proc.pid)
+    assert len(nodes) == 4, nodes
+    proc.kill()                       # no handler of bring-up runs
+    proc.communicate()
+    left = wait_gone(nodes, 30.0)
+    for pid in left:                  # never leave them to the next test
+        os.kill(pid, signal.SIGKILL)
+    assert not left, f"nodes outlived their bring-up: {left}"
+    info = bag_info(folder)           # the recorder got SIGTERM from the kernel and closed it
+    assert info["complete"], info
+
+
+def test_ctrl_c_again_during_the_final_stop_still_stops_everything_without_a_traceback(tmp_path):
+    proc = bringup(tmp_path, "twice", "--iterations", "50")
+    folder = tmp_path / "twice"
+    wait_for_iterations(folder, proc, 2, 60.0)
+    nodes = children(proc.pid)
+    proc.send_signal(signal.SIGINT)
+    # Again while bring-up is stopping: once the plant (stopped first) has gone.
+    deadline = time.monotonic() + 30.0
+    while all(alive(p) for p in nodes) and proc.poll() is None:
+        assert time.monotonic() < deadline, "no node stopped after SIGINT"
+        time.sleep(0.005)
+    for _ in range(3):
+        if proc.poll() is None:
+            proc.send_signal(signal.SIGINT)
+    out, err = proc.communicate(timeout=60.0)
+    assert not wait_gone(nodes, 10.0), err
+    assert "Traceback" not in err, err
+    assert err.count("interrupted: every node stopped") == 1, err
+    assert bag_info(folder)["complete"]
+    assert (folder / "summary.csv").is_file()
+    assert proc.returncode == 1           # interrupted before its 50 iterations
+
+
+_STUCK_IN_TEARDOWN = """
+import sys, time
+from rclpy.node import Node
+from pm_ros_common.node_runner import run_node
+
+class Stuck(Node):
+    def __init__(self):
+        super().__init__("pm_stuck_in_teardown")
+        print("spinning", flush=True)
+
+    def close(self):
+        print("closing", flush=True)
+        while True:          # as a DDS teardown that never returns
+            time.sleep(0.01)
+
+sys.exit(run_node(Stuck))
+"""
+
+
+def test_a_node_stuck_in_its_teardown_ends_itself_after_the_grace_period():
+    """Also with nobody left to kill it: the node's own alarm (node_runner.TEARDOWN_GRACE_S)."""
+    from pm_ros_common.node_runner import TEARDOWN_GRACE_S
+
+    proc = subprocess.Popen([sys.executable, "-c", _STUCK_IN_TEARDOWN], env=child_env(),
+                            stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
+    try:
+        assert proc.stdout is not None
+        assert proc.stdout.readline().strip() == "spinning"
+        proc.send_signal(signal.SIGINT)
+        assert proc.stdout.readline().strip() == "closing"
+        code = proc.wait(TEARDOWN_GRACE_S + 60.0)
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+            proc.wait()
+    assert code == -signal.SIGALRM
+
+
 def test_a_node_stopped_by_a_signal_stops_the_whole_trial(tmp_path):
     proc = bringup(tmp_path, "node", "--iterations", "50")
     folder = tmp_path / "node"

@@ -23,6 +23,7 @@ tools that do.  DDS discovery stays on this machine by default: when
 from __future__ import annotations
 
 import argparse
+import ctypes
 import os
 import signal
 import subprocess
@@ -31,7 +32,7 @@ import time
 from dataclasses import dataclass, field
 from datetime import datetime
 from pathlib import Path
-from typing import Any, Iterator, Mapping, Sequence
+from typing import Any, Callable, Iterator, Mapping, Sequence
 
 
 from pm_description.scenario import PAPER_CASES, Scenario, ScenarioError, load_scenario, \
@@ -96,6 +97,29 @@ def discovery_report(environ: Mapping[str, str], env: Mapping[str, str]) -> str:
             + (f"; static peers {peers}" if peers else ""))
 
 
+#: prctl(2) option: the signal the kernel sends a process when its parent dies
+_PR_SET_PDEATHSIG = 1
+
+
+def die_with_parent(parent_pid: int, sig: int = signal.SIGTERM) -> Callable[[], None]:
+    """Return a ``preexec_fn`` that makes the child get ``sig`` when bring-up dies.
+
+    The kernel sends it on any death of the parent, SIGKILL included, so no node
+    outlives its trial; SIGTERM (not SIGKILL) lets a node close cleanly -- the
+    recorder finishes its bag -- and a node stuck in teardown is ended by its own
+    grace alarm (pm_ros_common.node_runner).  The parent may die between the fork
+    and the prctl: the child then sees another parent and sends itself ``sig``.
+    libc is resolved here, in the parent, so the child only makes the call.
+    """
+    prctl = ctypes.CDLL(None, use_errno=True).prctl
+
+    def arm() -> None:
+        prctl(_PR_SET_PDEATHSIG, int(sig), 0, 0, 0)
+        if os.getppid() != parent_pid:
+            os.kill(os.getpid(), sig)     # what the kernel would have sent
+    return arm
+
+
 def node_command(node: str, params_file: Path, overrides: dict[str, Any]) -> list[str]:
     """Return the command line that starts ``node`` with the params file and ``-p`` overrides."""
     cmd = [sys.executable, "-m", NODE_MODULES[node], "--ros-args", "--params-file",
@@ -116,12 +140,15 @@ class NodeProcess:
     log_path: Path
     process: subprocess.Popen[bytes] | None = None
     _log: Any = None
+    #: the signal that finally ended the process in :meth:`stop` (None: it ended by itself)
+    ended_by: str | None = None
 
     def start(self, env: dict[str, str]) -> None:
         self.log_path.parent.mkdir(parents=True, exist_ok=True)
         self._log = self.log_path.open("wb")
         self.process = subprocess.Popen(self.command, stdout=self._log, stderr=subprocess.STDOUT,
-                                        stdin=subprocess.DEVNULL, env=env)
+                                        stdin=subprocess.DEVNULL, env=env,
+                                        preexec_fn=die_with_parent(os.getpid()))
 
     def poll(self) -> int | None:
         return None if self.process is None else self.process.poll()
@@ -142,6 +169,7 @@ class NodeProcess:
             if proc.poll() is not None:
                 break
             proc.send_signal(sig)
+            self.ended_by = sig.name
             try:
                 proc.wait(wait)
             except subprocess.TimeoutExpired:
@@ -156,6 +184,8 @@ class TrialProcesses:
     """The node processes of one trial, stopped in reverse start order."""
 
     nodes: list[NodeProcess] = field(default_factory=list)
+    #: after :meth:`stop`: the nodes that did not stop on SIGINT in time -> the signal that did
+    forced: dict[str, str] = field(default_factory=dict)
 
     def start(self, env: dict[str, str], rt_priority: int = 0) -> None:
         """Start every node.
@@ -191,7 +221,10 @@ class TrialProcesses:
             deadline = time.monotonic() + grace
             while time.monotonic() < deadline and any(n.poll() is None for n in group):
                 time.sleep(0.01)
-        return {node.name: node.stop(timeout=0.0) for node in self.nodes}
+        stuck = [node for node in self.nodes if node.poll() is None and node.process is not None]
+        codes = {node.name: node.stop(timeout=0.0) for node in self.nodes}
+        self.forced = {node.name: node.ended_by or "" for node in stuck}
+        return codes
 
     def memory_kib(self) -> dict[str, int]:
         """Resident memory (VmRSS) of each running node process, KiB (Linux /proc)."""
@@ -331,6 +364,16 @@ def _sigterm_as_interrupt(signum: int, frame: Any) -> None:
     raise KeyboardInterrupt
 
 
+class _DeferredInterrupts:
+    """A SIGINT/SIGTERM handler that only counts: the trial's stop must not be cut short."""
+
+    def __init__(self) -> None:
+        self.count = 0
+
+    def __call__(self, signum: int, frame: Any) -> None:
+        self.count += 1
+
+
 def _write_memory(memory: dict[int, dict[str, int]], path: Path, log: Any) -> None:
     """Write memory.csv, each node's resident memory at each iteration end.
 
@@ -454,6 +497,11 @@ def run_trial(scenario: Scenario, scenario_path: Path, iterations: int, clock_mo
     except KeyboardInterrupt:
         interrupted = True
     finally:
+        # From here on a signal is noted, not raised: the nodes are stopped and the
+        # summary written whatever the user presses (restored at the end).
+        deferred = _DeferredInterrupts()
+        signal.signal(signal.SIGINT, deferred)
+        signal.signal(signal.SIGTERM, deferred)
         codes = processes.stop()
         discovery = listener.discovery_state()
         listener.close()
@@ -461,56 +509,64 @@ def run_trial(scenario: Scenario, scenario_path: Path, iterations: int, clock_mo
             os.environ.pop(DISCOVERY_RANGE, None)
         else:
             os.environ[DISCOVERY_RANGE] = caller_range
+    try:
+        live = dict(listener.rows)
+        if len(live) < iterations:
+            recorded = recorded_summaries(folder) if record else {}
+            added = sorted(set(recorded) - set(live))
+            live.update({i: recorded[i] for i in added})
+            print(f"[pm_bringup] {len(live) - len(added)} of {iterations} iteration summaries "
+                  f"arrived here live ({discovery})"
+                  + (f"; iterations {', '.join(map(str, added))} read from the bag"
+                     if added else "")
+                  + (f"; the trial has {len(live)} of {iterations}" if len(live) < iterations
+                     else ""), file=log)
+        rows = [live[i] for i in sorted(live)]
+        if rows:
+            write_csv(rows, folder / "summary.csv")
+        if memory:
+            _write_memory(memory, folder / "memory.csv", log)
+        done = sorted(arrivals)
+        plant_rate = listener.sim_status.get("loop_samples_per_s")
+        if plant_rate is not None:
+            # The plant's own figure (lockstep): arrival times of the summaries here can bunch
+            # up when this process is slow to discover a fast trial.
+            print(f"[pm_bringup] loop throughput: {plant_rate} samples/s over "
+                  f"{listener.sim_status.get('loop_samples')} samples from iteration 2 on "
+                  f"({clock_mode}, {'recording' if record else 'not recording'}, measured by the "
+                  "plant)", file=log)
+        elif len(done) >= 2:
+            # Between the first and the last iteration end: start-up excluded.
+            span = arrivals[done[-1]] - arrivals[done[0]]
+            samples = (len(done) - 1) * scenario.reference().samples
+            print(f"[pm_bringup] loop throughput: {samples} samples in {span:.2f} s = "
+                  f"{samples / span:.0f} samples/s ({clock_mode}, "
+                  f"{'recording' if record else 'not recording'}, iterations "
+                  f"{done[1]}-{done[-1]})", file=log)
+        status = listener.sim_status
+        if status:
+            print(f"[pm_bringup] plant: {status.get('samples_published', '?')} samples, late "
+                  f"commands {status.get('late_commands', '?')}, missing commands "
+                  f"{status.get('missing_commands', '?')} "
+                  f"({status.get('clock_mode', clock_mode)}); "
+                  f"{status.get('samples_before_first_command', '0')} samples held before the "
+                  f"first command, {status.get('tick_overruns', '0')} tick overruns", file=log)
+        if failed is not None:
+            raise RuntimeError(f"node {failed.name} exited with code {failed.poll()} during the "
+                               f"trial; its log ({failed.log_path}) ends:\n{failed.log_tail()}")
+        for name, sig in processes.forced.items():
+            print(f"[pm_bringup] {name} did not stop within its grace period after SIGINT: "
+                  f"ended with {sig}; see {folder / 'logs' / (name + '.log')}", file=log)
+        bad = {name: code for name, code in codes.items()
+               if code not in (0, None, -2, 130) and name not in processes.forced}
+        if bad:
+            print(f"[pm_bringup] warning: exit codes {bad}; see {folder / 'logs'}", file=log)
+        if interrupted or deferred.count:
+            print("[pm_bringup] interrupted: every node stopped", file=log)
+        return folder, rows
+    finally:
         signal.signal(signal.SIGTERM, previous_sigterm)
         signal.signal(signal.SIGINT, previous_sigint)
-    live = dict(listener.rows)
-    if len(live) < iterations:
-        recorded = recorded_summaries(folder) if record else {}
-        added = sorted(set(recorded) - set(live))
-        live.update({i: recorded[i] for i in added})
-        print(f"[pm_bringup] {len(live) - len(added)} of {iterations} iteration summaries "
-              f"arrived here live ({discovery})"
-              + (f"; iterations {', '.join(map(str, added))} read from the bag" if added else "")
-              + (f"; the trial has {len(live)} of {iterations}" if len(live) < iterations
-                 else ""), file=log)
-    rows = [live[i] for i in sorted(live)]
-    if rows:
-        write_csv(rows, folder / "summary.csv")
-    if memory:
-        _write_memory(memory, folder / "memory.csv", log)
-    done = sorted(arrivals)
-    plant_rate = listener.sim_status.get("loop_samples_per_s")
-    if plant_rate is not None:
-        # The plant's own figure (lockstep): arrival times of the summaries here can bunch
-        # up when this process is slow to discover a fast trial.
-        print(f"[pm_bringup] loop throughput: {plant_rate} samples/s over "
-              f"{listener.sim_status.get('loop_samples')} samples from iteration 2 on "
-              f"({clock_mode}, {'recording' if record else 'not recording'}, measured by the "
-              "plant)", file=log)
-    elif len(done) >= 2:
-        # Between the first and the last iteration end: start-up excluded.
-        span = arrivals[done[-1]] - arrivals[done[0]]
-        samples = (len(done) - 1) * scenario.reference().samples
-        print(f"[pm_bringup] loop throughput: {samples} samples in {span:.2f} s = "
-              f"{samples / span:.0f} samples/s ({clock_mode}, "
-              f"{'recording' if record else 'not recording'}, iterations "
-              f"{done[1]}-{done[-1]})", file=log)
-    status = listener.sim_status
-    if status:
-        print(f"[pm_bringup] plant: {status.get('samples_published', '?')} samples, late "
-              f"commands {status.get('late_commands', '?')}, missing commands "
-              f"{status.get('missing_commands', '?')} ({status.get('clock_mode', clock_mode)}); "
-              f"{status.get('samples_before_first_command', '0')} samples held before the "
-              f"first command, {status.get('tick_overruns', '0')} tick overruns", file=log)
-    if failed is not None:
-        raise RuntimeError(f"node {failed.name} exited with code {failed.poll()} during the "
-                           f"trial; its log ({failed.log_path}) ends:\n{failed.log_tail()}")
-    bad = {name: code for name, code in codes.items() if code not in (0, None, -2, 130)}
-    if bad:
-        print(f"[pm_bringup] warning: exit codes {bad}; see {folder / 'logs'}", file=log)
-    if interrupted:
-        print("[pm_bringup] interrupted: every node stopped", file=log)
-    return folder, rows
 
 
 def _build_parser() -> argparse.ArgumentParser:
@@ -568,7 +624,23 @@ def parse_node_params(items: Sequence[str]) -> dict[str, dict[str, Any]]:
     return out
 
 
-def main(argv: Sequence[str] | None = None) -> int:
+def trial_paths(folder: Path, trial: str, record: bool) -> list[str]:
+    """Return the lines that list the trial's files: only those that exist."""
+    lines = []
+    if record and (folder / "metadata.yaml").is_file():
+        lines.append(f"  bag:       {folder}/  (rosbag2, MCAP storage: metadata.yaml + "
+                     f"{trial}_0.mcap)")
+    elif record and (folder / f"{trial}_0.mcap").is_file():
+        lines.append(f"  bag:       {folder / (trial + '_0.mcap')}  (incomplete: no "
+                     f"metadata.yaml; python -m pm_bag recover {folder})")
+    for label, path in (("summary:", folder / "summary.csv"), ("buffers:", folder / "buffers"),
+                        ("logs:", folder / "logs")):
+        if path.exists():
+            lines.append(f"  {label:<10} {path}" + ("/" if path.is_dir() else ""))
+    return lines
+
+
+def _main(argv: Sequence[str] | None = None) -> int:
     args = _build_parser().parse_args(argv)
     try:
         if args.iterations < 1:
@@ -623,12 +695,18 @@ def main(argv: Sequence[str] | None = None) -> int:
         print(format_table(rows, title=f"{trial}: {len(rows)} iterations "
                                        f"(kb1 = {limits.kb1:g} m, kb2 = {limits.kb2:g} m/s)"))
     print(f"\ntrial folder: {folder}/")
-    if not args.no_record:
-        print(f"  bag:       {folder}/  (rosbag2, MCAP storage: metadata.yaml + {trial}_0.mcap)")
-    print(f"  summary:   {folder / 'summary.csv'}")
-    print(f"  buffers:   {folder / 'buffers'}/")
-    print(f"  logs:      {folder / 'logs'}/")
+    for line in trial_paths(folder, trial, record=not args.no_record):
+        print(line)
     return 0 if len(rows) >= args.iterations else 1
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    """Run ``pm_bringup``; Ctrl-C at any moment ends with one line and no traceback."""
+    try:
+        return _main(argv)
+    except KeyboardInterrupt:   # outside run_trial's own stop (which reports itself)
+        print("pm_bringup: interrupted", file=sys.stderr)
+        return 130
 
 
 if __name__ == "__main__":

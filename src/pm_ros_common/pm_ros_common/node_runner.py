@@ -14,9 +14,13 @@ from rclpy.node import Node
 
 from .realtime import apply_realtime_priority
 
-__all__ = ["EXECUTOR_ENV", "default_executor", "run_node"]
+__all__ = ["EXECUTOR_ENV", "TEARDOWN_GRACE_S", "default_executor", "run_node"]
 
 EXECUTOR_ENV = "PM_ILC_EXECUTOR"
+#: once a node stops spinning, how long its teardown (close, destroy_node, DDS) may take
+#: before the kernel ends it (SIGALRM's default action: works even when a C call spins,
+#: as Fast DDS's participant teardown once did for ten minutes under SCHED_FIFO)
+TEARDOWN_GRACE_S = 10
 
 
 def _ignore_signal(_signum: int, _frame: Any) -> None:
@@ -55,7 +59,9 @@ def run_node(factory: Callable[[], Node], args: Sequence[str] | None = None,
     the ros2/demos ``main``; after a signal rclpy 7.1 may raise its RCLError
     (a RuntimeError) out of spin once the context is invalid, which is
     treated the same.  A :class:`~pm_description.scenario.ScenarioError` (a
-    refused scenario or parameter) is printed and gives exit code 2.
+    refused scenario or parameter) is printed and gives exit code 2.  The
+    teardown has :data:`TEARDOWN_GRACE_S`: a node stuck in it is ended by
+    SIGALRM, also when no bring-up is left to kill it.
     """
     signal.signal(signal.SIGINT, _ignore_signal)
     signal.signal(signal.SIGTERM, _ignore_signal)
@@ -80,6 +86,7 @@ def run_node(factory: Callable[[], Node], args: Sequence[str] | None = None,
             while context.ok():
                 executor.spin_once(timeout_sec=0.1)
         finally:
+            signal.alarm(TEARDOWN_GRACE_S)
             executor.shutdown(timeout_sec=0.5)
     except (KeyboardInterrupt, ExternalShutdownException):
         pass
@@ -90,10 +97,12 @@ def run_node(factory: Callable[[], Node], args: Sequence[str] | None = None,
         if rclpy.ok():
             raise
     finally:
+        signal.alarm(TEARDOWN_GRACE_S)
         if node is not None:
             close = getattr(node, "close", None)
             if callable(close):
                 close()
             node.destroy_node()
         rclpy.try_shutdown()
+        signal.alarm(0)     # torn down in time: a caller that goes on is not ended later
     return code
