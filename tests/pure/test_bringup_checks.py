@@ -1,7 +1,9 @@
 """``pm_bringup``'s own checks and process hygiene, without ROS.
 
 * its nodes die with it, SIGKILL included (:func:`~pm_bringup.bringup.die_with_parent`);
-* it lists only the trial files that exist.
+* it lists only the trial files that exist;
+* what the user typed (``--param``, ``--trial``, ``--iterations``, a relative
+  ``trajectory.file``) is checked before any node starts, with one clear error.
 """
 
 from __future__ import annotations
@@ -12,7 +14,10 @@ import sys
 import time
 from pathlib import Path
 
-from pm_bringup import bringup
+import pytest
+
+from pm_bringup import bringup, checks
+from pm_description.scenario import ScenarioError, load_scenario, paper_scenario_path
 
 
 def _gone(pid: int) -> bool:
@@ -104,3 +109,146 @@ def test_a_node_that_ignores_the_stop_signals_is_escalated_and_named(tmp_path: P
     assert codes == {"polite": -signal.SIGINT, "deaf_to_sigint": -signal.SIGTERM,
                      "deaf_to_both": -signal.SIGKILL}
     assert processes.forced == {"deaf_to_sigint": "SIGTERM", "deaf_to_both": "SIGKILL"}
+
+
+# --- what the user typed -------------------------------------------------------------
+
+def test_every_node_s_own_parameters_are_the_ones_its_source_declares():
+    """NODE_OWN_PARAMETERS against the declare_extra calls (name and default's type)."""
+    import ast
+
+    src = Path(__file__).resolve().parents[2] / "src"
+    sources = {"pm_recorder": ["pm_bag/pm_bag/recorder_node.py"],
+               "pm_ilc_controller": ["pm_ilc_controller/pm_ilc_controller/controller_node.py"],
+               "pm_reference": ["pm_reference/pm_reference/reference_node.py"],
+               "pm_sim": ["pm_sim_node/pm_sim_node/sim_node.py",
+                          "pm_sim_node/pm_sim_node/plant_side.py"],
+               "pm_rig_driver": ["pm_rig_driver/pm_rig_driver/driver_node.py",
+                                 "pm_sim_node/pm_sim_node/plant_side.py"]}
+    for node, files in sources.items():
+        declared: dict[str, type] = {}
+        for file in files:
+            for call in ast.walk(ast.parse((src / file).read_text())):
+                if (isinstance(call, ast.Call) and getattr(call.func, "id", "") == "declare_extra"
+                        and isinstance(call.args[1], ast.Constant)):
+                    default = call.args[2]   # a literal's type; None: an expression
+                    declared[call.args[1].value] = (type(default.value)
+                                                    if isinstance(default, ast.Constant) else None)
+        own = {name: type(value) for name, value in checks.NODE_OWN_PARAMETERS[node].items()}
+        for name, kind in declared.items():
+            assert name in own, f"{node} declares {name!r}: add it to NODE_OWN_PARAMETERS"
+            assert kind is None or own[name] is kind, (node, name, kind)
+    controller = checks.NODE_OWN_PARAMETERS["pm_ilc_controller"]
+    assert {"watchdog.timeout", "faults.barrier"} <= set(controller)
+
+
+def test_a_typo_in_a_param_name_is_refused_with_the_closest_names():
+    with pytest.raises(ScenarioError) as err:
+        checks.check_node_params({"pm_ilc_controller": {"watchdog.timout": 0.2}})
+    text = str(err.value)
+    assert "pm_ilc_controller has no parameter 'watchdog.timout'" in text
+    assert "did you mean watchdog.timeout" in text
+    with pytest.raises(ScenarioError, match="own parameters: .*liveliness.lease"):
+        checks.check_node_params({"pm_reference": {"zzz": 1}})
+
+
+def test_a_scenario_parameter_in_param_is_sent_to_set():
+    with pytest.raises(ScenarioError, match="scenario parameter: use --set gains.k1=5.0"):
+        checks.check_node_params({"pm_ilc_controller": {"gains.k1": 5.0}})
+
+
+def test_an_int_where_a_double_belongs_is_that_double_and_other_types_are_refused():
+    out = checks.check_node_params({"pm_ilc_controller": {"watchdog.timeout": 1,
+                                                          "faults.barrier": False}})
+    value = out["pm_ilc_controller"]["watchdog.timeout"]
+    assert value == 1.0 and isinstance(value, float)
+    assert bringup.node_command("pm_ilc_controller", Path("p.yaml"), out["pm_ilc_controller"])[
+        -3:] == ["watchdog.timeout:=1.0", "-p", "faults.barrier:=false"]
+    with pytest.raises(ScenarioError, match="watchdog.timeout = 'soon' must be a double"):
+        checks.check_node_params({"pm_ilc_controller": {"watchdog.timeout": "soon"}})
+    with pytest.raises(ScenarioError, match="faults.barrier = 1 must be true or false"):
+        checks.check_node_params({"pm_ilc_controller": {"faults.barrier": 1}})
+
+
+def test_a_buffers_directory_that_does_not_exist_is_refused(tmp_path: Path):
+    missing = tmp_path / "nowhere"
+    with pytest.raises(ScenarioError, match="'.*nowhere' does not exist"):
+        checks.check_node_params({"pm_ilc_controller": {"buffers.directory": str(missing)}})
+    missing.mkdir()
+    checks.check_node_params({"pm_ilc_controller": {"buffers.directory": str(missing)}})
+
+
+@pytest.mark.parametrize("name", ["../../x", "a/b", "..", ".hidden", "", "x" * 101, "a b"])
+def test_a_trial_name_that_is_not_one_folder_inside_bags_is_refused(name: str):
+    with pytest.raises(ScenarioError, match="must be one folder name inside --bags"):
+        checks.check_trial_name(name)
+
+
+@pytest.mark.parametrize("trial,namespace", [
+    ("paper_case1_lockstep_20261215-160000", "/paper_case1_lockstep_20261215_160000"),
+    ("2024.run", "/t_2024_run"), ("a--b__c", "/a_b_c"), ("stop", "/stop")])
+def test_each_trial_has_a_valid_ros_namespace(trial: str, namespace: str):
+    assert checks.trial_namespace(trial) == namespace
+
+
+def test_iterations_whose_stamps_overflow_a_ros_stamp_are_refused():
+    checks.check_iterations(20, 20 * 10.0, 0.0)
+    with pytest.raises(ScenarioError, match=r"--iterations 100000000000000000000: .*int32"):
+        checks.check_iterations(10**20, 10**20 * 10.0, 0.0)
+    with pytest.raises(ScenarioError, match="must be >= 1"):
+        checks.check_iterations(0, 0.0, 0.0)
+    with pytest.raises(ScenarioError, match="does not fit"):   # realtime: from the wall clock
+        checks.check_iterations(10**7, 10**7 * 40.0, 1.8e9)
+
+
+def test_a_relative_trajectory_file_is_resolved_against_the_scenario_folder(tmp_path: Path):
+    folder = tmp_path / "scenarios"
+    folder.mkdir()
+    reference = load_scenario(paper_scenario_path("paper_case1")).reference()
+    points = list(zip(reference.x1, reference.x2, reference.x2_dot)) + [reference.end_state]
+    rows = ["t,x1r,x2r,x2r_dot"] + [",".join(repr(float(v)) for v in (k * reference.dt, *p))
+                                    for k, p in enumerate(points)]
+    (folder / "ref.csv").write_text("\n".join(rows) + "\n")
+    text = paper_scenario_path("paper_case1").read_text()
+    (folder / "s.yaml").write_text(text)
+    scenario = load_scenario(folder / "s.yaml").with_values(
+        trajectory__kind="file", trajectory__file="ref.csv")
+    absolute = checks.with_absolute_files(scenario)
+    assert absolute.get("trajectory.file") == str(folder / "ref.csv")
+    # the copy in a trial folder elsewhere reads the same file
+    copy = tmp_path / "bags" / "t" / "params.yaml"
+    copy.parent.mkdir(parents=True)
+    copy.write_text(absolute.to_yaml())
+    assert load_scenario(copy).reference().samples == reference.samples
+    assert checks.with_absolute_files(absolute) == absolute
+
+
+@pytest.mark.parametrize("argv,words", [
+    (["--param", "pm_ilc_controller:watchdog.timout=1"], "has no parameter 'watchdog.timout'"),
+    (["--param", "pm_ilc_controller:faults.barrier=maybe"], "must be true or false"),
+    (["--trial", "../../x"], "must be one folder name inside --bags"),
+    (["--iterations", "100000000000000000000"], "does not fit in a ROS stamp"),
+    (["--param", "pm_ilc_controller:buffers.directory=/no/such/folder"], "does not exist"),
+])
+def test_bad_arguments_get_one_clear_line_and_exit_2_before_any_node_starts(
+        tmp_path: Path, capsys: pytest.CaptureFixture[str], monkeypatch: pytest.MonkeyPatch,
+        argv: list[str], words: str):
+    monkeypatch.setattr(bringup, "run_trial", lambda *a, **k: pytest.fail("a trial started"))
+    code = bringup.main(["--bags", str(tmp_path), *argv])
+    err = capsys.readouterr().err
+    assert code == 2
+    assert err.count("\n") == 1 and err.startswith("pm_bringup: error: ") and words in err, err
+
+
+def test_a_read_only_bags_folder_gets_one_line_naming_the_folder(
+        tmp_path: Path, capsys: pytest.CaptureFixture[str], monkeypatch: pytest.MonkeyPatch):
+    import errno
+
+    def read_only(self: Path, *args: object, **kwargs: object) -> None:
+        raise OSError(errno.EROFS, "Read-only file system", str(self))
+
+    monkeypatch.setattr(Path, "mkdir", read_only)
+    code = bringup.main(["--bags", str(tmp_path / "ro"), "--trial", "t", "--iterations", "1"])
+    err = capsys.readouterr().err
+    assert code == 1
+    assert err == f"pm_bringup: error: {tmp_path / 'ro' / 't'}: Read-only file system\n"

@@ -37,7 +37,7 @@ from rclpy.node import Node
 from pm_description import interface as api
 from pm_ros_common.cdr import read_stamp
 from pm_ros_common.node_runner import run_node
-from pm_ros_common.parameters import declare_extra
+from pm_ros_common.parameters import declare_extra, freeze_parameters
 from pm_ros_common.qos import msg_type, qos_profile
 from pm_description.scenario import ScenarioError
 
@@ -69,6 +69,7 @@ class RecorderNode(Node):
                                           "also record /clock (redundant with the stamps)"))
         chunk_size = int(declare_extra(self, "bag.chunk_size", DEFAULT_CHUNK_SIZE,
                                        "MCAP chunk size in bytes (what SIGKILL can lose)"))
+        freeze_parameters(self)    # read once, here: `ros2 param set` is refused, not lost
         if not folder:
             raise ScenarioError("pm_recorder needs -p bag.folder:=<folder>")
         scenario_text = Path(scenario_file).read_text() if scenario_file else ""

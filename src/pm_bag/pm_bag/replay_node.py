@@ -53,7 +53,7 @@ from rclpy.qos import DurabilityPolicy, QoSProfile
 
 from pm_description import interface as api
 from pm_ros_common.node_runner import run_node
-from pm_ros_common.parameters import declare_extra
+from pm_ros_common.parameters import declare_extra, freeze_parameters
 from pm_ros_common.qos import qos_profile
 from pm_ros_common.serialization import message_class
 from pm_description.scenario import ScenarioError
@@ -131,6 +131,7 @@ class ReplayNode(Node):
             "matched subscribers every replayed topic needs before the first message"))
         self.start_timeout = float(declare_extra(
             self, "start.timeout", 0.0, "seconds to wait for them (0 = for ever) [s]"))
+        freeze_parameters(self)    # read once, here: `ros2 param set` is refused, not lost
         self.failed = False
         if not bag:
             raise ScenarioError(f"{NODE_NAME} needs -p bag:=<bag folder or .mcap file>")

@@ -43,6 +43,8 @@ from pm_ilc_controller.preconditions import check_preconditions
 from pm_ilc_controller.metrics import COLUMNS, Limits, format_table, write_csv
 from pm_ros_common.realtime import PRIORITY_ENV
 
+from .checks import check_iterations, check_node_params, check_trial_name, with_absolute_files
+
 __all__ = ["main", "TrialProcesses", "NodeProcess", "node_command", "trial_environment",
            "discovery_report"]
 
@@ -624,6 +626,12 @@ def parse_node_params(items: Sequence[str]) -> dict[str, dict[str, Any]]:
     return out
 
 
+def _os_error_text(exc: OSError) -> str:
+    """Return "<file>: <error>" for an OSError (no traceback, no errno noise)."""
+    where = exc.filename if exc.filename is not None else "?"
+    return f"{where}: {exc.strerror or exc}"
+
+
 def trial_paths(folder: Path, trial: str, record: bool) -> list[str]:
     """Return the lines that list the trial's files: only those that exist."""
     lines = []
@@ -643,8 +651,6 @@ def trial_paths(folder: Path, trial: str, record: bool) -> list[str]:
 def _main(argv: Sequence[str] | None = None) -> int:
     args = _build_parser().parse_args(argv)
     try:
-        if args.iterations < 1:
-            raise ScenarioError(f"--iterations {args.iterations} must be >= 1")
         if not 0 <= args.rt_priority <= 99:
             raise ScenarioError(f"--rt-priority {args.rt_priority} must be in 0..99 "
                                 "(0 = normal scheduling)")
@@ -659,13 +665,13 @@ def _main(argv: Sequence[str] | None = None) -> int:
             raise ScenarioError(f"--rig-params '{args.rig_params}' does not exist")
         path = args.scenario if args.scenario is not None else paper_scenario_path(args.case)
         overrides = parse_overrides(args.set)
-        node_params = parse_node_params(args.param)
+        node_params = check_node_params(parse_node_params(args.param))
         if args.clock_mode == "realtime" and "initial_state__mode" not in overrides:
             # A realtime trial starts from rest, as a rig does, and runs the lead-in: the
             # paper's on-orbit start needs the plant moving at exactly t0, which only
             # lockstep can arrange (a realtime controller takes over ~0.1 s late).
             overrides["initial_state__mode"] = "rest"
-        scenario = load_scenario(path).with_values(**overrides)
+        scenario = with_absolute_files(load_scenario(path).with_values(**overrides))
         reference = scenario.reference()
         plant = scenario.plant()
         lead = scenario.lead_in(reference)
@@ -674,8 +680,11 @@ def _main(argv: Sequence[str] | None = None) -> int:
                             None if lead is not None else scenario.initial_state(reference),
                             sample_period=reference.dt)
         kind = "rig" if args.plant == "rig" else args.clock_mode
-        trial = args.trial or f"{scenario.name}_{kind}_{datetime.now().strftime('%Y%m%d-%H%M%S')}"
+        trial = check_trial_name(
+            args.trial or f"{scenario.name}_{kind}_{datetime.now().strftime('%Y%m%d-%H%M%S')}")
         seconds = args.iterations * reference.period + (lead.period if lead else 0.0)
+        check_iterations(args.iterations, seconds,
+                         time.time() if args.clock_mode == "realtime" else 0.0)
         timeout = args.timeout if args.timeout is not None else 60.0 + 10.0 * seconds
         folder, rows = run_trial(scenario, Path(path), args.iterations, args.clock_mode,
                                  args.bags, trial, not args.no_record, timeout,
@@ -687,6 +696,9 @@ def _main(argv: Sequence[str] | None = None) -> int:
         return 2
     except (RuntimeError, TimeoutError) as exc:
         print(f"pm_bringup: {exc}", file=sys.stderr)
+        return 1
+    except OSError as exc:    # a read-only or full bags folder: the file and the error
+        print(f"pm_bringup: error: {_os_error_text(exc)}", file=sys.stderr)
         return 1
     settings = scenario.controller()
     limits = Limits(float(settings.kb1), float(settings.kb2), scenario.position_limit,

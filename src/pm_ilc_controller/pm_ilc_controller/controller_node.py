@@ -162,8 +162,9 @@ class IlcControllerNode(Node):
     # -- start-up -----------------------------------------------------------
     def _load_resume_buffers(self, folder: Path | None, scenario_yaml: str
                              ) -> tuple[LearningBuffers | None, str]:
-        if folder is None:
-            raise ScenarioError("buffers.resume = true needs buffers.directory")
+        if folder is None or not folder.is_dir():
+            raise ScenarioError("buffers.resume = true needs buffers.directory, an existing "
+                                f"folder: {str(folder or '')!r} is none")
         buffers = load_latest(folder, scenario_yaml)
         path = folder / LATEST_BUFFERS
         if buffers is None:

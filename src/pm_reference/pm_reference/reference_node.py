@@ -48,7 +48,7 @@ from pm_description.interface import (JOINT_NAME, REFERENCE,
                                       REFERENCE_TRAJECTORY, STATE, sample_period_ns)
 from pm_ros_common.cdr import read_stamp
 from pm_ros_common.node_runner import run_node
-from pm_ros_common.parameters import declare_extra, declare_scenario
+from pm_ros_common.parameters import declare_extra, declare_scenario, freeze_parameters
 from pm_ros_common.qos import msg_type, qos_profile, with_liveliness
 from pm_ros_common.serialization import cdr_template, deserialize_or_none
 from pm_ros_common.stamps import stamp_ns
@@ -116,6 +116,7 @@ class PmReferenceNode(Node):
             self, "start.min_reference_subscribers", 0,
             "matched reference subscribers (the recorder) before planning from the newest "
             "state and publishing reference_trajectory"))
+        freeze_parameters(self)    # read once, here: `ros2 param set` is refused, not lost
         self._pending: Any = None
         self._gate_timer = self.create_timer(0.01, self._release_pending,
                                              clock=Clock(clock_type=ClockType.STEADY_TIME))

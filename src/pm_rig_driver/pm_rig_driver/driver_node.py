@@ -37,7 +37,7 @@ from pm_description.interface import LOOP_CONSUMER_QOS, STATE, sample_period_ns
 from pm_description.scenario import ScenarioError
 from pm_ros_common.diagnostics import diagnostic_array
 from pm_ros_common.node_runner import run_node
-from pm_ros_common.parameters import declare_extra, declare_scenario
+from pm_ros_common.parameters import declare_extra, declare_scenario, freeze_parameters
 from pm_sim_node.plant_side import (PlantTopics, declare_plant_start, trial_end_from_message,
                                     wall_timers)
 
@@ -89,6 +89,7 @@ class PmRigDriverNode(Node):
                 "subtracted from the board's position: x1 = position - offset [m]")
         except (InvalidParameterTypeException, InvalidParameterValueException) as exc:
             raise ScenarioError(f"{name}: {exc}") from None
+        freeze_parameters(self)    # read once, here: `ros2 param set` is refused, not lost
         valve = scenario.valve()
         try:
             dt_ns = sample_period_ns(scenario.sample_rate)

@@ -13,7 +13,11 @@ from pm_description.scenario import SCHEMA, ParamSpec, Scenario, check_value, sp
 from rcl_interfaces.msg import ParameterDescriptor, ParameterType
 from rclpy.node import Node
 
-__all__ = ["declare_scenario", "declare_extra", "descriptor"]
+__all__ = ["declare_scenario", "declare_extra", "descriptor", "freeze_parameters",
+           "READ_ONLY_NOTE"]
+
+#: appended to the description of a parameter that :func:`freeze_parameters` made read-only
+READ_ONLY_NOTE = " (read only: applied at start-up; restart the node to change it)"
 
 _PARAM_TYPES = {"bool": ParameterType.PARAMETER_BOOL, "integer": ParameterType.PARAMETER_INTEGER,
                 "double": ParameterType.PARAMETER_DOUBLE, "string": ParameterType.PARAMETER_STRING,
@@ -49,3 +53,30 @@ def declare_extra(node: Node, name: str, default: Any, description: str) -> Any:
     """Declare a node's own (non-scenario) parameter with a descriptor; return its value."""
     spec = ParamSpec("", name, default, "", description)
     return node.declare_parameter(name, default, descriptor(spec)).value
+
+
+def freeze_parameters(node: Node, keep: tuple[str, ...] = ("use_sim_time",)) -> None:
+    """Make every declared parameter of ``node`` (but ``keep``) read-only in its descriptor.
+
+    For a node that reads its parameters once, at start-up: without this, ``ros2
+    param set`` answers "successful" and nothing changes.  A read-only parameter is
+    refused by rclpy itself ("Trying to set a read-only parameter") and ``ros2 param
+    describe`` shows it; ``--ros-args -p`` and ``--params-file`` still set it at start.
+    Call it at the end of the node's ``__init__``, after every declaration.
+    """
+    for name in list(node.get_parameters_by_prefix("")):
+        if name in keep:
+            continue
+        current = node.describe_parameter(name)
+        if current.read_only:
+            continue
+        frozen = ParameterDescriptor()
+        frozen.name = current.name
+        frozen.type = current.type
+        frozen.description = current.description + READ_ONLY_NOTE
+        frozen.additional_constraints = current.additional_constraints
+        frozen.floating_point_range = current.floating_point_range
+        frozen.integer_range = current.integer_range
+        frozen.dynamic_typing = current.dynamic_typing
+        frozen.read_only = True
+        node.set_descriptor(name, frozen)

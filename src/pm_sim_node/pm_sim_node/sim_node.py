@@ -52,7 +52,7 @@ from pm_description.scenario import SIM_NODE, ScenarioError
 from pm_description.trajectory import TrajectoryError
 from pm_ros_common.diagnostics import diagnostic_array
 from pm_ros_common.node_runner import run_node
-from pm_ros_common.parameters import declare_extra, declare_scenario
+from pm_ros_common.parameters import declare_extra, declare_scenario, freeze_parameters
 from pm_ros_common.qos import msg_type, qos_profile
 from pm_ros_common.serialization import cdr_template
 
@@ -91,6 +91,7 @@ class PmSimNode(Node):
         except (TrajectoryError, ValueError) as exc:
             raise ScenarioError(f"{SIM_NODE}: {exc}") from None
         check_sim_settings(SIM_NODE, mode, stall_warning, spin_us, dt_ns)
+        freeze_parameters(self)    # read once, here: `ros2 param set` is refused, not lost
         self._spin_window_ns = int(round(spin_us * 1000.0))
         plant, noise = scenario.plant(), scenario.noise()
         x1_0, x2_0 = scenario.initial_state(reference)
@@ -106,7 +107,6 @@ class PmSimNode(Node):
         self._noise: Callable[[], tuple[float, float]] = noise.source()
         self._stop, self._status_lock = threading.Event(), threading.Lock()
         self._thread: threading.Thread | None = None
-
         self._topics = topics = PlantTopics(
             self, self._on_command_realtime if self._realtime else self._on_command_lockstep,
             self._on_reference_trajectory,
