@@ -8,11 +8,13 @@
 
 from __future__ import annotations
 
+import io
 import signal
 import subprocess
 import sys
 import time
 from pathlib import Path
+from typing import Any
 
 import pytest
 
@@ -252,3 +254,54 @@ def test_a_read_only_bags_folder_gets_one_line_naming_the_folder(
     err = capsys.readouterr().err
     assert code == 1
     assert err == f"pm_bringup: error: {tmp_path / 'ro' / 't'}: Read-only file system\n"
+
+
+# --- a namespace per trial -----------------------------------------------------------
+
+def test_every_node_runs_in_the_trial_namespace_and_reads_its_sections_there(tmp_path: Path):
+    import yaml
+
+    scenario = load_scenario(paper_scenario_path("paper_case1"))
+    doc = yaml.safe_load(bringup.namespaced_params(scenario.to_yaml(), "/t1"))
+    original = yaml.safe_load(scenario.to_yaml())
+    assert set(doc) == {key if key == "/**" else f"/t1/{key}" for key in original}
+    assert doc["/t1/pm_sim"] == original["pm_sim"] and doc["/**"] == original["/**"]
+    cmd = bringup.node_command("pm_sim", Path("p.yaml"), {"clock_mode": "lockstep"}, "/t1")
+    assert cmd[3:] == ["--ros-args", "-r", "__ns:=/t1", "--params-file", "p.yaml",
+                       "-p", "clock_mode:=lockstep"]
+
+
+def test_run_trial_gives_every_node_the_trial_namespace(monkeypatch: pytest.MonkeyPatch,
+                                                        tmp_path: Path):
+    started: list[list[str]] = []
+
+    def start(self: bringup.TrialProcesses, env: dict[str, str], rt_priority: int = 0) -> None:
+        started.extend(node.command for node in self.nodes)
+        raise KeyboardInterrupt
+
+    class Listener:
+        rows: dict[int, Any] = {}
+        sim_status: dict[str, str] = {}
+
+        def __init__(self, namespace: str) -> None:
+            assert namespace == "/two_2"
+
+        def discovery_state(self) -> str:
+            return ""
+
+        def close(self) -> None:
+            pass
+
+    monkeypatch.setattr(bringup.TrialProcesses, "start", start)
+    monkeypatch.setattr(bringup.TrialProcesses, "stop", lambda self, *a, **k: {})
+    monkeypatch.setattr(bringup, "_SummaryListener", Listener)
+    path = paper_scenario_path("paper_case1")
+    bringup.run_trial(load_scenario(path), Path(path), 1, "lockstep", tmp_path, "two-2",
+                      record=True, timeout=5.0, log=io.StringIO())
+    assert len(started) == 4
+    for command in started:
+        at = command.index("-r")
+        assert command[at + 1] == "__ns:=/two_2", command
+        params = Path(command[command.index("--params-file") + 1])
+        assert "/two_2/pm_" in params.read_text()
+    assert (tmp_path / "two-2" / "params.yaml").read_text().count("/two_2") == 0

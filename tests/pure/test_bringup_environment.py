@@ -45,7 +45,7 @@ def test_the_report_says_which_range_and_whether_it_is_the_default():
 class _QuietListener:
     """Stand-in for the bring-up's rclpy listener: no summaries, no plant status."""
 
-    def __init__(self) -> None:
+    def __init__(self, namespace: str = "/") -> None:
         self.rows: dict[int, dict[str, Any]] = {}
         self.sim_status: dict[str, str] = {}
         seen_by_listener.append(os.environ.get(DISCOVERY_RANGE))
@@ -55,6 +55,9 @@ class _QuietListener:
 
     def discovery_state(self) -> str:
         return "no graph"
+
+    def other_publishers(self) -> str:
+        return ""
 
     def close(self) -> None:
         pass

@@ -37,11 +37,13 @@ from pm_description.scenario import load_scenario, paper_scenario_path
 from pm_ilc_tools.analysis import (BagAnalysisError, load_trial, rerun)
 from pm_ilc_controller.metrics import Limits, trial_table
 from pm_bag import Rosbag2Writer, bag_info, read_bag
+from pm_bringup.checks import trial_namespace
 from pm_ilc_controller.simulation import simulate
 from support.analysis import assert_rows_close, run_cli
 
 ITERATIONS = 3
 TRIAL = "lockstep3"
+NS = trial_namespace(TRIAL)     # its topics: /lockstep3/joint_states, ...
 FIGURES = ("fig_errors.png", "fig_control_first.png", "fig_control_last.png", "fig_states.png")
 ROOT = Path(__file__).resolve().parents[2]
 
@@ -178,23 +180,62 @@ def test_truncated_bag_is_reported_and_its_complete_iterations_analysed(
 
 
 def test_without_reference_the_table_still_works_but_no_rerun(trial_bag, recorded, tmp_path):
-    bag = filtered_copy(trial_bag, tmp_path / "no_reference", {"/reference"})
+    bag = filtered_copy(trial_bag, tmp_path / "no_reference", {f"{NS}/reference"})
     trial = load_trial(bag)
-    assert any("no /reference in the bag" in note for note in trial.notes), trial.notes
+    assert any(f"no {NS}/reference in the bag" in note for note in trial.notes), trial.notes
     assert_rows_close(trial.table(), recorded.table(), rtol=0.0)
     np.testing.assert_allclose(trial.signals["x1r"], recorded.signals["x1r"], rtol=0,
                                atol=1e-15)
-    with pytest.raises(BagAnalysisError, match="re-run needs /reference"):
+    with pytest.raises(BagAnalysisError, match=f"re-run needs {NS}/reference"):
         rerun(trial)
 
 
 def test_without_controller_state_nothing_learning_related_is_computed(trial_bag, tmp_path,
                                                                        capsys):
-    bag = filtered_copy(trial_bag, tmp_path / "no_law", {"/controller_state"})
+    bag = filtered_copy(trial_bag, tmp_path / "no_law", {f"{NS}/controller_state"})
     code, _, err = run_cli(capsys, bag, trial_bag, "--no-figures", "--out", tmp_path / "out")
     assert code == 1, err  # one bag analysed, one skipped
-    assert "no topic /controller_state" in err and "nothing learning-related" in err
-    assert "/joint_states (sensor_msgs/msg/JointState, 3000)" in err
+    assert f"no topic {NS}/controller_state" in err and "nothing learning-related" in err
+    assert f"{NS}/joint_states (sensor_msgs/msg/JointState, 3000)" in err
+
+
+def with_a_second_trial(bag: Path, dest: Path, offset_m: float) -> Path:
+    """Return the bag with a second plant's joint_states beside each of its own.
+
+    The second sample has the same stamp and its x1 moved by ``offset_m`` (0: an exact
+    copy, as an identical second trial on the same namespace would give).
+    """
+    from rclpy.serialization import deserialize_message, serialize_message
+    from sensor_msgs.msg import JointState
+
+    info = bag_info(bag)
+    state_topic = f"{NS}/joint_states"
+    with Rosbag2Writer(dest, close_at_exit=False) as writer:
+        for name, record in info["metadata"].items():
+            if name != "rosbag2":
+                writer.add_metadata(name, record)
+        channels = {topic: writer.add_topic(topic, t["type"], t["offered_qos_profiles"])
+                    for topic, t in info["topics"].items()}
+        for message in read_bag(bag, list(channels)):
+            writer.write_channel(channels[message.topic], message.data, message.log_time_ns)
+            if message.topic == state_topic:
+                other = deserialize_message(message.data, JointState)
+                other.position = [other.position[0] + offset_m]
+                writer.write_channel(channels[message.topic], serialize_message(other),
+                                     message.log_time_ns)
+    return dest
+
+
+@pytest.mark.parametrize("offset_m", [1e-4, 0.0])
+def test_a_bag_holding_a_second_trial_s_messages_is_refused_loudly(trial_bag, tmp_path, capsys,
+                                                                   offset_m):
+    bag = with_a_second_trial(trial_bag, tmp_path / "two_trials", offset_m)
+    with pytest.raises(BagAnalysisError, match="holds a second trial's messages"):
+        load_trial(bag)
+    code, _, err = run_cli(capsys, bag, "--no-figures", "--out", tmp_path / "out")
+    assert code != 0
+    assert "second trial" in err and f"{NS}/joint_states" in err, err
+    assert "agrees" not in err
 
 
 # --- replay ---------------------------------------------------------------------------------
@@ -211,7 +252,7 @@ def test_replay_republishes_every_message_in_order_at_the_rate(trial_bag, tmp_pa
     from sensor_msgs.msg import JointState
 
     rate = 5.0
-    topics = ("/joint_states", "/controller_state")
+    topics = (f"{NS}/joint_states", f"{NS}/controller_state")
     expected = {t: [m.log_time_ns for m in read_bag(trial_bag, t)] for t in topics}
     stamps: dict[str, list[int]] = {t: [] for t in topics}
     arrivals: dict[str, list[float]] = {t: [] for t in topics}

@@ -39,6 +39,7 @@ from pm_ros_common.stamps import stamp_ns  # noqa: E402
 from pm_description.scenario import load_scenario  # noqa: E402
 from pm_ilc_controller.buffers import LearningBuffers  # noqa: E402
 from pm_bag import bag_info, read_bag, recover  # noqa: E402
+from pm_bringup.checks import trial_namespace  # noqa: E402
 from pm_ilc_controller.simulation import simulate  # noqa: E402
 
 from support.node_processes import DT_NS, PARAMS, Process, child_env  # noqa: E402
@@ -285,7 +286,7 @@ def test_a_signal_to_bringup_stops_every_process_and_leaves_a_complete_bag(tmp_p
     assert "interrupted: every node stopped" in err
     info = bag_info(folder)
     assert info["complete"], info            # the summary was written: a valid bag
-    assert info["topics"]["/joint_states"]["message_count"] >= 2000
+    assert info["topics"][f"{trial_namespace('stop')}/joint_states"]["message_count"] >= 2000
 
 
 def wait_gone(nodes: list[int], timeout: float) -> list[int]:

@@ -22,6 +22,7 @@ import yaml
 from pm_description import interface as api
 from pm_description.scenario import load_scenario, paper_scenario_path
 from pm_bag import bag_info
+from pm_bringup.checks import trial_namespace
 from pm_ilc_controller.simulation import simulate
 from support.trials import check_against_offline, decode, run_bringup
 
@@ -75,7 +76,9 @@ def test_bag_reads_back_with_rosbags_and_matches_metadata(lockstep_trial):
     assert meta["storage_identifier"] == "mcap"
     declared = {t["topic_metadata"]["name"]: (t["topic_metadata"]["type"], t["message_count"])
                 for t in meta["topics_with_message_count"]}
-    expected = {"/" + spec.name: spec.type_name for spec in api.TOPICS if spec is not api.CLOCK}
+    ns = trial_namespace(bag.name)
+    expected = {f"{ns}/{spec.name}": spec.type_name for spec in api.TOPICS
+                if spec is not api.CLOCK}
     assert {name: kind for name, (kind, _) in declared.items()} == expected
     store = get_typestore(Stores.ROS2_JAZZY)
     counts: dict[str, int] = {name: 0 for name in declared}  # a topic may have no message
@@ -87,7 +90,7 @@ def test_bag_reads_back_with_rosbags_and_matches_metadata(lockstep_trial):
             counts[conn.topic] += 1
             first = stamp if first is None else min(first, stamp)
             last = stamp if last is None else max(last, stamp)
-            if conn.topic == "/" + api.STATE.name and counts[conn.topic] == 1:
+            if conn.topic == f"{ns}/{api.STATE.name}" and counts[conn.topic] == 1:
                 msg = store.deserialize_cdr(raw, conn.msgtype)
                 assert list(msg.name) == [api.JOINT_NAME]
     assert counts == {name: count for name, (_, count) in declared.items()}
@@ -99,7 +102,7 @@ def test_bag_reads_back_with_rosbags_and_matches_metadata(lockstep_trial):
     assert info["start_time_ns"] == first and info["end_time_ns"] == last
     # 5 x 1000 loop samples of each kind
     for spec in api.LOOP_TOPICS:
-        assert counts["/" + spec.name] == ITERATIONS * 1000
+        assert counts[f"{ns}/{spec.name}"] == ITERATIONS * 1000
     scenario_record = info["metadata"]["pm_ilc.scenario"]
     assert "paper_case1" in scenario_record["yaml"]
 

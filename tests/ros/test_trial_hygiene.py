@@ -1,13 +1,19 @@
-"""A trial's nodes from outside: parameters that cannot change at runtime are refused.
+"""A trial from outside: a second trial beside it, and parameters set at runtime.
 
-docs/faults.md, "A trial's processes and files".  pm_reference, pm_sim and
-pm_recorder read their parameters once, at start-up: ``ros2 param set`` on
-them is refused (read-only descriptors), where it used to answer
-"successful" and change nothing.
+docs/faults.md, "A trial's processes and files".
+
+* two ``pm_bringup`` on one domain, side by side, each in its own namespace: both
+  reproduce the offline run sample for sample; two with the same trial name are
+  refused, each naming the other's nodes;
+* pm_reference, pm_sim and pm_recorder read their parameters once, at start-up:
+  ``ros2 param set`` on them is refused (read-only descriptors), where it used to
+  answer "successful" and change nothing.
 """
 
 from __future__ import annotations
 
+import subprocess
+import sys
 import time
 from pathlib import Path
 from typing import Any
@@ -22,7 +28,11 @@ from rclpy.executors import SingleThreadedExecutor  # noqa: E402
 from rclpy.node import Node  # noqa: E402
 from rclpy.parameter import Parameter  # noqa: E402
 
-from support.node_processes import PARAMS, Process  # noqa: E402
+from pm_description import interface as api  # noqa: E402
+from pm_description.scenario import load_scenario, paper_scenario_path  # noqa: E402
+from pm_ilc_controller.simulation import simulate  # noqa: E402
+from support.node_processes import PARAMS, Process, child_env  # noqa: E402
+from support.trials import check_against_offline, decode  # noqa: E402
 
 pytestmark = pytest.mark.ros
 
@@ -70,3 +80,56 @@ def test_a_parameter_the_node_reads_only_at_start_up_is_refused_at_runtime(
         executor.shutdown(timeout_sec=1.0)
         node.destroy_node()
         proc.stop()
+
+
+def _bringup(bags: Path, trial: str, iterations: int) -> subprocess.Popen[str]:
+    return subprocess.Popen([sys.executable, "-m", "pm_bringup.bringup", "--case", "paper_case1",
+                             "--bags", str(bags), "--trial", trial,
+                             "--iterations", str(iterations)],
+                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
+                            env=child_env())
+
+
+def _finish(procs: list[subprocess.Popen[str]], timeout: float) -> list[tuple[int, str, str]]:
+    results = []
+    try:
+        for proc in procs:
+            out, err = proc.communicate(timeout=timeout)
+            results.append((proc.returncode, out, err))
+    finally:
+        for proc in procs:
+            if proc.poll() is None:
+                proc.kill()
+                proc.communicate()
+    return results
+
+
+def test_two_trials_side_by_side_each_reproduce_the_offline_run(tmp_path: Path):
+    iterations = 2
+    procs = [_bringup(tmp_path / "a", "left", iterations),
+             _bringup(tmp_path / "b", "right", iterations)]
+    results = _finish(procs, 300.0)
+    for code, out, err in results:
+        assert code == 0, out[-2000:] + err[-3000:]
+    scenario = load_scenario(paper_scenario_path("paper_case1"))
+    offline = simulate(scenario, iterations)
+    dt_ns = api.sample_period_ns(scenario.sample_rate)
+    for bag in (tmp_path / "a" / "left", tmp_path / "b" / "right"):
+        check_against_offline(decode(bag), offline, dt_ns, scenario.nominal_pressure / 1000.0, 0)
+
+
+def test_two_trials_of_the_same_name_on_one_domain_are_refused_naming_the_other(tmp_path: Path):
+    first = _bringup(tmp_path / "a", "same", 50)
+    log = tmp_path / "a" / "same" / "logs" / "pm_ilc_controller.log"
+    deadline = time.monotonic() + 120.0
+    while not (log.exists() and ": iteration " in log.read_text()):
+        assert first.poll() is None, first.communicate()
+        assert time.monotonic() < deadline, "the first trial did not reach iteration 1"
+        time.sleep(0.05)
+    second = _bringup(tmp_path / "b", "same", 50)
+    results = _finish([first, second], 120.0)
+    for code, out, err in results:
+        assert code == 1, out[-2000:] + err[-3000:]
+        assert "a second trial in this trial's namespace /same" in err, err[-3000:]
+        assert "publishers on /same/" in err and "/same/pm_" in err, err[-3000:]
+        assert "Traceback" not in err

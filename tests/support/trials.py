@@ -30,9 +30,14 @@ def run_bringup(bags: Path, trial: str, *extra: str, timeout: float = 240.0
 
 
 def decode(bag: Path) -> dict[str, list]:
+    """Return every message of a bring-up bag by contract topic (``/joint_states``, ...).
+
+    A trial's topics are recorded under its namespace (``/<trial>/joint_states``);
+    here they are keyed by their contract name, ``/clock`` stays ``/clock``.
+    """
     out: dict[str, list] = {}
     for m in iter_decoded(bag):
-        out.setdefault(m.topic, []).append(m.message)
+        out.setdefault("/" + m.topic.rsplit("/", 1)[-1], []).append(m.message)
     return out
 
 

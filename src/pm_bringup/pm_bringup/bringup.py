@@ -43,7 +43,8 @@ from pm_ilc_controller.preconditions import check_preconditions
 from pm_ilc_controller.metrics import COLUMNS, Limits, format_table, write_csv
 from pm_ros_common.realtime import PRIORITY_ENV
 
-from .checks import check_iterations, check_node_params, check_trial_name, with_absolute_files
+from .checks import check_iterations, check_node_params, check_trial_name, trial_namespace, \
+    with_absolute_files
 
 __all__ = ["main", "TrialProcesses", "NodeProcess", "node_command", "trial_environment",
            "discovery_report"]
@@ -56,6 +57,8 @@ DEFAULT_DISCOVERY_RANGE = "LOCALHOST"
 #: the controller's summaries while this process has not discovered their publisher yet
 #: (a loaded machine); once it has, 2 s (the plant is complete) or 5 s (it is not) suffice
 SUMMARY_GRACE_S = 10.0
+#: how often bring-up looks for a second publisher of the loop's topics in its namespace [s]
+GRAPH_CHECK_PERIOD_S = 0.5
 
 NODE_MODULES = {
     "pm_recorder": "pm_bag.recorder_node",
@@ -122,10 +125,34 @@ def die_with_parent(parent_pid: int, sig: int = signal.SIGTERM) -> Callable[[], 
     return arm
 
 
-def node_command(node: str, params_file: Path, overrides: dict[str, Any]) -> list[str]:
-    """Return the command line that starts ``node`` with the params file and ``-p`` overrides."""
-    cmd = [sys.executable, "-m", NODE_MODULES[node], "--ros-args", "--params-file",
-           str(params_file)]
+def namespaced_params(text: str, namespace: str) -> str:
+    """Return a ROS params file whose node sections also match under ``namespace``.
+
+    rcl matches a section ``pm_sim:`` only to ``/pm_sim``; a trial's nodes run as
+    ``/<trial>/pm_sim``, so each node section is keyed ``/<trial>/pm_sim`` (the
+    ``/**`` section matches everywhere as it is).  The trial's ``params.yaml`` (the
+    scenario, for the bag and the tools) is left as it is; this is what the nodes read.
+    """
+    import yaml
+
+    doc = yaml.safe_load(text) or {}
+    prefix = namespace.rstrip("/")
+    return yaml.safe_dump({(key if key.startswith("/") else f"{prefix}/{key}"): value
+                           for key, value in doc.items()}, sort_keys=False,
+                          default_flow_style=False)
+
+
+def node_command(node: str, params_file: Path, overrides: dict[str, Any],
+                 namespace: str | None = None) -> list[str]:
+    """Return the command line that starts ``node`` with the params file and ``-p`` overrides.
+
+    With ``namespace`` the node runs in it (``-r __ns:=``): its relative topics, services
+    and parameters' node name move with it.
+    """
+    cmd = [sys.executable, "-m", NODE_MODULES[node], "--ros-args"]
+    if namespace is not None:
+        cmd += ["-r", f"__ns:={namespace}"]
+    cmd += ["--params-file", str(params_file)]
     for name, value in overrides.items():
         if isinstance(value, bool):
             text = "true" if value else "false"
@@ -256,7 +283,7 @@ def summary_rows(msg: Any) -> Iterator[dict[str, Any]]:
         yield row
 
 
-def recorded_summaries(folder: Path) -> dict[int, dict[str, Any]]:
+def recorded_summaries(folder: Path, namespace: str = "/") -> dict[int, dict[str, Any]]:
     """Return the iteration summaries the recorder wrote to the trial's bag (iteration -> row).
 
     Bring-up's own listener can miss the latched summaries when it discovers the
@@ -268,7 +295,8 @@ def recorded_summaries(folder: Path) -> dict[int, dict[str, Any]]:
 
     rows: dict[int, dict[str, Any]] = {}
     try:
-        for item in iter_decoded(folder, "/" + api.ITERATION_SUMMARY.name.lstrip("/")):
+        topic = f"{namespace.rstrip('/')}/{api.ITERATION_SUMMARY.name.lstrip('/')}"
+        for item in iter_decoded(folder, topic):
             for row in summary_rows(item.message):
                 rows[row["iteration"]] = row
     except Exception as exc:  # noqa: BLE001 -- any unreadable bag is reported, never raised
@@ -280,7 +308,7 @@ def recorded_summaries(folder: Path) -> dict[int, dict[str, Any]]:
 class _SummaryListener:
     """A small rclpy node in the bring-up that follows ``iteration_summary``."""
 
-    def __init__(self) -> None:
+    def __init__(self, namespace: str = "/") -> None:
         import rclpy
         from diagnostic_msgs.msg import DiagnosticArray
 
@@ -295,10 +323,12 @@ class _SummaryListener:
         rclpy.init(args=["--ros-args", "--disable-rosout-logs"],
                    signal_handler_options=SignalHandlerOptions.NO)
         self._rclpy = rclpy
-        self.node = rclpy.create_node("pm_bringup")
+        self.node = rclpy.create_node("pm_bringup", namespace=namespace)
         self.rows: dict[int, dict[str, Any]] = {}
         self.sim_status: dict[str, str] = {}
         self._summary_topic = api.ITERATION_SUMMARY.name
+        self._exclusive_topics = [self.node.resolve_topic_name(spec.name) for spec in (
+            api.STATE, api.PRESSURE_COMMAND, api.ITERATION_SUMMARY)]
         self._summaries = self.node.create_subscription(
             DiagnosticArray, api.ITERATION_SUMMARY.name, self._on_summary,
             qos_profile(api.ITERATION_SUMMARY))
@@ -321,6 +351,22 @@ class _SummaryListener:
         """
         return self._summaries.get_publisher_count() > 0
 
+    def other_publishers(self) -> str:
+        """Say who publishes a loop topic of this trial besides its one node ('' if no one).
+
+        A trial's plant is the only publisher of joint_states and its controller the only
+        one of pressure_command and iteration_summary: a second one in the namespace is a
+        second trial of the same name (or a stray node), whose samples would mix with
+        these.  Read from the graph (discovery), nothing per sample.
+        """
+        for topic in self._exclusive_topics:
+            infos = self.node.get_publishers_info_by_topic(topic)
+            if len(infos) > 1:
+                names = ", ".join(sorted(f"{i.node_namespace.rstrip('/')}/{i.node_name}"
+                                         for i in infos))
+                return f"{len(infos)} publishers on {topic}: {names}"
+        return ""
+
     def discovery_state(self) -> str:
         """Say what this listener knows of the summaries' publisher (for a loss report)."""
         return (f"iteration_summary publishers in the graph: "
@@ -335,28 +381,55 @@ class _SummaryListener:
         self._rclpy.try_shutdown()
 
 
+def _nested(values: Mapping[str, Any]) -> dict[str, Any]:
+    """``{"a.b": 1}`` as a params file nests it: ``{"a": {"b": 1}}``."""
+    out: dict[str, Any] = {}
+    for name, value in values.items():
+        node = out
+        *parents, leaf = name.split(".")
+        for part in parents:
+            node = node.setdefault(part, {})
+        node[leaf] = value
+    return out
+
+
 def _plant_nodes(plant: str, folder: Path, params: Path, overrides: dict[str, Any],
-                 clock_mode: str, rig: dict[str, Any]) -> list[NodeProcess]:
-    """Return the plant's processes: ``pm_sim``, or ``pm_rig_driver`` (+ the board emulator)."""
+                 clock_mode: str, rig: dict[str, Any], namespace: str,
+                 scenario_file: Path) -> list[NodeProcess]:
+    """Return the plant's processes: ``pm_sim``, or ``pm_rig_driver`` (+ the board emulator).
+
+    ``params``: the nodes' (namespaced) params file; ``scenario_file``: the trial's scenario.
+    """
+    import yaml
+
     logs = folder / "logs"
     if plant == "sim":
         return [NodeProcess("pm_sim", node_command("pm_sim", params, {
-            "clock_mode": clock_mode, **overrides}), logs / "pm_sim.log")]
+            "clock_mode": clock_mode, **overrides}, namespace), logs / "pm_sim.log")]
     nodes = []
     port = rig.get("port")
     if rig.get("emulate"):
         port = str(folder / "board.pty")   # the emulator's pty, as a symlink
         nodes.append(NodeProcess("pm_board_emulator", [
-            sys.executable, "-m", "pm_rig_driver.board_emulator", "--scenario", str(params),
+            sys.executable, "-m", "pm_rig_driver.board_emulator", "--scenario",
+            str(scenario_file),
             "--link", port], logs / "pm_board_emulator.log"))
     if port:
         overrides = {**overrides, "serial.port": port}
-    # Node-qualified, so that they win over the pm_rig_driver section of --rig-params.
-    command = node_command("pm_rig_driver", params,
-                           {f"pm_rig_driver:{name}": value for name, value in overrides.items()})
+    # In a params file of their own, last and keyed by the node: they win over the
+    # pm_rig_driver section of --rig-params (a node-qualified -p cannot name a namespace).
+    command = node_command("pm_rig_driver", params, {}, namespace)
+    files = []
     if rig.get("params"):     # the driver's own params file, after the scenario's
-        at = command.index("--params-file") + 2
-        command[at:at] = ["--params-file", str(rig["params"])]
+        rig_params = folder / "rig_params.yaml"
+        rig_params.write_text(namespaced_params(Path(rig["params"]).read_text(), namespace))
+        files.append(rig_params)
+    forced = folder / "rig_overrides.yaml"
+    forced.write_text(yaml.safe_dump({f"{namespace.rstrip('/')}/pm_rig_driver": {
+        "ros__parameters": _nested(overrides)}}, sort_keys=False))
+    files.append(forced)
+    for file in files:
+        command += ["--params-file", str(file)]
     nodes.append(NodeProcess("pm_rig_driver", command, logs / "pm_rig_driver.log"))
     return nodes
 
@@ -414,31 +487,40 @@ def run_trial(scenario: Scenario, scenario_path: Path, iterations: int, clock_mo
         raise ScenarioError(f"trial folder '{folder}' exists and is not empty; choose another "
                             "--trial name")
     folder.mkdir(parents=True, exist_ok=True)
-    params = folder / "params.yaml"
-    params.write_text(f"# pm_bringup: scenario '{scenario.name}' from {scenario_path}\n"
-                      + scenario.to_yaml())
+    scenario_file = folder / "params.yaml"
+    scenario_file.write_text(f"# pm_bringup: scenario '{scenario.name}' from {scenario_path}\n"
+                             + scenario.to_yaml())
+    # Every node of the trial runs in its namespace: two trials on one domain never meet.
+    namespace = trial_namespace(trial)
+    params = folder / "logs" / "ros_params.yaml"
+    params.parent.mkdir(parents=True, exist_ok=True)
+    params.write_text(f"# pm_bringup: params.yaml for the nodes in {namespace}\n"
+                      + namespaced_params(scenario.to_yaml(), namespace))
     buffers = folder / "buffers"
     subscribers = 2 + (1 if record else 0)  # controller, reference (+ recorder) on joint_states
     nodes: list[NodeProcess] = []
     if record:
         nodes.append(NodeProcess("pm_recorder", node_command("pm_recorder", params, {
-            "bag.folder": str(folder), "bag.trial": trial, "scenario_file": str(params),
-            **extra.get("pm_recorder", {})}),
+            "bag.folder": str(folder), "bag.trial": trial, "scenario_file": str(scenario_file),
+            **extra.get("pm_recorder", {})}, namespace),
             folder / "logs" / "pm_recorder.log"))
     nodes.append(NodeProcess("pm_ilc_controller", node_command("pm_ilc_controller", params, {
         "trial.iterations": iterations, "buffers.directory": str(buffers),
         "start.min_command_subscribers": 1 + int(record),
-        "start.min_state_subscribers": int(record), **extra.get("pm_ilc_controller", {})}),
+        "start.min_state_subscribers": int(record), **extra.get("pm_ilc_controller", {})},
+        namespace),
         folder / "logs" / "pm_ilc_controller.log"))
     nodes.append(NodeProcess("pm_reference", node_command("pm_reference", params, {
-        "start.min_reference_subscribers": int(record), **extra.get("pm_reference", {})}),
+        "start.min_reference_subscribers": int(record), **extra.get("pm_reference", {})},
+        namespace),
         folder / "logs" / "pm_reference.log"))
     nodes += _plant_nodes(plant, folder, params, {
         "start.min_subscribers": subscribers,
         "start.min_pressure_subscribers": int(record),
         "start.min_command_publishers": 1,
         "trial.iterations": iterations,
-        **extra.get("pm_sim" if plant == "sim" else "pm_rig_driver", {})}, clock_mode, rig or {})
+        **extra.get("pm_sim" if plant == "sim" else "pm_rig_driver", {})}, clock_mode, rig or {},
+        namespace, scenario_file)
     processes = TrialProcesses(nodes)
     env = trial_environment(os.environ)
     print(discovery_report(os.environ, env), file=log)
@@ -446,11 +528,12 @@ def run_trial(scenario: Scenario, scenario_path: Path, iterations: int, clock_mo
     # it from the environment at init); the caller's environment is restored after the trial.
     caller_range = os.environ.get(DISCOVERY_RANGE)
     os.environ[DISCOVERY_RANGE] = env[DISCOVERY_RANGE]
-    listener = _SummaryListener()
+    listener = _SummaryListener(namespace)
     started = time.monotonic()
     interrupted = False
     failed: NodeProcess | None = None
     shown = 0
+    next_graph_check = 0.0
     finished_at: float | None = None
     arrivals: dict[int, float] = {}
     memory: dict[int, dict[str, int]] = {}
@@ -459,62 +542,72 @@ def run_trial(scenario: Scenario, scenario_path: Path, iterations: int, clock_mo
     # SIGINT ignored, and rclpy's own handlers are off in this process (_SummaryListener).
     previous_sigint = signal.signal(signal.SIGINT, signal.default_int_handler)
     try:
-        processes.start(env, rt_priority)
-        print(f"[pm_bringup] trial '{trial}': {iterations} iterations of {scenario.name}, "
-              f"{clock_mode} clock, {'recording' if record else 'not recording'}"
-              + (", plant: rig driver ("
-                 + ("emulated board" if (rig or {}).get("emulate") else "board") + ")"
-                 if plant == "rig" else ""), file=log)
-        while True:
-            listener.spin_once(0.05)
-            rows = listener.rows
-            new = sorted(i for i in rows if i > shown)
-            for i in new:
-                r = rows[i]
-                arrivals[i] = time.monotonic()
-                memory[i] = processes.memory_kib()
-                print(f"[pm_bringup] iteration {i:3d}  rms e1 {r['rms_e1']:.3e} m  "
-                      f"max|gamma2| {r['max_gamma2']:.3e} m/s  "
-                      f"({time.monotonic() - started:.1f} s)", file=log, flush=True)
-                shown = i
-            complete = listener.sim_status.get("trial_complete") == "true"
-            if len(rows) >= iterations or complete:
-                # Wait for the plant's final status (its late/missing counts), or for the
-                # summaries still missing when the plant finished first: a fault can cost
-                # iterations (the plant ends on time, not on the learned count), and on a
-                # loaded machine this process can discover the controller only after the
-                # trial -- the summaries are latched (transient_local), so they still come.
-                if finished_at is None:
-                    finished_at = time.monotonic()
-                grace = ((2.0 if complete else 5.0) if listener.summary_publisher_matched()
-                         else SUMMARY_GRACE_S)
-                if ((complete and len(rows) >= iterations)
-                        or time.monotonic() - finished_at > grace):
+        try:
+            processes.start(env, rt_priority)
+            print(f"[pm_bringup] trial '{trial}' (namespace {namespace}): {iterations} "
+                  f"iterations of {scenario.name}, "
+                  f"{clock_mode} clock, {'recording' if record else 'not recording'}"
+                  + (", plant: rig driver ("
+                     + ("emulated board" if (rig or {}).get("emulate") else "board") + ")"
+                     if plant == "rig" else ""), file=log)
+            while True:
+                listener.spin_once(0.05)
+                rows = listener.rows
+                new = sorted(i for i in rows if i > shown)
+                for i in new:
+                    r = rows[i]
+                    arrivals[i] = time.monotonic()
+                    memory[i] = processes.memory_kib()
+                    print(f"[pm_bringup] iteration {i:3d}  rms e1 {r['rms_e1']:.3e} m  "
+                          f"max|gamma2| {r['max_gamma2']:.3e} m/s  "
+                          f"({time.monotonic() - started:.1f} s)", file=log, flush=True)
+                    shown = i
+                complete = listener.sim_status.get("trial_complete") == "true"
+                if len(rows) >= iterations or complete:
+                    # Wait for the plant's final status (its late/missing counts), or for the
+                    # summaries still missing when the plant finished first: a fault can cost
+                    # iterations (the plant ends on time, not on the learned count), and on a
+                    # loaded machine this process can discover the controller only after the
+                    # trial -- the summaries are latched (transient_local), so they still come.
+                    if finished_at is None:
+                        finished_at = time.monotonic()
+                    grace = ((2.0 if complete else 5.0) if listener.summary_publisher_matched()
+                             else SUMMARY_GRACE_S)
+                    if ((complete and len(rows) >= iterations)
+                            or time.monotonic() - finished_at > grace):
+                        break
+                failed = processes.exited()
+                if failed is not None:
                     break
-            failed = processes.exited()
-            if failed is not None:
-                break
-            if time.monotonic() - started > timeout:
-                raise TimeoutError(f"trial did not finish {iterations} iterations in {timeout:g} s")
-    except KeyboardInterrupt:
-        interrupted = True
-    finally:
-        # From here on a signal is noted, not raised: the nodes are stopped and the
-        # summary written whatever the user presses (restored at the end).
-        deferred = _DeferredInterrupts()
-        signal.signal(signal.SIGINT, deferred)
-        signal.signal(signal.SIGTERM, deferred)
-        codes = processes.stop()
-        discovery = listener.discovery_state()
-        listener.close()
-        if caller_range is None:
-            os.environ.pop(DISCOVERY_RANGE, None)
-        else:
-            os.environ[DISCOVERY_RANGE] = caller_range
-    try:
+                if time.monotonic() - started > timeout:
+                    raise TimeoutError(f"trial did not finish {iterations} iterations in "
+                                       f"{timeout:g} s")
+                if time.monotonic() >= next_graph_check:
+                    next_graph_check = time.monotonic() + GRAPH_CHECK_PERIOD_S
+                    intruders = listener.other_publishers()
+                    if intruders:
+                        raise RuntimeError(
+                            f"a second trial in this trial's namespace {namespace} ({intruders}"
+                            f"): another pm_bringup --trial {trial}? Stopped: neither trial's "
+                            "record can be trusted")
+        except KeyboardInterrupt:
+            interrupted = True
+        finally:
+            # From here on a signal is noted, not raised: the nodes are stopped and the
+            # summary written whatever the user presses (restored at the end).
+            deferred = _DeferredInterrupts()
+            signal.signal(signal.SIGINT, deferred)
+            signal.signal(signal.SIGTERM, deferred)
+            codes = processes.stop()
+            discovery = listener.discovery_state()
+            listener.close()
+            if caller_range is None:
+                os.environ.pop(DISCOVERY_RANGE, None)
+            else:
+                os.environ[DISCOVERY_RANGE] = caller_range
         live = dict(listener.rows)
         if len(live) < iterations:
-            recorded = recorded_summaries(folder) if record else {}
+            recorded = recorded_summaries(folder, namespace) if record else {}
             added = sorted(set(recorded) - set(live))
             live.update({i: recorded[i] for i in added})
             print(f"[pm_bringup] {len(live) - len(added)} of {iterations} iteration summaries "

@@ -30,6 +30,9 @@ def _build_parser() -> argparse.ArgumentParser:
                         help="seconds to wait for the controller (5)")
     parser.add_argument("--node", default=CONTROLLER_NODE,
                         help=f"the controller's node name ({CONTROLLER_NODE})")
+    parser.add_argument("--trial", default=None,
+                        help="the pm_bringup trial (its --trial name): its nodes run in the "
+                             "namespace /<trial>; without it, the root namespace")
     sub = parser.add_subparsers(dest="command", required=True)
     sub.add_parser("status", help="print controller_status")
     sub.add_parser("reset", help="call reset_fault")
@@ -44,6 +47,14 @@ def main(argv: Sequence[str] | None = None) -> int:
         print(f"pm_ilc_ctl: error: --timeout {args.timeout} must be > 0", file=sys.stderr)
         return 2
     values: dict[str, Any] = {}
+    namespace = "/"
+    if args.trial is not None:
+        from .checks import trial_namespace
+        try:
+            namespace = trial_namespace(args.trial)
+        except ScenarioError as exc:
+            print(f"pm_ilc_ctl: error: {exc}", file=sys.stderr)
+            return 2
     if args.command == "set":
         try:
             values = {k.replace("__", "."): v
@@ -61,7 +72,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     from pm_ros_common.qos import qos_profile, srv_type
 
     rclpy.init(args=["--ros-args", "--disable-rosout-logs"])
-    node = rclpy.create_node("pm_ilc_ctl")
+    node = rclpy.create_node("pm_ilc_ctl", namespace=namespace)
     deadline = time.monotonic() + args.timeout
 
     def wait(future: Any, what: str) -> Any:
@@ -98,9 +109,10 @@ def main(argv: Sequence[str] | None = None) -> int:
                           api.RESET_FAULT.name)
             print(result.message)
             return 0 if result.success else 1
-        client = node.create_client(SetParameters, f"/{args.node}/set_parameters")
+        service = f"{namespace.rstrip('/')}/{args.node}/set_parameters"
+        client = node.create_client(SetParameters, service)
         if not client.wait_for_service(timeout_sec=args.timeout):
-            raise TimeoutError(f"no /{args.node}/set_parameters service: is the controller up?")
+            raise TimeoutError(f"no {service} service: is the controller up?")
         request = SetParameters.Request()
         request.parameters = [Parameter(k, value=v).to_parameter_msg() for k, v in values.items()]
         results = wait(client.call_async(request), "set_parameters").results

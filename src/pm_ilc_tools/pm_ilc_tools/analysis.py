@@ -313,6 +313,39 @@ class _Decoded:
     law: dict[int, tuple[tuple[str, ...], np.ndarray]] = field(default_factory=dict)
     summaries: dict[int, dict[str, float]] = field(default_factory=dict)
     problems: list[str] = field(default_factory=list)
+    #: topic -> stamps (iterations, for the summaries) that came twice with different
+    #: contents: two publishers' worth of samples, a second trial's (a resend is identical)
+    conflicts: dict[str, int] = field(default_factory=dict)
+    #: joint_states stamps recorded more than once with the same contents
+    repeated_states: int = 0
+
+
+def _same(a: Any, b: Any) -> bool:
+    """Return True when two decoded samples are the same (NaN equal to NaN)."""
+    if isinstance(a, np.ndarray) or isinstance(b, np.ndarray):
+        return bool(np.array_equal(a, b, equal_nan=True))
+    if isinstance(a, (tuple, list)) and isinstance(b, (tuple, list)):
+        return len(a) == len(b) and all(_same(x, y) for x, y in zip(a, b))
+    if isinstance(a, dict) and isinstance(b, dict):
+        return a.keys() == b.keys() and all(_same(a[k], b[k]) for k in a)
+    return bool(a == b or (a != a and b != b))
+
+
+def _put(decoded: _Decoded, table: dict[int, Any], key: int, value: Any, topic: str) -> bool:
+    """Store one sample; a second, different one at the same key counts as a conflict.
+
+    Return True when the key was there already.
+    """
+    old = table.get(key)
+    if old is not None and not _same(old, value):
+        decoded.conflicts[topic] = decoded.conflicts.get(topic, 0) + 1
+    table[key] = value
+    return old is not None
+
+
+#: identical repeats of joint_states stamps a trial can hold: a lockstep plant resends the
+#: awaited sample once to each new controller (a restart); two plants repeat them all
+REPEATED_STATES_FRACTION = 0.01
 
 
 def _summary_rows(message: Any) -> Iterable[dict[str, float]]:
@@ -337,6 +370,7 @@ def _decode(bag: Path, topics: Mapping[str, str]) -> _Decoded:
         contract = wanted[item.topic]
         msg = item.message
         if contract == CONTROLLER_STATE_TOPIC:
+            # not checked for conflicts: a restarted controller answers a resent sample anew
             decoded.law[_stamp(msg)] = (tuple(msg.name), np.asarray(msg.position, dtype=float))
         elif contract == STATE_TOPIC:
             names = tuple(msg.name)
@@ -347,17 +381,20 @@ def _decode(bag: Path, topics: Mapping[str, str]) -> _Decoded:
             if j < 0 or len(msg.position) <= j or len(msg.velocity) <= j:
                 bad_joint += 1
                 continue
-            decoded.states[_stamp(msg)] = (float(msg.position[j]), float(msg.velocity[j]))
+            decoded.repeated_states += _put(decoded, decoded.states, _stamp(msg), (
+                float(msg.position[j]), float(msg.velocity[j])), item.topic)
         elif contract == REFERENCE_TOPIC:
             if len(msg.points) != 1:
                 continue
             point = msg.points[0]
-            decoded.references[_stamp(msg)] = (float(point.positions[0]),
-                                               float(point.velocities[0]),
-                                               float(point.accelerations[0]))
+            _put(decoded, decoded.references, _stamp(msg), (
+                float(point.positions[0]), float(point.velocities[0]),
+                float(point.accelerations[0])), item.topic)
         elif contract == SUMMARY_TOPIC:
             for row in _summary_rows(msg):
-                decoded.summaries[int(row[ITERATION_LABEL])] = row
+                _put(decoded, decoded.summaries, int(row[ITERATION_LABEL]), row, item.topic)
+    if decoded.repeated_states > REPEATED_STATES_FRACTION * max(1, len(decoded.states)):
+        decoded.conflicts[f"{STATE_TOPIC} (the same sample twice)"] = decoded.repeated_states
     if bad_joint:
         decoded.problems.append(f"{bad_joint} {STATE_TOPIC} messages have no joint "
                                 f"{api.JOINT_NAME!r} with position and velocity: ignored")
@@ -573,6 +610,14 @@ def load_trial(bag: Path | str) -> RecordedTrial:
     scenario, scenario_path, notes = _check_trial_bag(bag, info, topics)
     samples = _period_samples(bag, scenario)
     decoded = _decode(bag, topics)
+    if decoded.conflicts:
+        raise BagAnalysisError(
+            f"{bag}: holds a second trial's messages: "
+            + ", ".join(f"{count} {'iterations' if topic.endswith(SUMMARY_TOPIC) else 'stamps'}"
+                        f" of {topic} came twice with different contents"
+                        for topic, count in sorted(decoded.conflicts.items()))
+            + " (two publishers: another trial on the same domain and namespace?); "
+            "nothing of it can be trusted")
     notes += decoded.problems
     law = _law_columns(decoded.law)
     lacking = [label for label in _ESSENTIAL_LABELS if label in law.missing_labels]
