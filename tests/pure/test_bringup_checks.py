@@ -289,6 +289,9 @@ def test_run_trial_gives_every_node_the_trial_namespace(monkeypatch: pytest.Monk
         def discovery_state(self) -> str:
             return ""
 
+        def nodes_in_namespace(self, listen_s: float) -> list[str]:
+            return []
+
         def close(self) -> None:
             pass
 

@@ -59,6 +59,9 @@ class _QuietListener:
     def other_publishers(self) -> str:
         return ""
 
+    def nodes_in_namespace(self, listen_s: float) -> list[str]:
+        return []
+
     def close(self) -> None:
         pass
 

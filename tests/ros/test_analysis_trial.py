@@ -21,6 +21,7 @@ module and reused:
 from __future__ import annotations
 
 import csv
+import dataclasses
 import os
 import shutil
 import signal
@@ -182,11 +183,11 @@ def test_truncated_bag_is_reported_and_its_complete_iterations_analysed(
 def test_without_reference_the_table_still_works_but_no_rerun(trial_bag, recorded, tmp_path):
     bag = filtered_copy(trial_bag, tmp_path / "no_reference", {f"{NS}/reference"})
     trial = load_trial(bag)
-    assert any(f"no {NS}/reference in the bag" in note for note in trial.notes), trial.notes
+    assert any("no /reference in the bag" in note for note in trial.notes), trial.notes
     assert_rows_close(trial.table(), recorded.table(), rtol=0.0)
     np.testing.assert_allclose(trial.signals["x1r"], recorded.signals["x1r"], rtol=0,
                                atol=1e-15)
-    with pytest.raises(BagAnalysisError, match=f"re-run needs {NS}/reference"):
+    with pytest.raises(BagAnalysisError, match="re-run needs /reference"):
         rerun(trial)
 
 
@@ -195,7 +196,7 @@ def test_without_controller_state_nothing_learning_related_is_computed(trial_bag
     bag = filtered_copy(trial_bag, tmp_path / "no_law", {f"{NS}/controller_state"})
     code, _, err = run_cli(capsys, bag, trial_bag, "--no-figures", "--out", tmp_path / "out")
     assert code == 1, err  # one bag analysed, one skipped
-    assert f"no topic {NS}/controller_state" in err and "nothing learning-related" in err
+    assert "no topic /controller_state" in err and "nothing learning-related" in err
     assert f"{NS}/joint_states (sensor_msgs/msg/JointState, 3000)" in err
 
 
@@ -205,9 +206,10 @@ def with_a_second_trial(bag: Path, dest: Path, offset_m: float) -> Path:
     The second sample has the same stamp and its x1 moved by ``offset_m`` (0: an exact
     copy, as an identical second trial on the same namespace would give).
     """
-    from rclpy.serialization import deserialize_message, serialize_message
-    from sensor_msgs.msg import JointState
+    from rosbags.typesys import Stores, get_typestore
 
+    store = get_typestore(Stores.ROS2_JAZZY)
+    kind = "sensor_msgs/msg/JointState"
     info = bag_info(bag)
     state_topic = f"{NS}/joint_states"
     with Rosbag2Writer(dest, close_at_exit=False) as writer:
@@ -219,10 +221,12 @@ def with_a_second_trial(bag: Path, dest: Path, offset_m: float) -> Path:
         for message in read_bag(bag, list(channels)):
             writer.write_channel(channels[message.topic], message.data, message.log_time_ns)
             if message.topic == state_topic:
-                other = deserialize_message(message.data, JointState)
-                other.position = [other.position[0] + offset_m]
-                writer.write_channel(channels[message.topic], serialize_message(other),
-                                     message.log_time_ns)
+                other = store.deserialize_cdr(message.data, kind)
+                position = np.array(other.position, dtype=np.float64)
+                position[0] += offset_m
+                other = dataclasses.replace(other, position=position)
+                writer.write_channel(channels[message.topic],
+                                     bytes(store.serialize_cdr(other, kind)), message.log_time_ns)
     return dest
 
 

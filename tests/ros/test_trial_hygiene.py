@@ -12,6 +12,7 @@ docs/faults.md, "A trial's processes and files".
 
 from __future__ import annotations
 
+import signal
 import subprocess
 import sys
 import time
@@ -118,18 +119,48 @@ def test_two_trials_side_by_side_each_reproduce_the_offline_run(tmp_path: Path):
         check_against_offline(decode(bag), offline, dt_ns, scenario.nominal_pressure / 1000.0, 0)
 
 
-def test_two_trials_of_the_same_name_on_one_domain_are_refused_naming_the_other(tmp_path: Path):
-    first = _bringup(tmp_path / "a", "same", 50)
-    log = tmp_path / "a" / "same" / "logs" / "pm_ilc_controller.log"
+def _wait_for_iteration(proc: subprocess.Popen[str], folder: Path) -> None:
+    log = folder / "logs" / "pm_ilc_controller.log"
     deadline = time.monotonic() + 120.0
     while not (log.exists() and ": iteration " in log.read_text()):
-        assert first.poll() is None, first.communicate()
-        assert time.monotonic() < deadline, "the first trial did not reach iteration 1"
+        assert proc.poll() is None, proc.communicate()
+        assert time.monotonic() < deadline, "the trial did not reach iteration 1"
         time.sleep(0.05)
-    second = _bringup(tmp_path / "b", "same", 50)
-    results = _finish([first, second], 120.0)
-    for code, out, err in results:
+
+
+def test_a_second_trial_of_the_same_name_on_one_domain_is_refused_naming_the_first(
+        tmp_path: Path):
+    first = _bringup(tmp_path / "a", "same", 50)
+    try:
+        _wait_for_iteration(first, tmp_path / "a" / "same")
+        ((code, out, err),) = _finish([_bringup(tmp_path / "b", "same", 50)], 120.0)
         assert code == 1, out[-2000:] + err[-3000:]
-        assert "a second trial in this trial's namespace /same" in err, err[-3000:]
-        assert "publishers on /same/" in err and "/same/pm_" in err, err[-3000:]
+        assert "the namespace /same of trial 'same' is in use by" in err, err[-3000:]
+        assert "/same/pm_sim" in err and "/same/pm_ilc_controller" in err, err[-3000:]
         assert "Traceback" not in err
+        assert not (tmp_path / "b" / "same" / "logs" / "pm_sim.log").exists(), "nodes started"
+        assert first.poll() is None, "the first trial was disturbed"
+    finally:
+        first.send_signal(signal.SIGINT)
+        _finish([first], 60.0)
+
+
+def test_a_stray_plant_in_a_running_trial_s_namespace_stops_it_naming_the_publishers(
+        tmp_path: Path):
+    trial = _bringup(tmp_path, "hijacked", 50)
+    stray = None
+    try:
+        _wait_for_iteration(trial, tmp_path / "hijacked")
+        stray = Process("pm_sim_node.sim_node", ["--ros-args", "-r", "__ns:=/hijacked",
+                                                 "--params-file", str(PARAMS)], tmp_path)
+        ((code, out, err),) = _finish([trial], 120.0)
+    finally:
+        if stray is not None:
+            stray.stop()
+        if trial.poll() is None:
+            trial.kill()
+            trial.communicate()
+    assert code == 1, out[-2000:] + err[-3000:]
+    assert "a second trial in this trial's namespace /hijacked (2 publishers on " in err, err
+    assert "/hijacked/pm_sim, /hijacked/pm_sim" in err
+    assert "Traceback" not in err

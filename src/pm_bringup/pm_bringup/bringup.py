@@ -59,6 +59,8 @@ DEFAULT_DISCOVERY_RANGE = "LOCALHOST"
 SUMMARY_GRACE_S = 10.0
 #: how often bring-up looks for a second publisher of the loop's topics in its namespace [s]
 GRAPH_CHECK_PERIOD_S = 0.5
+#: before starting its nodes, how long bring-up listens for nodes already in its namespace [s]
+NAMESPACE_CHECK_S = 1.0
 
 NODE_MODULES = {
     "pm_recorder": "pm_bag.recorder_node",
@@ -367,6 +369,19 @@ class _SummaryListener:
                 return f"{len(infos)} publishers on {topic}: {names}"
         return ""
 
+    def nodes_in_namespace(self, listen_s: float) -> list[str]:
+        """Return the other nodes of this namespace seen within ``listen_s`` of discovery."""
+        deadline = time.monotonic() + listen_s
+        while time.monotonic() < deadline:
+            self._rclpy.spin_once(self.node, timeout_sec=0.05)
+        mine = self.node.get_namespace()
+        found = sorted(f"{ns.rstrip('/')}/{name}"
+                       for name, ns in self.node.get_node_names_and_namespaces() if ns == mine)
+        me = self.node.get_fully_qualified_name()
+        if me in found:          # the graph lists this listener too: once
+            found.remove(me)
+        return found
+
     def discovery_state(self) -> str:
         """Say what this listener knows of the summaries' publisher (for a loss report)."""
         return (f"iteration_summary publishers in the graph: "
@@ -543,6 +558,11 @@ def run_trial(scenario: Scenario, scenario_path: Path, iterations: int, clock_mo
     previous_sigint = signal.signal(signal.SIGINT, signal.default_int_handler)
     try:
         try:
+            in_use = listener.nodes_in_namespace(NAMESPACE_CHECK_S)
+            if in_use:
+                raise RuntimeError(f"the namespace {namespace} of trial '{trial}' is in use by "
+                                   f"{', '.join(in_use)}: another pm_bringup --trial {trial} is "
+                                   "running on this domain; choose another --trial name")
             processes.start(env, rt_priority)
             print(f"[pm_bringup] trial '{trial}' (namespace {namespace}): {iterations} "
                   f"iterations of {scenario.name}, "

@@ -318,6 +318,8 @@ class _Decoded:
     conflicts: dict[str, int] = field(default_factory=dict)
     #: joint_states stamps recorded more than once with the same contents
     repeated_states: int = 0
+    #: the bag's joint_states topic when those are too many for one trial ('' if not)
+    repeated_topic: str = ""
 
 
 def _same(a: Any, b: Any) -> bool:
@@ -394,7 +396,7 @@ def _decode(bag: Path, topics: Mapping[str, str]) -> _Decoded:
             for row in _summary_rows(msg):
                 _put(decoded, decoded.summaries, int(row[ITERATION_LABEL]), row, item.topic)
     if decoded.repeated_states > REPEATED_STATES_FRACTION * max(1, len(decoded.states)):
-        decoded.conflicts[f"{STATE_TOPIC} (the same sample twice)"] = decoded.repeated_states
+        decoded.repeated_topic = topics.get(STATE_TOPIC, STATE_TOPIC)
     if bad_joint:
         decoded.problems.append(f"{bad_joint} {STATE_TOPIC} messages have no joint "
                                 f"{api.JOINT_NAME!r} with position and velocity: ignored")
@@ -610,14 +612,16 @@ def load_trial(bag: Path | str) -> RecordedTrial:
     scenario, scenario_path, notes = _check_trial_bag(bag, info, topics)
     samples = _period_samples(bag, scenario)
     decoded = _decode(bag, topics)
-    if decoded.conflicts:
+    if decoded.conflicts or decoded.repeated_topic:
+        found = [f"{count} {'iterations' if topic.endswith(SUMMARY_TOPIC) else 'stamps'} of "
+                 f"{topic} came twice with different contents"
+                 for topic, count in sorted(decoded.conflicts.items())]
+        if decoded.repeated_topic:
+            found.append(f"{decoded.repeated_states} stamps of {decoded.repeated_topic} came "
+                         "twice with the same contents")
         raise BagAnalysisError(
-            f"{bag}: holds a second trial's messages: "
-            + ", ".join(f"{count} {'iterations' if topic.endswith(SUMMARY_TOPIC) else 'stamps'}"
-                        f" of {topic} came twice with different contents"
-                        for topic, count in sorted(decoded.conflicts.items()))
-            + " (two publishers: another trial on the same domain and namespace?); "
-            "nothing of it can be trusted")
+            f"{bag}: holds a second trial's messages: {'; '.join(found)} (two publishers: "
+            "another trial on the same domain and namespace?); nothing of it can be trusted")
     notes += decoded.problems
     law = _law_columns(decoded.law)
     lacking = [label for label in _ESSENTIAL_LABELS if label in law.missing_labels]
