@@ -282,6 +282,7 @@ def test_run_trial_gives_every_node_the_trial_namespace(monkeypatch: pytest.Monk
     class Listener:
         rows: dict[int, Any] = {}
         sim_status: dict[str, str] = {}
+        controller_events: list[tuple[str, str, str]] = []
 
         def __init__(self, namespace: str) -> None:
             assert namespace == "/two_2"
@@ -308,3 +309,124 @@ def test_run_trial_gives_every_node_the_trial_namespace(monkeypatch: pytest.Monk
         params = Path(command[command.index("--params-file") + 1])
         assert "/two_2/pm_" in params.read_text()
     assert (tmp_path / "two-2" / "params.yaml").read_text().count("/two_2") == 0
+
+
+# --- what the trial lost -------------------------------------------------------------
+
+def test_the_bag_s_counts_are_checked_against_the_plant_s_final_count():
+    final = {"trial_complete": "true", "samples_published": "5000"}
+    full = {"/t/joint_states": 5000, "/t/pressure": 5000, "/t/reference": 5000}
+    assert bringup.bag_losses(full, final, "/t") == []
+    short = dict(full, **{"/t/joint_states": 4751})
+    (line,) = bringup.bag_losses(short, final, "/t")
+    assert line == ("the bag lost 249 of the 5000 /t/joint_states messages the plant published "
+                    "(it holds 4751)")
+    (line,) = bringup.bag_losses(dict(full, **{"/t/pressure": 10000}), final, "/t")
+    assert "5000 more than the 5000 the plant published: a second publisher?" in line
+    assert len(bringup.bag_losses({}, final, "/t")) == 2
+    # no final status (an interrupted trial): nothing to compare with
+    assert bringup.bag_losses(short, {"samples_published": "5000"}, "/t") == []
+    assert bringup.bag_losses(short, {"trial_complete": "true"}, "/t") == []
+
+
+def _row(i: int) -> dict[str, Any]:
+    from pm_ilc_controller.metrics import COLUMNS
+
+    return {"iteration": i, **{name: 1e-4 for name, *_ in COLUMNS[1:]}, "barrier_samples": 0}
+
+
+def test_a_controller_fault_is_printed_with_its_reason_and_a_failed_buffer_save_is_a_loss(
+        monkeypatch: pytest.MonkeyPatch, tmp_path: Path):
+    class Listener:
+        rows = {1: _row(1)}
+        sim_status = {"trial_complete": "true", "samples_published": "1000"}
+        controller_events = [
+            ("fault", "buffer_save", "saving the learning buffers of iteration 1 failed: "
+                                     "buffers/latest.npz: No space left on device"),
+            ("running", "", "reset")]
+
+        def __init__(self, namespace: str) -> None:
+            pass
+
+        def nodes_in_namespace(self, listen_s: float) -> list[str]:
+            return []
+
+        def spin_once(self, timeout: float) -> None:
+            pass
+
+        def summary_publisher_matched(self) -> bool:
+            return True
+
+        def other_publishers(self) -> str:
+            return ""
+
+        def discovery_state(self) -> str:
+            return ""
+
+        def close(self) -> None:
+            pass
+
+    monkeypatch.setattr(bringup.TrialProcesses, "start", lambda self, *a, **k: None)
+    monkeypatch.setattr(bringup.TrialProcesses, "stop", lambda self, *a, **k: {})
+    monkeypatch.setattr(bringup, "_SummaryListener", Listener)
+    path = paper_scenario_path("paper_case1")
+    log = io.StringIO()
+    losses: list[str] = []
+    bringup.run_trial(load_scenario(path), Path(path), 1, "lockstep", tmp_path, "f",
+                      record=False, timeout=30.0, log=log, losses=losses)
+    lines = log.getvalue().splitlines()
+    assert ("[pm_bringup] controller: fault (buffer_save): saving the learning buffers of "
+            "iteration 1 failed: buffers/latest.npz: No space left on device") in lines
+    assert "[pm_bringup] controller: running: reset" in lines
+    assert losses == ["the controller could not save its learning buffers: saving the learning "
+                      "buffers of iteration 1 failed: buffers/latest.npz: No space left on "
+                      "device"]
+
+
+def test_a_summary_csv_that_cannot_be_written_is_a_loss_naming_it(
+        monkeypatch: pytest.MonkeyPatch, tmp_path: Path):
+    import errno
+
+    def full(rows: Any, path: Path) -> None:
+        path.write_text("iter")            # a half-written file ...
+        raise OSError(errno.ENOSPC, "No space left on device", str(path))
+
+    monkeypatch.setattr(bringup, "write_csv", full)
+    folder = tmp_path / "f"
+
+    class Listener:
+        rows = {1: _row(1)}
+        sim_status = {"trial_complete": "true"}
+        controller_events: list[tuple[str, str, str]] = []
+
+        def __init__(self, namespace: str) -> None:
+            pass
+
+        def nodes_in_namespace(self, listen_s: float) -> list[str]:
+            return []
+
+        def spin_once(self, timeout: float) -> None:
+            pass
+
+        def summary_publisher_matched(self) -> bool:
+            return True
+
+        def other_publishers(self) -> str:
+            return ""
+
+        def discovery_state(self) -> str:
+            return ""
+
+        def close(self) -> None:
+            pass
+
+    monkeypatch.setattr(bringup.TrialProcesses, "start", lambda self, *a, **k: None)
+    monkeypatch.setattr(bringup.TrialProcesses, "stop", lambda self, *a, **k: {})
+    monkeypatch.setattr(bringup, "_SummaryListener", Listener)
+    path = paper_scenario_path("paper_case1")
+    losses: list[str] = []
+    bringup.run_trial(load_scenario(path), Path(path), 1, "lockstep", tmp_path, "f",
+                      record=False, timeout=30.0, log=io.StringIO(), losses=losses)
+    assert losses == [f"could not write {folder / 'summary.csv'}: No space left on device"]
+    assert not (folder / "summary.csv").exists()          # ... is not left to look like one
+    assert not any("summary:" in line for line in bringup.trial_paths(folder, "f", False))

@@ -48,6 +48,7 @@ class _QuietListener:
     def __init__(self, namespace: str = "/") -> None:
         self.rows: dict[int, dict[str, Any]] = {}
         self.sim_status: dict[str, str] = {}
+        self.controller_events: list[tuple[str, str, str]] = []
         seen_by_listener.append(os.environ.get(DISCOVERY_RANGE))
 
     def spin_once(self, timeout: float) -> None:

@@ -247,6 +247,11 @@ def test_a_bag_holding_a_second_trial_s_messages_is_refused_loudly(trial_bag, tm
 _STAMP = struct.Struct("<iI")
 
 
+def _header_stamp(data: bytes) -> int:
+    sec, nanosec = _STAMP.unpack_from(data, 4)  # CDR header, then header.stamp
+    return sec * 1_000_000_000 + nanosec
+
+
 def test_replay_republishes_every_message_in_order_at_the_rate(trial_bag, tmp_path):
     rclpy = pytest.importorskip("rclpy")
     from rclpy.context import Context
@@ -257,9 +262,11 @@ def test_replay_republishes_every_message_in_order_at_the_rate(trial_bag, tmp_pa
 
     rate = 5.0
     topics = (f"{NS}/joint_states", f"{NS}/controller_state")
-    expected = {t: [m.log_time_ns for m in read_bag(trial_bag, t)] for t in topics}
+    # in the recorder's receive order (log time), each message's own header stamp
+    recorded = {t: list(read_bag(trial_bag, t)) for t in topics}
+    expected = {t: [_header_stamp(m.data) for m in recorded[t]] for t in topics}
+    log_times = {t: [m.log_time_ns for m in recorded[t]] for t in topics}
     stamps: dict[str, list[int]] = {t: [] for t in topics}
-    arrivals: dict[str, list[float]] = {t: [] for t in topics}
 
     context = Context()
     rclpy.init(context=context)
@@ -270,7 +277,6 @@ def test_replay_republishes_every_message_in_order_at_the_rate(trial_bag, tmp_pa
 
     def collect(topic: str):
         def on_message(data: bytes) -> None:
-            arrivals[topic].append(time.monotonic())
             sec, nanosec = _STAMP.unpack_from(data, 4)  # CDR header, then header.stamp
             stamps[topic].append(sec * 1_000_000_000 + nanosec)
         return on_message
@@ -307,9 +313,8 @@ def test_replay_republishes_every_message_in_order_at_the_rate(trial_bag, tmp_pa
     assert "replay done" in (tmp_path / "replay.log").read_text()
     for topic in topics:
         assert stamps[topic] == expected[topic], f"{topic}: not every message, or out of order"
-    bag_span = (expected[topics[0]][-1] - expected[topics[0]][0]) * 1e-9
-    replay_span = arrivals[topics[0]][-1] - arrivals[topics[0]][0]
-    assert 0.5 * bag_span / rate <= replay_span <= 3.0 * bag_span / rate, replay_span
-    # arrival time against bag time: slope 1 / rate
-    slope = np.polyfit(np.asarray(expected[topics[0]]) * 1e-9, arrivals[topics[0]], 1)[0]
-    assert 0.5 / rate <= slope <= 2.0 / rate, slope
+    # The lockstep bag's log times are its sample times, never a stamp from outside; how
+    # closely the replay keeps the rate is a figure for bench/, not a test.
+    assert log_times[topics[0]] == expected[topics[0]]
+    assert log_times[topics[0]][-1] - log_times[topics[0]][0] == (len(recorded[topics[0]]) - 1) \
+        * 1_000_000

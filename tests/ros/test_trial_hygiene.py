@@ -32,7 +32,7 @@ from rclpy.parameter import Parameter  # noqa: E402
 from pm_description import interface as api  # noqa: E402
 from pm_description.scenario import load_scenario, paper_scenario_path  # noqa: E402
 from pm_ilc_controller.simulation import simulate  # noqa: E402
-from support.node_processes import PARAMS, Process, child_env  # noqa: E402
+from support.node_processes import DT_NS, PARAMS, Process, child_env  # noqa: E402
 from support.trials import check_against_offline, decode  # noqa: E402
 
 pytestmark = pytest.mark.ros
@@ -164,3 +164,125 @@ def test_a_stray_plant_in_a_running_trial_s_namespace_stops_it_naming_the_publis
     assert "a second trial in this trial's namespace /hijacked (2 publishers on " in err, err
     assert "/hijacked/pm_sim, /hijacked/pm_sim" in err
     assert "Traceback" not in err
+
+
+# --- the recorder: nothing received is lost, a full disk is one line ---------------------
+
+def _state(k: int) -> Any:
+    from sensor_msgs.msg import JointState
+
+    msg = JointState()
+    msg.header.stamp.sec, msg.header.stamp.nanosec = divmod(k * DT_NS, 1_000_000_000)
+    msg.name, msg.position, msg.velocity = [api.JOINT_NAME], [1e-3], [0.0]
+    return msg
+
+
+def _publish_states(context: Any, count: int, wait_for_acks: bool) -> None:
+    """Publish ``count`` joint_states to a recorder (matched first), as fast as possible."""
+    from rclpy.duration import Duration
+
+    from pm_ros_common.qos import msg_type, qos_profile
+
+    node = Node("pm_state_burst", context=context)
+    try:
+        pub = node.create_publisher(msg_type(api.STATE), api.STATE.name, qos_profile(api.STATE))
+        deadline = time.monotonic() + 30.0
+        while pub.get_subscription_count() < 1:
+            assert time.monotonic() < deadline, "the recorder did not subscribe"
+            time.sleep(0.02)
+        for k in range(count):
+            pub.publish(_state(k))
+        if wait_for_acks:   # every sample is in the recorder's DDS history
+            assert pub.wait_for_all_acked(Duration(seconds=30))
+    finally:
+        node.destroy_node()
+
+
+def test_the_recorder_writes_every_message_it_received_before_it_stops(context: Any,
+                                                                       tmp_path: Path):
+    from pm_bag import bag_info, read_bag
+
+    bag = tmp_path / "burst"
+    recorder = Process("pm_bag.recorder_node", ["--ros-args", "-p", f"bag.folder:={bag}",
+                                                "-p", f"scenario_file:={PARAMS}"], tmp_path)
+    try:
+        count = 5000
+        _publish_states(context, count, wait_for_acks=True)
+        recorder.proc.send_signal(signal.SIGINT)   # at once: its callbacks may lag behind
+        code = recorder.proc.wait(60.0)
+        out = recorder.output()
+    finally:
+        recorder.stop()
+    assert code == 0, out
+    info = bag_info(bag)
+    assert info["complete"], info
+    assert info["topics"]["/joint_states"]["message_count"] == count, out
+    # the log time of each state is the trial's clock at receive: its own sample time
+    assert [m.log_time_ns for m in read_bag(bag, "/joint_states")] == [
+        k * DT_NS for k in range(count)]
+    assert "taken at the stop" in out
+
+
+def test_a_full_disk_stops_the_recorder_with_one_line_and_keeps_what_it_wrote(context: Any,
+                                                                              tmp_path: Path):
+    from pm_bag import read_bag
+
+    disk = tmp_path / "disk"
+    disk.mkdir()
+    mounted = subprocess.run(["mount", "-t", "tmpfs", "-o", "size=256k", "pm_full", str(disk)],
+                             capture_output=True, text=True)
+    if mounted.returncode != 0:
+        pytest.skip(f"cannot mount a small tmpfs here: {mounted.stderr.strip()}")
+    recorder = None
+    try:
+        bag = disk / "full"
+        recorder = Process("pm_bag.recorder_node", [
+            "--ros-args", "-p", f"bag.folder:={bag}", "-p", f"scenario_file:={PARAMS}",
+            "-p", "bag.chunk_size:=16384"], tmp_path)
+        _publish_states(context, 20000, wait_for_acks=False)
+        code = recorder.proc.wait(60.0)
+        out = recorder.output()
+        assert code == 1, out
+        errors = [line for line in out.splitlines() if "ERROR" in line]
+        assert len(errors) == 2, out                    # the write, then the close
+        assert f"cannot write the bag: {bag / 'full_0.mcap'}: No space left on device" in \
+            errors[0]
+        assert "Traceback" not in out, out
+        kept = sum(1 for _ in read_bag(bag, "/joint_states"))   # up to its last chunk
+        assert 0 < kept < 20000
+    finally:
+        if recorder is not None:
+            recorder.stop()
+        subprocess.run(["umount", str(disk)], capture_output=True)
+
+
+def test_the_recorder_drains_what_dds_holds_for_it_when_it_closes(tmp_path: Path):
+    """In-process and never spun: every sample is still in the subscriptions at close()."""
+    from rclpy.context import Context
+    from rclpy.duration import Duration
+
+    from pm_bag import bag_info
+    from pm_bag.recorder_node import RecorderNode
+    from pm_ros_common.qos import msg_type, qos_profile
+
+    bag = tmp_path / "undrained"
+    context = Context()
+    rclpy.init(context=context, args=["--ros-args", "-p", f"bag.folder:={bag}"])
+    publisher_node = Node("pm_state_source", context=context)
+    try:
+        recorder = RecorderNode(context=context)
+        pub = publisher_node.create_publisher(msg_type(api.STATE), api.STATE.name,
+                                              qos_profile(api.STATE))
+        deadline = time.monotonic() + 30.0
+        while pub.get_subscription_count() < 1:
+            assert time.monotonic() < deadline, "not matched"
+            time.sleep(0.02)
+        for k in range(300):
+            pub.publish(_state(k))
+        assert pub.wait_for_all_acked(Duration(seconds=30))
+        recorder.close()
+        recorder.destroy_node()
+    finally:
+        publisher_node.destroy_node()
+        rclpy.try_shutdown(context=context)
+    assert bag_info(bag)["topics"]["/joint_states"]["message_count"] == 300

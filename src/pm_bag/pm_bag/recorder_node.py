@@ -7,16 +7,25 @@ the wire (CDR bytes, never deserialized), through
 stored in the bag as an MCAP metadata record ``pm_ilc.scenario`` (and in
 ``metadata.yaml``'s ``custom_data``), with the trial's name and clock mode.
 
-Times: a message's MCAP ``log_time`` is its header stamp (every loop topic is
-stamped with its sample time, ``/clock`` carries it as its first field), so the
-bag's time axis is the trial's sample time in both clock modes and
-``ros2 bag play`` replays a lockstep trial at its simulated rate.  Unstamped
-or latched messages (``reference_trajectory``, summaries, status) get the
-newest sample time seen.  ``publish_time`` is the recorder's receive time
-(system clock).
+Times: as rosbag2 does, a message's MCAP ``log_time`` is the recorder's receive
+time on the trial's clock (:class:`pm_bag.trial_clock.TrialClock`): in lockstep
+(``clock_mode``, which pm_bringup sets) the sample time -- the newest
+``joint_states`` stamp received, never one from outside that jumps ahead -- so
+``ros2 bag play`` replays a lockstep trial at its simulated rate; in realtime the
+wall clock.  Every topic is on that one time base; the header stamp stays in the
+message (the analysis reads it).  ``publish_time`` is the receive time on the
+system clock.  ``controller_status`` keeps a wall-clock header stamp on purpose: it
+reports events of the controller's wall-clock machinery (watchdog deadlines,
+liveliness, resets), which happen exactly when no sample flows and sample time
+stands still; its log time in the bag is on the trial's time base as every topic's.
 
-The bag is closed on every stop (SIGINT, SIGTERM, shutdown); a recorder killed
-with SIGKILL leaves a file readable up to its last complete chunk, and
+Before it closes, the recorder takes every message its subscriptions still hold
+(received by DDS, not yet handed to a callback): a stop right after the plant's
+last sample loses none of it.  A write that fails (a full disk, a read-only
+folder) is said in one line naming the file and the error; the recorder then
+stops (exit code 1) and what it wrote stays readable up to its last complete
+chunk.  The bag is closed on every stop (SIGINT, SIGTERM, shutdown); a recorder
+killed with SIGKILL leaves a file readable up to its last complete chunk, and
 ``python -m pm_bag recover <bag>`` rebuilds it.
 
 Start alone::
@@ -30,7 +39,7 @@ from __future__ import annotations
 import sys
 import time
 from pathlib import Path
-from typing import Callable
+from typing import Any, Callable
 
 from rclpy.node import Node
 
@@ -41,13 +50,13 @@ from pm_ros_common.parameters import declare_extra, freeze_parameters
 from pm_ros_common.qos import msg_type, qos_profile
 from pm_description.scenario import ScenarioError
 
+from .trial_clock import TIME_BASES, TrialClock
 from .writer import DEFAULT_CHUNK_SIZE, Rosbag2Writer
 
 __all__ = ["RecorderNode", "main", "SCENARIO_METADATA", "TRIAL_METADATA"]
 
 SCENARIO_METADATA = "pm_ilc.scenario"
 TRIAL_METADATA = "pm_ilc.trial"
-_STAMPED_TOPICS = {t.name for t in api.LOOP_TOPICS} | {api.CLOCK.name}
 
 
 def _absolute(name: str, namespace: str) -> str:
@@ -59,8 +68,8 @@ def _absolute(name: str, namespace: str) -> str:
 class RecorderNode(Node):
     """Writes every contract topic to one bag; see the module docstring."""
 
-    def __init__(self) -> None:
-        super().__init__("pm_recorder")
+    def __init__(self, context: Any = None) -> None:
+        super().__init__("pm_recorder", context=context)
         folder = str(declare_extra(self, "bag.folder", "", "bag folder to create (required)"))
         trial = str(declare_extra(self, "bag.trial", "", "trial name stored in the bag"))
         scenario_file = str(declare_extra(self, "scenario_file", "",
@@ -69,57 +78,122 @@ class RecorderNode(Node):
                                           "also record /clock (redundant with the stamps)"))
         chunk_size = int(declare_extra(self, "bag.chunk_size", DEFAULT_CHUNK_SIZE,
                                        "MCAP chunk size in bytes (what SIGKILL can lose)"))
+        mode = str(declare_extra(self, "clock_mode", "lockstep",
+                                 "the trial's time base for log_time: lockstep (sample time) "
+                                 "or realtime (wall clock) (one of: " + ", ".join(TIME_BASES)
+                                 + ")"))
         freeze_parameters(self)    # read once, here: `ros2 param set` is refused, not lost
         if not folder:
             raise ScenarioError("pm_recorder needs -p bag.folder:=<folder>")
-        scenario_text = Path(scenario_file).read_text() if scenario_file else ""
-        self.writer = Rosbag2Writer(Path(folder), chunk_size=chunk_size)
+        if mode not in TIME_BASES:
+            raise ScenarioError(f"clock_mode = {mode!r} must be one of {', '.join(TIME_BASES)}")
+        self.clock = TrialClock(mode)
+        self.failed = ""           # the write error that stopped the recording, if any
+        self.dropped = 0           # messages received after it
+        try:
+            scenario_text = Path(scenario_file).read_text() if scenario_file else ""
+            self.writer = Rosbag2Writer(Path(folder), chunk_size=chunk_size)
+        except OSError as exc:
+            raise ScenarioError(f"pm_recorder cannot create its bag: {_describe(exc)}") from None
         self.writer.add_metadata(SCENARIO_METADATA, {"path": scenario_file, "yaml": scenario_text})
         self.writer.add_metadata(TRIAL_METADATA, {
             "trial": trial, "started_unix_ns": str(time.time_ns()),
             "use_sim_time": str(self.get_parameter("use_sim_time").value).lower()})
         self.writer.set_custom_data("pm_ilc.trial", trial)
         self.writer.set_custom_data("pm_ilc.scenario_path", scenario_file)
-        self._latest_stamp = 0
         namespace = self.get_namespace()
+        self._recorded: list[tuple[Any, Callable[[bytes], None]]] = []
         for spec in api.TOPICS:
             if spec is api.CLOCK and not record_clock:
                 continue
             topic = _absolute(spec.name, namespace)
             channel = self.writer.add_topic(topic, spec.type_name, qos_profile(spec))
-            self.create_subscription(msg_type(spec), spec.name,
-                                     self._writer_for(channel, spec.name in _STAMPED_TOPICS),
-                                     qos_profile(spec), raw=True)
+            callback = self._writer_for(channel, spec is api.STATE)
+            self._recorded.append((self.create_subscription(
+                msg_type(spec), spec.name, callback, qos_profile(spec), raw=True), callback))
         self.get_logger().info(f"recording {len(self.writer.topic_message_counts())} topics to "
                                f"{folder}")
 
-    def _writer_for(self, channel: int, stamped: bool) -> Callable[[bytes], None]:
+    def _writer_for(self, channel: int, clock_source: bool) -> Callable[[bytes], None]:
+        """Return the callback that logs one topic; ``clock_source``: it moves the clock."""
         write = self.writer.write_channel
         now = time.time_ns
+        log_time = (lambda data: self.clock.on_sample(read_stamp(data))) if clock_source \
+            else (lambda data: self.clock.now())
 
-        if stamped:
-            def record_stamped(data: bytes) -> None:
-                stamp = read_stamp(data)
-                if stamp is None:  # big-endian or too short: the newest known sample time
-                    stamp = self._latest_stamp
-                elif stamp > self._latest_stamp:
-                    self._latest_stamp = stamp
-                write(channel, data, stamp if stamp >= 0 else 0, now())
-            return record_stamped
+        def record(data: bytes) -> None:
+            if self.failed:
+                self.dropped += 1
+                return
+            try:
+                write(channel, data, log_time(data), now())
+            except OSError as exc:
+                self._stop_recording(exc)
+        return record
 
-        def record_other(data: bytes) -> None:
-            write(channel, data, self._latest_stamp, now())
-        return record_other
+    def _stop_recording(self, exc: OSError) -> None:
+        """Say once that a write failed, keep what was written, and end the node (exit 1)."""
+        self.failed = _describe(exc, self._bag_file())
+        self.dropped += 1
+        print(f"[pm_recorder] ERROR: cannot write the bag: {self.failed}; it holds the "
+              f"{self.writer.message_count} messages before this, readable up to its last "
+              "complete chunk (python -m pm_bag recover); recording stopped",
+              file=sys.stderr, flush=True)
+        self.context.try_shutdown()
+
+    def _bag_file(self) -> Path:
+        return self.writer.path
+
+    def drain(self) -> int:
+        """Write every message the subscriptions still hold; return how many there were."""
+        drained = 0
+        for subscription, callback in self._recorded:
+            while True:
+                try:
+                    with subscription.handle:
+                        taken = subscription.handle.take_message(subscription.msg_type, True)
+                except Exception:  # noqa: BLE001 -- a destroyed handle: nothing left to take
+                    break
+                if taken is None:
+                    break
+                callback(taken[0])
+                drained += 1
+        return drained
 
     def close(self) -> None:
-        """Finish the bag (summary, footer, metadata.yaml)."""
-        self.writer.close()
+        """Drain, then finish the bag (summary, footer, metadata.yaml)."""
+        drained = self.drain()
+        try:
+            self.writer.close()
+        except OSError as exc:
+            self.failed = self.failed or _describe(exc, self._bag_file())
+            print(f"[pm_recorder] ERROR: cannot finish the bag: "
+                  f"{_describe(exc, self._bag_file())}; "
+                  f"{self.writer.folder} is readable up to its last complete chunk "
+                  "(python -m pm_bag recover)", file=sys.stderr, flush=True)
+            return
+        ignored = self.clock.ignored_stamps
         print(f"[pm_recorder] bag closed: {self.writer.message_count} messages in "
-              f"{self.writer.folder}", file=sys.stderr, flush=True)
+              f"{self.writer.folder} ({drained} taken at the stop"
+              + (f"; {ignored} {api.STATE.name} stamps too far ahead to move the clock"
+                 if ignored else "") + ")", file=sys.stderr, flush=True)
+
+
+def _describe(exc: OSError, path: Path | str = "?") -> str:
+    """Return "<file>: <error>" (the errno's words, no traceback); ``path`` if exc has none."""
+    return f"{exc.filename if exc.filename is not None else path}: {exc.strerror or exc}"
 
 
 def main(args: list[str] | None = None) -> None:
-    sys.exit(run_node(RecorderNode, args))
+    """Run ``pm_recorder``; exit code 1 when a write failed (the bag is incomplete)."""
+    made: list[RecorderNode] = []
+
+    def factory() -> RecorderNode:
+        made.append(RecorderNode())
+        return made[-1]
+
+    code = run_node(factory, args)
+    sys.exit(1 if code == 0 and made and made[0].failed else code)
 
 
 if __name__ == "__main__":

@@ -61,6 +61,10 @@ SUMMARY_GRACE_S = 10.0
 GRAPH_CHECK_PERIOD_S = 0.5
 #: before starting its nodes, how long bring-up listens for nodes already in its namespace [s]
 NAMESPACE_CHECK_S = 1.0
+#: controller modes whose start and end bring-up prints with the reason (controller_status)
+NOTABLE_MODES = ("watchdog", "fault", "resuming")
+#: the controller's fault_kind for a learning-buffer save that failed
+BUFFER_SAVE_FAULT = "buffer_save"
 
 NODE_MODULES = {
     "pm_recorder": "pm_bag.recorder_node",
@@ -272,6 +276,49 @@ class TrialProcesses:
         return rss
 
 
+def bag_losses(counts: Mapping[str, int], status: Mapping[str, str], namespace: str
+               ) -> list[str]:
+    """Return what the bag lacks (or has too much of) against the plant's final count.
+
+    The plant publishes one ``joint_states`` and one ``pressure`` per sample and says
+    how many in its final ``sim_status`` (``samples_published``, ``trial_complete``);
+    without a final status there is nothing to compare with (an interrupted trial).
+    """
+    if status.get("trial_complete") != "true":
+        return []
+    try:
+        samples = int(status["samples_published"])
+    except (KeyError, ValueError):
+        return []
+    from pm_description import interface as api
+
+    out = []
+    for spec in (api.STATE, api.PRESSURE):
+        topic = f"{namespace.rstrip('/')}/{spec.name}"
+        got = counts.get(topic, 0)
+        if got < samples:
+            out.append(f"the bag lost {samples - got} of the {samples} {topic} messages the "
+                       f"plant published (it holds {got})")
+        elif got > samples:
+            out.append(f"the bag holds {got} {topic} messages, {got - samples} more than the "
+                       f"{samples} the plant published: a second publisher?")
+    return out
+
+
+def recorded_losses(folder: Path, status: Mapping[str, str], namespace: str) -> list[str]:
+    """Return :func:`bag_losses` for the trial's bag (or why it cannot be read)."""
+    from pm_bag import bag_info
+
+    try:
+        info = bag_info(folder)
+    except Exception as exc:  # noqa: BLE001 -- any unreadable bag is reported, never raised
+        return [f"the bag {folder} cannot be read: {type(exc).__name__}: {exc}"]
+    lost = [] if info.get("complete") else [
+        f"the bag {folder} is incomplete (no summary): python -m pm_bag recover {folder}"]
+    return lost + bag_losses({t: v["message_count"] for t, v in info["topics"].items()},
+                             status, namespace)
+
+
 def summary_rows(msg: Any) -> Iterator[dict[str, Any]]:
     """Yield the per-iteration rows of one ``iteration_summary`` DiagnosticArray."""
     for status in msg.status:
@@ -336,6 +383,22 @@ class _SummaryListener:
             qos_profile(api.ITERATION_SUMMARY))
         self.node.create_subscription(DiagnosticArray, api.SIM_STATUS.name, self._on_sim_status,
                                       qos_profile(api.SIM_STATUS))
+        #: the controller's mode changes worth a console line: (mode, fault_kind, reason)
+        self.controller_events: list[tuple[str, str, str]] = []
+        self._controller_mode = ""
+        self.node.create_subscription(DiagnosticArray, api.CONTROLLER_STATUS.name,
+                                      self._on_controller_status,
+                                      qos_profile(api.CONTROLLER_STATUS))
+
+    def _on_controller_status(self, msg: Any) -> None:
+        for status in msg.status:
+            values = {kv.key: kv.value for kv in status.values}
+            mode = values.get("mode", "")
+            if mode != self._controller_mode:
+                if mode in NOTABLE_MODES or self._controller_mode in NOTABLE_MODES:
+                    self.controller_events.append((mode, values.get("fault_kind", ""),
+                                                   values.get("reason", "")))
+                self._controller_mode = mode
 
     def _on_summary(self, msg: Any) -> None:
         for row in summary_rows(msg):
@@ -486,8 +549,13 @@ def run_trial(scenario: Scenario, scenario_path: Path, iterations: int, clock_mo
               log: Any = sys.stderr, plant: str = "sim",
               rig: dict[str, Any] | None = None,
               node_params: dict[str, dict[str, Any]] | None = None,
-              rt_priority: int = 0) -> tuple[Path, list[dict[str, Any]]]:
+              rt_priority: int = 0, losses: list[str] | None = None
+              ) -> tuple[Path, list[dict[str, Any]]]:
     """Run one trial; returns its folder and the per-iteration rows.
+
+    ``losses`` (if given) receives one line for each thing the trial lost that its
+    rows do not show: a file that could not be written, a learning-buffer save that
+    failed, samples the bag lacks (:func:`recorded_losses`).
 
     ``node_params`` (node name -> {parameter: value}) are passed as ``-p`` to that
     node after bring-up's own settings (so they win); in lockstep
@@ -517,7 +585,7 @@ def run_trial(scenario: Scenario, scenario_path: Path, iterations: int, clock_mo
     if record:
         nodes.append(NodeProcess("pm_recorder", node_command("pm_recorder", params, {
             "bag.folder": str(folder), "bag.trial": trial, "scenario_file": str(scenario_file),
-            **extra.get("pm_recorder", {})}, namespace),
+            "clock_mode": clock_mode, **extra.get("pm_recorder", {})}, namespace),
             folder / "logs" / "pm_recorder.log"))
     nodes.append(NodeProcess("pm_ilc_controller", node_command("pm_ilc_controller", params, {
         "trial.iterations": iterations, "buffers.directory": str(buffers),
@@ -548,6 +616,7 @@ def run_trial(scenario: Scenario, scenario_path: Path, iterations: int, clock_mo
     interrupted = False
     failed: NodeProcess | None = None
     shown = 0
+    reported = 0
     next_graph_check = 0.0
     finished_at: float | None = None
     arrivals: dict[int, float] = {}
@@ -572,6 +641,10 @@ def run_trial(scenario: Scenario, scenario_path: Path, iterations: int, clock_mo
                      if plant == "rig" else ""), file=log)
             while True:
                 listener.spin_once(0.05)
+                for mode, kind, reason in listener.controller_events[reported:]:
+                    print(f"[pm_bringup] controller: {mode}" + (f" ({kind})" if kind else "")
+                          + (f": {reason}" if reason else ""), file=log, flush=True)
+                reported = len(listener.controller_events)
                 rows = listener.rows
                 new = sorted(i for i in rows if i > shown)
                 for i in new:
@@ -637,10 +710,27 @@ def run_trial(scenario: Scenario, scenario_path: Path, iterations: int, clock_mo
                   + (f"; the trial has {len(live)} of {iterations}" if len(live) < iterations
                      else ""), file=log)
         rows = [live[i] for i in sorted(live)]
+        lost = losses if losses is not None else []
+        outputs: list[tuple[Path, Callable[[Path], None]]] = []
         if rows:
-            write_csv(rows, folder / "summary.csv")
+            outputs.append((folder / "summary.csv", lambda path: write_csv(rows, path)))
         if memory:
-            _write_memory(memory, folder / "memory.csv", log)
+            outputs.append((folder / "memory.csv", lambda path: _write_memory(memory, path, log)))
+        for path, write in outputs:
+            try:
+                write(path)
+            except OSError as exc:
+                lost.append(f"could not write {_os_error_text(exc)}")
+                try:
+                    path.unlink()    # no empty or half file that looks like a result
+                except OSError:
+                    pass
+        for mode, kind, reason in listener.controller_events:
+            if kind == BUFFER_SAVE_FAULT and mode == "fault":
+                lost.append(f"the controller could not save its learning buffers: {reason}")
+                break
+        if record and failed is None:
+            lost += recorded_losses(folder, listener.sim_status, namespace)
         done = sorted(arrivals)
         plant_rate = listener.sim_status.get("loop_samples_per_s")
         if plant_rate is not None:
@@ -763,6 +853,7 @@ def trial_paths(folder: Path, trial: str, record: bool) -> list[str]:
 
 def _main(argv: Sequence[str] | None = None) -> int:
     args = _build_parser().parse_args(argv)
+    losses: list[str] = []
     try:
         if not 0 <= args.rt_priority <= 99:
             raise ScenarioError(f"--rt-priority {args.rt_priority} must be in 0..99 "
@@ -803,11 +894,14 @@ def _main(argv: Sequence[str] | None = None) -> int:
                                  args.bags, trial, not args.no_record, timeout,
                                  plant=args.plant, rig={"port": args.port, "emulate": args.emulate,
                                                         "params": args.rig_params},
-                                 node_params=node_params, rt_priority=args.rt_priority)
+                                 node_params=node_params, rt_priority=args.rt_priority,
+                                 losses=losses)
     except (ScenarioError, TrajectoryError) as exc:
         print(f"pm_bringup: error: {exc}", file=sys.stderr)
         return 2
     except (RuntimeError, TimeoutError) as exc:
+        for line in losses:
+            print(f"pm_bringup: lost: {line}", file=sys.stderr)
         print(f"pm_bringup: {exc}", file=sys.stderr)
         return 1
     except OSError as exc:    # a read-only or full bags folder: the file and the error
@@ -822,7 +916,9 @@ def _main(argv: Sequence[str] | None = None) -> int:
     print(f"\ntrial folder: {folder}/")
     for line in trial_paths(folder, trial, record=not args.no_record):
         print(line)
-    return 0 if len(rows) >= args.iterations else 1
+    for line in losses:
+        print(f"pm_bringup: lost: {line}", file=sys.stderr)
+    return 0 if len(rows) >= args.iterations and not losses else 1
 
 
 def main(argv: Sequence[str] | None = None) -> int:

@@ -38,7 +38,7 @@ def _own(*items: tuple[str, Any]) -> dict[str, Any]:
 #: ``declare_extra`` calls of the nodes' sources.
 NODE_OWN_PARAMETERS: dict[str, dict[str, Any]] = {
     "pm_recorder": _own(("bag.folder", ""), ("bag.trial", ""), ("scenario_file", ""),
-                        ("record.clock", False), ("bag.chunk_size", 0)),
+                        ("record.clock", False), ("bag.chunk_size", 0), ("clock_mode", "")),
     "pm_ilc_controller": _own(("trial.iterations", 0), ("buffers.directory", ""),
                               ("buffers.resume", False), ("start.min_command_subscribers", 0),
                               ("start.min_state_subscribers", 0)),
