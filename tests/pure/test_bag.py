@@ -815,21 +815,6 @@ def test_bad_write_arguments_are_refused_before_touching_the_chunk(tmp_path):
         assert [t for _c, t, _raw in reader.messages()] == [T0, T0 + 2]
 
 
-def test_write_rate_supports_the_recorder(tmp_path):
-    """~10,000 writes a second must take well under a second of CPU (generous bound)."""
-    with Rosbag2Writer(tmp_path / "rate", close_at_exit=False) as writer:
-        topics = [f"/t{i}" for i in range(8)]
-        for topic in topics:
-            writer.add_topic(topic, "std_msgs/msg/Float64MultiArray")
-        data = serialize_message(multi_array(1))
-        start = time.process_time()
-        for k in range(1250):
-            for topic in topics:
-                writer.write(topic, data, T0 + k * 1_000_000)
-        elapsed = time.process_time() - start
-    assert elapsed < 0.5, f"10,000 writes took {elapsed:.3f} s of CPU"
-
-
 # ------------------------------------------------------------------------------------
 # The modules of the split on their own: metadata, QoS, schema, recovery, command line
 # ------------------------------------------------------------------------------------

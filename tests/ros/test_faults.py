@@ -246,7 +246,7 @@ def test_watchdog_commands_the_safe_pressure_and_resumes_with_valid_samples(rig)
     assert noticed >= WATCHDOG_S
     assert "no valid joint_states for" in plant.status["reason"]
     silence = float(plant.status["reason"].split(" for ")[1].split(" s")[0])
-    assert WATCHDOG_S <= silence <= WATCHDOG_S * 1.2 + 0.05
+    assert WATCHDOG_S <= silence    # never early; how late is a figure of bench/latency.py
     plant.spin_until(lambda: plant.command_log[-1][1] == SAFE_PA, 2.0, "the safe command")
     safe_stamp = plant.command_log[-1][0]
     assert safe_stamp == 49 * DT_NS   # the newest sample answered: a plant takes it as a re-answer

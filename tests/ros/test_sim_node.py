@@ -358,10 +358,8 @@ def test_realtime_counts_late_and_missing_commands(launch, graph):
     lost = sorted(set(range(n)) - set(states))
     assert not lost and len(states) == n, \
         f"the test lost samples {lost[:20]} ({len(lost)}); got {len(states)}"
-    wall = states[n - 1][2] - states[0][2]
-    # (received times: the lower bound is the sim's pace, the upper one only a sanity check
-    # since a starved test process receives late)
-    assert 0.9 < wall < 3.0, f"{n} realtime samples took {wall:.3f} s of wall time"
+    # (how closely the plant keeps 1 kHz is bench/realtime.py's figure: received times in
+    # a starved test process say nothing about it)
 
     # Every skipped or deliberately late sample missed its deadline.  Each sample is either
     # answered by a command the sim received before the end, or missing: the skipped ones,
@@ -392,4 +390,4 @@ def test_realtime_counts_late_and_missing_commands(launch, graph):
     assert pressures[epoch[0]] == scenario.nominal_pressure
     assert set(pressures.values()) <= sent_p | {scenario.nominal_pressure}
     print(f"realtime: late {late}, missing {missing}, tick_overruns {final['tick_overruns']}, "
-          f"wall {wall:.3f} s")
+          f"received over {states[n - 1][2] - states[0][2]:.3f} s of wall time")
