@@ -52,3 +52,6 @@ def test_ros_benches_print_their_tables():
     assert "### Lockstep ROS" in out and "samples/s" in out
     out = _run("realtime.py", "--quick")
     assert "### Realtime at 1 kHz" in out and "latency p99 us" in out
+    out = _run("latency.py", "--quick")
+    assert "### Latency: a dead peer" in out and "simulator killed" in out
+    assert "### Bag writer: 10,000 writes" in out
