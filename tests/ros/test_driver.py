@@ -344,21 +344,34 @@ def test_bad_parameters_are_refused_by_name(tmp_path, param, words):
 def test_bringup_swaps_the_plant_with_one_argument(tmp_path):
     from pm_bringup.bringup import _plant_nodes
 
+    import yaml
+
     overrides = {"start.min_subscribers": 3, "trial.iterations": 5}
-    (sim,) = _plant_nodes("sim", tmp_path, Path("p.yaml"), overrides, "realtime", {})
+    scenario = Path("params.yaml")
+    (sim,) = _plant_nodes("sim", tmp_path, Path("p.yaml"), overrides, "realtime", {}, "/t",
+                          scenario)
     assert sim.name == "pm_sim" and "pm_sim_node.sim_node" in sim.command
+    assert sim.command[sim.command.index("-r") + 1] == "__ns:=/t"
+    rig_params = tmp_path / "rig.yaml"
+    rig_params.write_text("pm_rig_driver:\n  ros__parameters:\n    serial:\n      baud: 115200\n")
     emulator, driver = _plant_nodes("rig", tmp_path, Path("p.yaml"), overrides, "realtime",
-                                    {"emulate": True, "params": Path("rig.yaml")})
+                                    {"emulate": True, "params": rig_params}, "/t", scenario)
     assert emulator.name == "pm_board_emulator" and driver.name == "pm_rig_driver"
     link = str(tmp_path / "board.pty")
     assert emulator.command[-2:] == ["--link", link]
+    assert emulator.command[emulator.command.index("--scenario") + 1] == str(scenario)
     cmd = driver.command
-    assert cmd[cmd.index("--params-file"):cmd.index("--params-file") + 4] == [
-        "--params-file", "p.yaml", "--params-file", "rig.yaml"]
-    # node-qualified, so they win over the rig params file's pm_rig_driver section
-    assert f"pm_rig_driver:serial.port:={link}" in cmd
-    assert "pm_rig_driver:start.min_subscribers:=3" in cmd
-    assert "pm_rig_driver:trial.iterations:=5" in cmd
+    assert cmd[cmd.index("-r") + 1] == "__ns:=/t"
+    files = [cmd[i + 1] for i, c in enumerate(cmd) if c == "--params-file"]
+    assert files == ["p.yaml", str(tmp_path / "rig_params.yaml"),
+                     str(tmp_path / "rig_overrides.yaml")]
+    # the rig's own file, keyed by the node in the trial's namespace ...
+    assert yaml.safe_load(Path(files[1]).read_text()) == {
+        "/t/pm_rig_driver": {"ros__parameters": {"serial": {"baud": 115200}}}}
+    # ... and bring-up's settings last, so they win over its pm_rig_driver section
+    assert yaml.safe_load(Path(files[2]).read_text()) == {"/t/pm_rig_driver": {
+        "ros__parameters": {"start": {"min_subscribers": 3}, "trial": {"iterations": 5},
+                            "serial": {"port": link}}}}
     assert not any("clock_mode" in c for c in cmd)
 
 

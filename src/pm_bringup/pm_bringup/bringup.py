@@ -427,8 +427,10 @@ class _SummaryListener:
         for topic in self._exclusive_topics:
             infos = self.node.get_publishers_info_by_topic(topic)
             if len(infos) > 1:
-                names = ", ".join(sorted(f"{i.node_namespace.rstrip('/')}/{i.node_name}"
-                                         for i in infos))
+                names = ", ".join(sorted(
+                    f"{i.node_namespace.rstrip('/')}/{i.node_name}"
+                    if "UNKNOWN" not in i.node_name else "a node not yet named in the graph"
+                    for i in infos))
                 return f"{len(infos)} publishers on {topic}: {names}"
         return ""
 

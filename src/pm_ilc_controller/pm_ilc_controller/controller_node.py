@@ -162,13 +162,12 @@ class IlcControllerNode(Node):
     # -- start-up -----------------------------------------------------------
     def _load_resume_buffers(self, folder: Path | None, scenario_yaml: str
                              ) -> tuple[LearningBuffers | None, str]:
-        if folder is None or not folder.is_dir():
-            raise ScenarioError("buffers.resume = true needs buffers.directory, an existing "
-                                f"folder: {str(folder or '')!r} is none")
+        if folder is None:
+            raise ScenarioError("buffers.resume = true needs buffers.directory")
         buffers = load_latest(folder, scenario_yaml)
         path = folder / LATEST_BUFFERS
-        if buffers is None:
-            self.get_logger().info(f"buffers.resume: no {path} yet, starting from zero")
+        if buffers is None:    # said as a warning: a mistyped folder must not pass unseen
+            self.get_logger().warning(f"buffers.resume: no {path} (yet), starting from zero")
             return None, ""
         sha256 = buffers.sha256()
         self.get_logger().info(f"resuming from {path}: {buffers.iteration} iterations learned, "
