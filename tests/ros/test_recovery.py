@@ -431,7 +431,8 @@ def test_soak_100_iterations_lose_no_sample_and_no_node_grows(tmp_path):
     folder = tmp_path / "soak"
     info = bag_info(folder)
     for topic in api.LOOP_TOPICS:
-        assert info["topics"]["/" + topic.name]["message_count"] == iterations * 1000, topic.name
+        assert info["topics"][f"{trial_namespace('soak')}/{topic.name}"]["message_count"] \
+            == iterations * 1000, topic.name
     lines = (folder / "memory.csv").read_text().splitlines()
     header = lines[0].split(",")
     rows = {int(r.split(",")[0]): r.split(",") for r in lines[1:]}
