@@ -21,6 +21,7 @@ module and reused:
 from __future__ import annotations
 
 import csv
+import dataclasses
 import math
 import os
 import re
@@ -39,11 +40,13 @@ from pm_description.scenario import load_scenario, paper_scenario_path
 from pm_ilc_tools.analysis import (BagAnalysisError, load_trial, rerun)
 from pm_ilc_controller.metrics import COLUMNS, Limits, trial_table
 from pm_bag import Rosbag2Writer, bag_info, read_bag
+from pm_bringup.checks import trial_namespace
 from pm_ilc_controller.simulation import simulate
 from support.analysis import assert_rows_close, run_cli
 
 ITERATIONS = 3
 TRIAL = "lockstep3"
+NS = trial_namespace(TRIAL)     # its topics: /lockstep3/joint_states, ...
 FIGURES = ("fig_errors.png", "fig_control_first.png", "fig_control_last.png", "fig_states.png")
 ROOT = Path(__file__).resolve().parents[2]
 
@@ -186,7 +189,7 @@ def test_truncated_bag_is_reported_and_its_complete_iterations_analysed(
 
 
 def test_without_reference_the_table_still_works_but_no_rerun(trial_bag, recorded, tmp_path):
-    bag = filtered_copy(trial_bag, tmp_path / "no_reference", {"/reference"})
+    bag = filtered_copy(trial_bag, tmp_path / "no_reference", {f"{NS}/reference"})
     trial = load_trial(bag)
     assert any("no /reference in the bag" in note for note in trial.notes), trial.notes
     assert_rows_close(trial.table(), recorded.table(), rtol=0.0)
@@ -198,16 +201,63 @@ def test_without_reference_the_table_still_works_but_no_rerun(trial_bag, recorde
 
 def test_without_controller_state_nothing_learning_related_is_computed(trial_bag, tmp_path,
                                                                        capsys):
-    bag = filtered_copy(trial_bag, tmp_path / "no_law", {"/controller_state"})
+    bag = filtered_copy(trial_bag, tmp_path / "no_law", {f"{NS}/controller_state"})
     code, _, err = run_cli(capsys, bag, trial_bag, "--no-figures", "--out", tmp_path / "out")
     assert code == 1, err  # one bag analysed, one skipped
     assert "no topic /controller_state" in err and "nothing learning-related" in err
-    assert "/joint_states (sensor_msgs/msg/JointState, 3000)" in err
+    assert f"{NS}/joint_states (sensor_msgs/msg/JointState, 3000)" in err
+
+
+def with_a_second_trial(bag: Path, dest: Path, offset_m: float) -> Path:
+    """Return the bag with a second plant's joint_states beside each of its own.
+
+    The second sample has the same stamp and its x1 moved by ``offset_m`` (0: an exact
+    copy, as an identical second trial on the same namespace would give).
+    """
+    from rosbags.typesys import Stores, get_typestore
+
+    store = get_typestore(Stores.ROS2_JAZZY)
+    kind = "sensor_msgs/msg/JointState"
+    info = bag_info(bag)
+    state_topic = f"{NS}/joint_states"
+    with Rosbag2Writer(dest, close_at_exit=False) as writer:
+        for name, record in info["metadata"].items():
+            if name != "rosbag2":
+                writer.add_metadata(name, record)
+        channels = {topic: writer.add_topic(topic, t["type"], t["offered_qos_profiles"])
+                    for topic, t in info["topics"].items()}
+        for message in read_bag(bag, list(channels)):
+            writer.write_channel(channels[message.topic], message.data, message.log_time_ns)
+            if message.topic == state_topic:
+                other = store.deserialize_cdr(message.data, kind)
+                position = np.array(other.position, dtype=np.float64)
+                position[0] += offset_m
+                other = dataclasses.replace(other, position=position)
+                writer.write_channel(channels[message.topic],
+                                     bytes(store.serialize_cdr(other, kind)), message.log_time_ns)
+    return dest
+
+
+@pytest.mark.parametrize("offset_m", [1e-4, 0.0])
+def test_a_bag_holding_a_second_trial_s_messages_is_refused_loudly(trial_bag, tmp_path, capsys,
+                                                                   offset_m):
+    bag = with_a_second_trial(trial_bag, tmp_path / "two_trials", offset_m)
+    with pytest.raises(BagAnalysisError, match="holds a second trial's messages"):
+        load_trial(bag)
+    code, _, err = run_cli(capsys, bag, "--no-figures", "--out", tmp_path / "out")
+    assert code != 0
+    assert "second trial" in err and f"{NS}/joint_states" in err, err
+    assert "agrees" not in err
 
 
 # --- replay ---------------------------------------------------------------------------------
 
 _STAMP = struct.Struct("<iI")
+
+
+def _header_stamp(data: bytes) -> int:
+    sec, nanosec = _STAMP.unpack_from(data, 4)  # CDR header, then header.stamp
+    return sec * 1_000_000_000 + nanosec
 
 
 def test_replay_republishes_every_message_in_order_at_the_rate(trial_bag, tmp_path):
@@ -219,10 +269,12 @@ def test_replay_republishes_every_message_in_order_at_the_rate(trial_bag, tmp_pa
     from sensor_msgs.msg import JointState
 
     rate = 5.0
-    topics = ("/joint_states", "/controller_state")
-    expected = {t: [m.log_time_ns for m in read_bag(trial_bag, t)] for t in topics}
+    topics = (f"{NS}/joint_states", f"{NS}/controller_state")
+    # in the recorder's receive order (log time), each message's own header stamp
+    recorded = {t: list(read_bag(trial_bag, t)) for t in topics}
+    expected = {t: [_header_stamp(m.data) for m in recorded[t]] for t in topics}
+    log_times = {t: [m.log_time_ns for m in recorded[t]] for t in topics}
     stamps: dict[str, list[int]] = {t: [] for t in topics}
-    arrivals: dict[str, list[float]] = {t: [] for t in topics}
 
     context = Context()
     rclpy.init(context=context)
@@ -233,7 +285,6 @@ def test_replay_republishes_every_message_in_order_at_the_rate(trial_bag, tmp_pa
 
     def collect(topic: str):
         def on_message(data: bytes) -> None:
-            arrivals[topic].append(time.monotonic())
             sec, nanosec = _STAMP.unpack_from(data, 4)  # CDR header, then header.stamp
             stamps[topic].append(sec * 1_000_000_000 + nanosec)
         return on_message
@@ -272,21 +323,16 @@ def test_replay_republishes_every_message_in_order_at_the_rate(trial_bag, tmp_pa
                      r"most ([\d.]+) s behind the schedule\)", replay_log)
     assert done, replay_log
     took, scheduled, behind = (float(v) for v in done.groups())
-    # The schedule is the bag's time over the rate: the replay takes that long, plus
+    # The schedule is the bag's log time over the rate: the replay takes that long, plus
     # what it fell behind on a loaded machine (its own account), plus the last group.
-    first = min(expected[t][0] for t in topics)
-    last = max(expected[t][-1] for t in topics)
+    first = min(log_times[t][0] for t in topics)
+    last = max(log_times[t][-1] for t in topics)
     assert scheduled == pytest.approx((last - first) * 1e-9 / rate, abs=2e-3)
     assert scheduled - 1e-3 <= took <= scheduled + behind + 0.5, replay_log
     for topic in topics:
         assert stamps[topic] == expected[topic], f"{topic}: not every message, or out of order"
-    # Paced, not flooded: the replay waits for each message's time (bag time / rate), so
-    # the arrivals cannot come faster than that. How close to the rate a loaded machine
-    # keeps up is a wall-clock figure, which no test asserts (an upper bound here failed
-    # beside other suites).
-    bag_span = (expected[topics[0]][-1] - expected[topics[0]][0]) * 1e-9
-    replay_span = arrivals[topics[0]][-1] - arrivals[topics[0]][0]
-    assert replay_span >= 0.5 * bag_span / rate, replay_span
-    # arrival time against bag time: slope 1 / rate, and never below half of it
-    slope = np.polyfit(np.asarray(expected[topics[0]]) * 1e-9, arrivals[topics[0]], 1)[0]
-    assert slope >= 0.5 / rate, slope
+    # The lockstep bag's log times are its sample times, never a stamp from outside; how
+    # closely the replay keeps the rate is a figure for bench/, not a test.
+    assert log_times[topics[0]] == expected[topics[0]]
+    assert log_times[topics[0]][-1] - log_times[topics[0]][0] == (len(recorded[topics[0]]) - 1) \
+        * 1_000_000

@@ -238,10 +238,8 @@ def test_a_silent_board_warns_at_once_goes_safe_then_faults_and_recovers(rig):
     spin_until(lambda: len(ctl.states) >= n + 300, 10.0, "states after the silence")
     spin_until(lambda: ctl.last()["level"] < PLANT_FAULT_LEVEL, 10.0, "the fault to clear")
     # No states while the board was silent: the controller's watchdog case.
-    times = [t for _, _, t in ctl.states]
-    gap_at = max(range(1, len(times)), key=lambda i: times[i] - times[i - 1])
-    assert times[gap_at] - times[gap_at - 1] > 0.6
     stamps = stamps_on_grid(ctl)
+    gap_at = max(range(1, len(stamps)), key=lambda i: stamps[i] - stamps[i - 1])
     jump = (stamps[gap_at] - stamps[gap_at - 1]) // DT_NS
     assert 700 <= jump <= 900, jump              # the board's counter ran on: ~800 samples
     # The driver wrote its safe pressure on the silence (the board's own timeout is 5 s
@@ -348,21 +346,34 @@ def test_bad_parameters_are_refused_by_name(tmp_path, param, words):
 def test_bringup_swaps_the_plant_with_one_argument(tmp_path):
     from pm_bringup.bringup import _plant_nodes
 
+    import yaml
+
     overrides = {"start.min_subscribers": 3, "trial.iterations": 5}
-    (sim,) = _plant_nodes("sim", tmp_path, Path("p.yaml"), overrides, "realtime", {})
+    scenario = Path("params.yaml")
+    (sim,) = _plant_nodes("sim", tmp_path, Path("p.yaml"), overrides, "realtime", {}, "/t",
+                          scenario)
     assert sim.name == "pm_sim" and "pm_sim_node.sim_node" in sim.command
+    assert sim.command[sim.command.index("-r") + 1] == "__ns:=/t"
+    rig_params = tmp_path / "rig.yaml"
+    rig_params.write_text("pm_rig_driver:\n  ros__parameters:\n    serial:\n      baud: 115200\n")
     emulator, driver = _plant_nodes("rig", tmp_path, Path("p.yaml"), overrides, "realtime",
-                                    {"emulate": True, "params": Path("rig.yaml")})
+                                    {"emulate": True, "params": rig_params}, "/t", scenario)
     assert emulator.name == "pm_board_emulator" and driver.name == "pm_rig_driver"
     link = str(tmp_path / "board.pty")
     assert emulator.command[-2:] == ["--link", link]
+    assert emulator.command[emulator.command.index("--scenario") + 1] == str(scenario)
     cmd = driver.command
-    assert cmd[cmd.index("--params-file"):cmd.index("--params-file") + 4] == [
-        "--params-file", "p.yaml", "--params-file", "rig.yaml"]
-    # node-qualified, so they win over the rig params file's pm_rig_driver section
-    assert f"pm_rig_driver:serial.port:={link}" in cmd
-    assert "pm_rig_driver:start.min_subscribers:=3" in cmd
-    assert "pm_rig_driver:trial.iterations:=5" in cmd
+    assert cmd[cmd.index("-r") + 1] == "__ns:=/t"
+    files = [cmd[i + 1] for i, c in enumerate(cmd) if c == "--params-file"]
+    assert files == ["p.yaml", str(tmp_path / "rig_params.yaml"),
+                     str(tmp_path / "rig_overrides.yaml")]
+    # the rig's own file, keyed by the node in the trial's namespace ...
+    assert yaml.safe_load(Path(files[1]).read_text()) == {
+        "/t/pm_rig_driver": {"ros__parameters": {"serial": {"baud": 115200}}}}
+    # ... and bring-up's settings last, so they win over its pm_rig_driver section
+    assert yaml.safe_load(Path(files[2]).read_text()) == {"/t/pm_rig_driver": {
+        "ros__parameters": {"start": {"min_subscribers": 3}, "trial": {"iterations": 5},
+                            "serial": {"port": link}}}}
     assert not any("clock_mode" in c for c in cmd)
 
 

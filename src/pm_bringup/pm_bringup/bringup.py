@@ -23,6 +23,7 @@ tools that do.  DDS discovery stays on this machine by default: when
 from __future__ import annotations
 
 import argparse
+import ctypes
 import os
 import signal
 import subprocess
@@ -31,7 +32,7 @@ import time
 from dataclasses import dataclass, field
 from datetime import datetime
 from pathlib import Path
-from typing import Any, Iterator, Mapping, Sequence
+from typing import Any, Callable, Iterator, Mapping, Sequence
 
 
 from pm_description.scenario import PAPER_CASES, Scenario, ScenarioError, load_scenario, \
@@ -41,6 +42,9 @@ from pm_description.trajectory import TrajectoryError
 from pm_ilc_controller.preconditions import check_preconditions
 from pm_ilc_controller.metrics import COLUMNS, Limits, format_table, write_csv
 from pm_ros_common.realtime import PRIORITY_ENV
+
+from .checks import check_iterations, check_node_params, check_trial_name, trial_namespace, \
+    with_absolute_files
 
 __all__ = ["main", "TrialProcesses", "NodeProcess", "node_command", "trial_environment",
            "discovery_report"]
@@ -53,6 +57,14 @@ DEFAULT_DISCOVERY_RANGE = "LOCALHOST"
 #: the controller's summaries while this process has not discovered their publisher yet
 #: (a loaded machine); once it has, 2 s (the plant is complete) or 5 s (it is not) suffice
 SUMMARY_GRACE_S = 10.0
+#: how often bring-up looks for a second publisher of the loop's topics in its namespace [s]
+GRAPH_CHECK_PERIOD_S = 0.5
+#: before starting its nodes, how long bring-up listens for nodes already in its namespace [s]
+NAMESPACE_CHECK_S = 1.0
+#: controller modes whose start and end bring-up prints with the reason (controller_status)
+NOTABLE_MODES = ("watchdog", "fault", "resuming")
+#: the controller's fault_kind for a learning-buffer save that failed
+BUFFER_SAVE_FAULT = "buffer_save"
 
 NODE_MODULES = {
     "pm_recorder": "pm_bag.recorder_node",
@@ -96,10 +108,57 @@ def discovery_report(environ: Mapping[str, str], env: Mapping[str, str]) -> str:
             + (f"; static peers {peers}" if peers else ""))
 
 
-def node_command(node: str, params_file: Path, overrides: dict[str, Any]) -> list[str]:
-    """Return the command line that starts ``node`` with the params file and ``-p`` overrides."""
-    cmd = [sys.executable, "-m", NODE_MODULES[node], "--ros-args", "--params-file",
-           str(params_file)]
+#: prctl(2) option: the signal the kernel sends a process when its parent dies
+_PR_SET_PDEATHSIG = 1
+
+
+def die_with_parent(parent_pid: int, sig: int = signal.SIGTERM) -> Callable[[], None]:
+    """Return a ``preexec_fn`` that makes the child get ``sig`` when bring-up dies.
+
+    The kernel sends it on any death of the parent, SIGKILL included, so no node
+    outlives its trial; SIGTERM (not SIGKILL) lets a node close cleanly -- the
+    recorder finishes its bag -- and a node stuck in teardown is ended by its own
+    grace alarm (pm_ros_common.node_runner).  The parent may die between the fork
+    and the prctl: the child then sees another parent and sends itself ``sig``.
+    libc is resolved here, in the parent, so the child only makes the call.
+    """
+    prctl = ctypes.CDLL(None, use_errno=True).prctl
+
+    def arm() -> None:
+        prctl(_PR_SET_PDEATHSIG, int(sig), 0, 0, 0)
+        if os.getppid() != parent_pid:
+            os.kill(os.getpid(), sig)     # what the kernel would have sent
+    return arm
+
+
+def namespaced_params(text: str, namespace: str) -> str:
+    """Return a ROS params file whose node sections also match under ``namespace``.
+
+    rcl matches a section ``pm_sim:`` only to ``/pm_sim``; a trial's nodes run as
+    ``/<trial>/pm_sim``, so each node section is keyed ``/<trial>/pm_sim`` (the
+    ``/**`` section matches everywhere as it is).  The trial's ``params.yaml`` (the
+    scenario, for the bag and the tools) is left as it is; this is what the nodes read.
+    """
+    import yaml
+
+    doc = yaml.safe_load(text) or {}
+    prefix = namespace.rstrip("/")
+    return yaml.safe_dump({(key if key.startswith("/") else f"{prefix}/{key}"): value
+                           for key, value in doc.items()}, sort_keys=False,
+                          default_flow_style=False)
+
+
+def node_command(node: str, params_file: Path, overrides: dict[str, Any],
+                 namespace: str | None = None) -> list[str]:
+    """Return the command line that starts ``node`` with the params file and ``-p`` overrides.
+
+    With ``namespace`` the node runs in it (``-r __ns:=``): its relative topics, services
+    and parameters' node name move with it.
+    """
+    cmd = [sys.executable, "-m", NODE_MODULES[node], "--ros-args"]
+    if namespace is not None:
+        cmd += ["-r", f"__ns:={namespace}"]
+    cmd += ["--params-file", str(params_file)]
     for name, value in overrides.items():
         if isinstance(value, bool):
             text = "true" if value else "false"
@@ -116,12 +175,15 @@ class NodeProcess:
     log_path: Path
     process: subprocess.Popen[bytes] | None = None
     _log: Any = None
+    #: the signal that finally ended the process in :meth:`stop` (None: it ended by itself)
+    ended_by: str | None = None
 
     def start(self, env: dict[str, str]) -> None:
         self.log_path.parent.mkdir(parents=True, exist_ok=True)
         self._log = self.log_path.open("wb")
         self.process = subprocess.Popen(self.command, stdout=self._log, stderr=subprocess.STDOUT,
-                                        stdin=subprocess.DEVNULL, env=env)
+                                        stdin=subprocess.DEVNULL, env=env,
+                                        preexec_fn=die_with_parent(os.getpid()))
 
     def poll(self) -> int | None:
         return None if self.process is None else self.process.poll()
@@ -142,6 +204,7 @@ class NodeProcess:
             if proc.poll() is not None:
                 break
             proc.send_signal(sig)
+            self.ended_by = sig.name
             try:
                 proc.wait(wait)
             except subprocess.TimeoutExpired:
@@ -156,6 +219,8 @@ class TrialProcesses:
     """The node processes of one trial, stopped in reverse start order."""
 
     nodes: list[NodeProcess] = field(default_factory=list)
+    #: after :meth:`stop`: the nodes that did not stop on SIGINT in time -> the signal that did
+    forced: dict[str, str] = field(default_factory=dict)
 
     def start(self, env: dict[str, str], rt_priority: int = 0) -> None:
         """Start every node.
@@ -191,7 +256,10 @@ class TrialProcesses:
             deadline = time.monotonic() + grace
             while time.monotonic() < deadline and any(n.poll() is None for n in group):
                 time.sleep(0.01)
-        return {node.name: node.stop(timeout=0.0) for node in self.nodes}
+        stuck = [node for node in self.nodes if node.poll() is None and node.process is not None]
+        codes = {node.name: node.stop(timeout=0.0) for node in self.nodes}
+        self.forced = {node.name: node.ended_by or "" for node in stuck}
+        return codes
 
     def memory_kib(self) -> dict[str, int]:
         """Resident memory (VmRSS) of each running node process, KiB (Linux /proc)."""
@@ -208,6 +276,49 @@ class TrialProcesses:
         return rss
 
 
+def bag_losses(counts: Mapping[str, int], status: Mapping[str, str], namespace: str
+               ) -> list[str]:
+    """Return what the bag lacks (or has too much of) against the plant's final count.
+
+    The plant publishes one ``joint_states`` and one ``pressure`` per sample and says
+    how many in its final ``sim_status`` (``samples_published``, ``trial_complete``);
+    without a final status there is nothing to compare with (an interrupted trial).
+    """
+    if status.get("trial_complete") != "true":
+        return []
+    try:
+        samples = int(status["samples_published"])
+    except (KeyError, ValueError):
+        return []
+    from pm_description import interface as api
+
+    out = []
+    for spec in (api.STATE, api.PRESSURE):
+        topic = f"{namespace.rstrip('/')}/{spec.name}"
+        got = counts.get(topic, 0)
+        if got < samples:
+            out.append(f"the bag lost {samples - got} of the {samples} {topic} messages the "
+                       f"plant published (it holds {got})")
+        elif got > samples:
+            out.append(f"the bag holds {got} {topic} messages, {got - samples} more than the "
+                       f"{samples} the plant published: a second publisher?")
+    return out
+
+
+def recorded_losses(folder: Path, status: Mapping[str, str], namespace: str) -> list[str]:
+    """Return :func:`bag_losses` for the trial's bag (or why it cannot be read)."""
+    from pm_bag import bag_info
+
+    try:
+        info = bag_info(folder)
+    except Exception as exc:  # noqa: BLE001 -- any unreadable bag is reported, never raised
+        return [f"the bag {folder} cannot be read: {type(exc).__name__}: {exc}"]
+    lost = [] if info.get("complete") else [
+        f"the bag {folder} is incomplete (no summary): python -m pm_bag recover {folder}"]
+    return lost + bag_losses({t: v["message_count"] for t, v in info["topics"].items()},
+                             status, namespace)
+
+
 def summary_rows(msg: Any) -> Iterator[dict[str, Any]]:
     """Yield the per-iteration rows of one ``iteration_summary`` DiagnosticArray."""
     for status in msg.status:
@@ -221,7 +332,7 @@ def summary_rows(msg: Any) -> Iterator[dict[str, Any]]:
         yield row
 
 
-def recorded_summaries(folder: Path) -> dict[int, dict[str, Any]]:
+def recorded_summaries(folder: Path, namespace: str = "/") -> dict[int, dict[str, Any]]:
     """Return the iteration summaries the recorder wrote to the trial's bag (iteration -> row).
 
     Bring-up's own listener can miss the latched summaries when it discovers the
@@ -233,7 +344,8 @@ def recorded_summaries(folder: Path) -> dict[int, dict[str, Any]]:
 
     rows: dict[int, dict[str, Any]] = {}
     try:
-        for item in iter_decoded(folder, "/" + api.ITERATION_SUMMARY.name.lstrip("/")):
+        topic = f"{namespace.rstrip('/')}/{api.ITERATION_SUMMARY.name.lstrip('/')}"
+        for item in iter_decoded(folder, topic):
             for row in summary_rows(item.message):
                 rows[row["iteration"]] = row
     except Exception as exc:  # noqa: BLE001 -- any unreadable bag is reported, never raised
@@ -245,7 +357,7 @@ def recorded_summaries(folder: Path) -> dict[int, dict[str, Any]]:
 class _SummaryListener:
     """A small rclpy node in the bring-up that follows ``iteration_summary``."""
 
-    def __init__(self) -> None:
+    def __init__(self, namespace: str = "/") -> None:
         import rclpy
         from diagnostic_msgs.msg import DiagnosticArray
 
@@ -260,15 +372,33 @@ class _SummaryListener:
         rclpy.init(args=["--ros-args", "--disable-rosout-logs"],
                    signal_handler_options=SignalHandlerOptions.NO)
         self._rclpy = rclpy
-        self.node = rclpy.create_node("pm_bringup")
+        self.node = rclpy.create_node("pm_bringup", namespace=namespace)
         self.rows: dict[int, dict[str, Any]] = {}
         self.sim_status: dict[str, str] = {}
         self._summary_topic = api.ITERATION_SUMMARY.name
+        self._exclusive_topics = [self.node.resolve_topic_name(spec.name) for spec in (
+            api.STATE, api.PRESSURE_COMMAND, api.ITERATION_SUMMARY)]
         self._summaries = self.node.create_subscription(
             DiagnosticArray, api.ITERATION_SUMMARY.name, self._on_summary,
             qos_profile(api.ITERATION_SUMMARY))
         self.node.create_subscription(DiagnosticArray, api.SIM_STATUS.name, self._on_sim_status,
                                       qos_profile(api.SIM_STATUS))
+        #: the controller's mode changes worth a console line: (mode, fault_kind, reason)
+        self.controller_events: list[tuple[str, str, str]] = []
+        self._controller_mode = ""
+        self.node.create_subscription(DiagnosticArray, api.CONTROLLER_STATUS.name,
+                                      self._on_controller_status,
+                                      qos_profile(api.CONTROLLER_STATUS))
+
+    def _on_controller_status(self, msg: Any) -> None:
+        for status in msg.status:
+            values = {kv.key: kv.value for kv in status.values}
+            mode = values.get("mode", "")
+            if mode != self._controller_mode:
+                if mode in NOTABLE_MODES or self._controller_mode in NOTABLE_MODES:
+                    self.controller_events.append((mode, values.get("fault_kind", ""),
+                                                   values.get("reason", "")))
+                self._controller_mode = mode
 
     def _on_summary(self, msg: Any) -> None:
         for row in summary_rows(msg):
@@ -286,6 +416,37 @@ class _SummaryListener:
         """
         return self._summaries.get_publisher_count() > 0
 
+    def other_publishers(self) -> str:
+        """Say who publishes a loop topic of this trial besides its one node ('' if no one).
+
+        A trial's plant is the only publisher of joint_states and its controller the only
+        one of pressure_command and iteration_summary: a second one in the namespace is a
+        second trial of the same name (or a stray node), whose samples would mix with
+        these.  Read from the graph (discovery), nothing per sample.
+        """
+        for topic in self._exclusive_topics:
+            infos = self.node.get_publishers_info_by_topic(topic)
+            if len(infos) > 1:
+                names = ", ".join(sorted(
+                    f"{i.node_namespace.rstrip('/')}/{i.node_name}"
+                    if "UNKNOWN" not in i.node_name else "a node not yet named in the graph"
+                    for i in infos))
+                return f"{len(infos)} publishers on {topic}: {names}"
+        return ""
+
+    def nodes_in_namespace(self, listen_s: float) -> list[str]:
+        """Return the other nodes of this namespace seen within ``listen_s`` of discovery."""
+        deadline = time.monotonic() + listen_s
+        while time.monotonic() < deadline:
+            self._rclpy.spin_once(self.node, timeout_sec=0.05)
+        mine = self.node.get_namespace()
+        found = sorted(f"{ns.rstrip('/')}/{name}"
+                       for name, ns in self.node.get_node_names_and_namespaces() if ns == mine)
+        me = self.node.get_fully_qualified_name()
+        if me in found:          # the graph lists this listener too: once
+            found.remove(me)
+        return found
+
     def discovery_state(self) -> str:
         """Say what this listener knows of the summaries' publisher (for a loss report)."""
         return (f"iteration_summary publishers in the graph: "
@@ -300,28 +461,55 @@ class _SummaryListener:
         self._rclpy.try_shutdown()
 
 
+def _nested(values: Mapping[str, Any]) -> dict[str, Any]:
+    """``{"a.b": 1}`` as a params file nests it: ``{"a": {"b": 1}}``."""
+    out: dict[str, Any] = {}
+    for name, value in values.items():
+        node = out
+        *parents, leaf = name.split(".")
+        for part in parents:
+            node = node.setdefault(part, {})
+        node[leaf] = value
+    return out
+
+
 def _plant_nodes(plant: str, folder: Path, params: Path, overrides: dict[str, Any],
-                 clock_mode: str, rig: dict[str, Any]) -> list[NodeProcess]:
-    """Return the plant's processes: ``pm_sim``, or ``pm_rig_driver`` (+ the board emulator)."""
+                 clock_mode: str, rig: dict[str, Any], namespace: str,
+                 scenario_file: Path) -> list[NodeProcess]:
+    """Return the plant's processes: ``pm_sim``, or ``pm_rig_driver`` (+ the board emulator).
+
+    ``params``: the nodes' (namespaced) params file; ``scenario_file``: the trial's scenario.
+    """
+    import yaml
+
     logs = folder / "logs"
     if plant == "sim":
         return [NodeProcess("pm_sim", node_command("pm_sim", params, {
-            "clock_mode": clock_mode, **overrides}), logs / "pm_sim.log")]
+            "clock_mode": clock_mode, **overrides}, namespace), logs / "pm_sim.log")]
     nodes = []
     port = rig.get("port")
     if rig.get("emulate"):
         port = str(folder / "board.pty")   # the emulator's pty, as a symlink
         nodes.append(NodeProcess("pm_board_emulator", [
-            sys.executable, "-m", "pm_rig_driver.board_emulator", "--scenario", str(params),
+            sys.executable, "-m", "pm_rig_driver.board_emulator", "--scenario",
+            str(scenario_file),
             "--link", port], logs / "pm_board_emulator.log"))
     if port:
         overrides = {**overrides, "serial.port": port}
-    # Node-qualified, so that they win over the pm_rig_driver section of --rig-params.
-    command = node_command("pm_rig_driver", params,
-                           {f"pm_rig_driver:{name}": value for name, value in overrides.items()})
+    # In a params file of their own, last and keyed by the node: they win over the
+    # pm_rig_driver section of --rig-params (a node-qualified -p cannot name a namespace).
+    command = node_command("pm_rig_driver", params, {}, namespace)
+    files = []
     if rig.get("params"):     # the driver's own params file, after the scenario's
-        at = command.index("--params-file") + 2
-        command[at:at] = ["--params-file", str(rig["params"])]
+        rig_params = folder / "rig_params.yaml"
+        rig_params.write_text(namespaced_params(Path(rig["params"]).read_text(), namespace))
+        files.append(rig_params)
+    forced = folder / "rig_overrides.yaml"
+    forced.write_text(yaml.safe_dump({f"{namespace.rstrip('/')}/pm_rig_driver": {
+        "ros__parameters": _nested(overrides)}}, sort_keys=False))
+    files.append(forced)
+    for file in files:
+        command += ["--params-file", str(file)]
     nodes.append(NodeProcess("pm_rig_driver", command, logs / "pm_rig_driver.log"))
     return nodes
 
@@ -329,6 +517,16 @@ def _plant_nodes(plant: str, folder: Path, params: Path, overrides: dict[str, An
 def _sigterm_as_interrupt(signum: int, frame: Any) -> None:
     """SIGTERM stops a trial as Ctrl-C does: every node stopped, the bag closed."""
     raise KeyboardInterrupt
+
+
+class _DeferredInterrupts:
+    """A SIGINT/SIGTERM handler that only counts: the trial's stop must not be cut short."""
+
+    def __init__(self) -> None:
+        self.count = 0
+
+    def __call__(self, signum: int, frame: Any) -> None:
+        self.count += 1
 
 
 def _write_memory(memory: dict[int, dict[str, int]], path: Path, log: Any) -> None:
@@ -353,8 +551,13 @@ def run_trial(scenario: Scenario, scenario_path: Path, iterations: int, clock_mo
               log: Any = sys.stderr, plant: str = "sim",
               rig: dict[str, Any] | None = None,
               node_params: dict[str, dict[str, Any]] | None = None,
-              rt_priority: int = 0) -> tuple[Path, list[dict[str, Any]]]:
+              rt_priority: int = 0, losses: list[str] | None = None
+              ) -> tuple[Path, list[dict[str, Any]]]:
     """Run one trial; returns its folder and the per-iteration rows.
+
+    ``losses`` (if given) receives one line for each thing the trial lost that its
+    rows do not show: a file that could not be written, a learning-buffer save that
+    failed, samples the bag lacks (:func:`recorded_losses`).
 
     ``node_params`` (node name -> {parameter: value}) are passed as ``-p`` to that
     node after bring-up's own settings (so they win); in lockstep
@@ -369,31 +572,40 @@ def run_trial(scenario: Scenario, scenario_path: Path, iterations: int, clock_mo
         raise ScenarioError(f"trial folder '{folder}' exists and is not empty; choose another "
                             "--trial name")
     folder.mkdir(parents=True, exist_ok=True)
-    params = folder / "params.yaml"
-    params.write_text(f"# pm_bringup: scenario '{scenario.name}' from {scenario_path}\n"
-                      + scenario.to_yaml())
+    scenario_file = folder / "params.yaml"
+    scenario_file.write_text(f"# pm_bringup: scenario '{scenario.name}' from {scenario_path}\n"
+                             + scenario.to_yaml())
+    # Every node of the trial runs in its namespace: two trials on one domain never meet.
+    namespace = trial_namespace(trial)
+    params = folder / "logs" / "ros_params.yaml"
+    params.parent.mkdir(parents=True, exist_ok=True)
+    params.write_text(f"# pm_bringup: params.yaml for the nodes in {namespace}\n"
+                      + namespaced_params(scenario.to_yaml(), namespace))
     buffers = folder / "buffers"
     subscribers = 2 + (1 if record else 0)  # controller, reference (+ recorder) on joint_states
     nodes: list[NodeProcess] = []
     if record:
         nodes.append(NodeProcess("pm_recorder", node_command("pm_recorder", params, {
-            "bag.folder": str(folder), "bag.trial": trial, "scenario_file": str(params),
-            **extra.get("pm_recorder", {})}),
+            "bag.folder": str(folder), "bag.trial": trial, "scenario_file": str(scenario_file),
+            "clock_mode": clock_mode, **extra.get("pm_recorder", {})}, namespace),
             folder / "logs" / "pm_recorder.log"))
     nodes.append(NodeProcess("pm_ilc_controller", node_command("pm_ilc_controller", params, {
         "trial.iterations": iterations, "buffers.directory": str(buffers),
         "start.min_command_subscribers": 1 + int(record),
-        "start.min_state_subscribers": int(record), **extra.get("pm_ilc_controller", {})}),
+        "start.min_state_subscribers": int(record), **extra.get("pm_ilc_controller", {})},
+        namespace),
         folder / "logs" / "pm_ilc_controller.log"))
     nodes.append(NodeProcess("pm_reference", node_command("pm_reference", params, {
-        "start.min_reference_subscribers": int(record), **extra.get("pm_reference", {})}),
+        "start.min_reference_subscribers": int(record), **extra.get("pm_reference", {})},
+        namespace),
         folder / "logs" / "pm_reference.log"))
     nodes += _plant_nodes(plant, folder, params, {
         "start.min_subscribers": subscribers,
         "start.min_pressure_subscribers": int(record),
         "start.min_command_publishers": 1,
         "trial.iterations": iterations,
-        **extra.get("pm_sim" if plant == "sim" else "pm_rig_driver", {})}, clock_mode, rig or {})
+        **extra.get("pm_sim" if plant == "sim" else "pm_rig_driver", {})}, clock_mode, rig or {},
+        namespace, scenario_file)
     processes = TrialProcesses(nodes)
     env = trial_environment(os.environ)
     print(discovery_report(os.environ, env), file=log)
@@ -401,11 +613,13 @@ def run_trial(scenario: Scenario, scenario_path: Path, iterations: int, clock_mo
     # it from the environment at init); the caller's environment is restored after the trial.
     caller_range = os.environ.get(DISCOVERY_RANGE)
     os.environ[DISCOVERY_RANGE] = env[DISCOVERY_RANGE]
-    listener = _SummaryListener()
+    listener = _SummaryListener(namespace)
     started = time.monotonic()
     interrupted = False
     failed: NodeProcess | None = None
     shown = 0
+    reported = 0
+    next_graph_check = 0.0
     finished_at: float | None = None
     arrivals: dict[int, float] = {}
     memory: dict[int, dict[str, int]] = {}
@@ -414,103 +628,152 @@ def run_trial(scenario: Scenario, scenario_path: Path, iterations: int, clock_mo
     # SIGINT ignored, and rclpy's own handlers are off in this process (_SummaryListener).
     previous_sigint = signal.signal(signal.SIGINT, signal.default_int_handler)
     try:
-        processes.start(env, rt_priority)
-        print(f"[pm_bringup] trial '{trial}': {iterations} iterations of {scenario.name}, "
-              f"{clock_mode} clock, {'recording' if record else 'not recording'}"
-              + (", plant: rig driver ("
-                 + ("emulated board" if (rig or {}).get("emulate") else "board") + ")"
-                 if plant == "rig" else ""), file=log)
-        while True:
-            listener.spin_once(0.05)
-            rows = listener.rows
-            new = sorted(i for i in rows if i > shown)
-            for i in new:
-                r = rows[i]
-                arrivals[i] = time.monotonic()
-                memory[i] = processes.memory_kib()
-                print(f"[pm_bringup] iteration {i:3d}  rms e1 {r['rms_e1']:.3e} m  "
-                      f"max|gamma2| {r['max_gamma2']:.3e} m/s  "
-                      f"({time.monotonic() - started:.1f} s)", file=log, flush=True)
-                shown = i
-            complete = listener.sim_status.get("trial_complete") == "true"
-            if len(rows) >= iterations or complete:
-                # Wait for the plant's final status (its late/missing counts), or for the
-                # summaries still missing when the plant finished first: a fault can cost
-                # iterations (the plant ends on time, not on the learned count), and on a
-                # loaded machine this process can discover the controller only after the
-                # trial -- the summaries are latched (transient_local), so they still come.
-                if finished_at is None:
-                    finished_at = time.monotonic()
-                grace = ((2.0 if complete else 5.0) if listener.summary_publisher_matched()
-                         else SUMMARY_GRACE_S)
-                if ((complete and len(rows) >= iterations)
-                        or time.monotonic() - finished_at > grace):
+        try:
+            in_use = listener.nodes_in_namespace(NAMESPACE_CHECK_S)
+            if in_use:
+                raise RuntimeError(f"the namespace {namespace} of trial '{trial}' is in use by "
+                                   f"{', '.join(in_use)}: another pm_bringup --trial {trial} is "
+                                   "running on this domain; choose another --trial name")
+            processes.start(env, rt_priority)
+            print(f"[pm_bringup] trial '{trial}' (namespace {namespace}): {iterations} "
+                  f"iterations of {scenario.name}, "
+                  f"{clock_mode} clock, {'recording' if record else 'not recording'}"
+                  + (", plant: rig driver ("
+                     + ("emulated board" if (rig or {}).get("emulate") else "board") + ")"
+                     if plant == "rig" else ""), file=log)
+            while True:
+                listener.spin_once(0.05)
+                for mode, kind, reason in listener.controller_events[reported:]:
+                    print(f"[pm_bringup] controller: {mode}" + (f" ({kind})" if kind else "")
+                          + (f": {reason}" if reason else ""), file=log, flush=True)
+                reported = len(listener.controller_events)
+                rows = listener.rows
+                new = sorted(i for i in rows if i > shown)
+                for i in new:
+                    r = rows[i]
+                    arrivals[i] = time.monotonic()
+                    memory[i] = processes.memory_kib()
+                    print(f"[pm_bringup] iteration {i:3d}  rms e1 {r['rms_e1']:.3e} m  "
+                          f"max|gamma2| {r['max_gamma2']:.3e} m/s  "
+                          f"({time.monotonic() - started:.1f} s)", file=log, flush=True)
+                    shown = i
+                complete = listener.sim_status.get("trial_complete") == "true"
+                if len(rows) >= iterations or complete:
+                    # Wait for the plant's final status (its late/missing counts), or for the
+                    # summaries still missing when the plant finished first: a fault can cost
+                    # iterations (the plant ends on time, not on the learned count), and on a
+                    # loaded machine this process can discover the controller only after the
+                    # trial -- the summaries are latched (transient_local), so they still come.
+                    if finished_at is None:
+                        finished_at = time.monotonic()
+                    grace = ((2.0 if complete else 5.0) if listener.summary_publisher_matched()
+                             else SUMMARY_GRACE_S)
+                    if ((complete and len(rows) >= iterations)
+                            or time.monotonic() - finished_at > grace):
+                        break
+                failed = processes.exited()
+                if failed is not None:
                     break
-            failed = processes.exited()
-            if failed is not None:
+                if time.monotonic() - started > timeout:
+                    raise TimeoutError(f"trial did not finish {iterations} iterations in "
+                                       f"{timeout:g} s")
+                if time.monotonic() >= next_graph_check:
+                    next_graph_check = time.monotonic() + GRAPH_CHECK_PERIOD_S
+                    intruders = listener.other_publishers()
+                    if intruders:
+                        raise RuntimeError(
+                            f"a second trial in this trial's namespace {namespace} ({intruders}"
+                            f"): another pm_bringup --trial {trial}? Stopped: neither trial's "
+                            "record can be trusted")
+        except KeyboardInterrupt:
+            interrupted = True
+        finally:
+            # From here on a signal is noted, not raised: the nodes are stopped and the
+            # summary written whatever the user presses (restored at the end).
+            deferred = _DeferredInterrupts()
+            signal.signal(signal.SIGINT, deferred)
+            signal.signal(signal.SIGTERM, deferred)
+            codes = processes.stop()
+            discovery = listener.discovery_state()
+            listener.close()
+            if caller_range is None:
+                os.environ.pop(DISCOVERY_RANGE, None)
+            else:
+                os.environ[DISCOVERY_RANGE] = caller_range
+        live = dict(listener.rows)
+        if len(live) < iterations:
+            recorded = recorded_summaries(folder, namespace) if record else {}
+            added = sorted(set(recorded) - set(live))
+            live.update({i: recorded[i] for i in added})
+            print(f"[pm_bringup] {len(live) - len(added)} of {iterations} iteration summaries "
+                  f"arrived here live ({discovery})"
+                  + (f"; iterations {', '.join(map(str, added))} read from the bag"
+                     if added else "")
+                  + (f"; the trial has {len(live)} of {iterations}" if len(live) < iterations
+                     else ""), file=log)
+        rows = [live[i] for i in sorted(live)]
+        lost = losses if losses is not None else []
+        outputs: list[tuple[Path, Callable[[Path], None]]] = []
+        if rows:
+            outputs.append((folder / "summary.csv", lambda path: write_csv(rows, path)))
+        if memory:
+            outputs.append((folder / "memory.csv", lambda path: _write_memory(memory, path, log)))
+        for path, write in outputs:
+            try:
+                write(path)
+            except OSError as exc:
+                lost.append(f"could not write {_os_error_text(exc)}")
+                try:
+                    path.unlink()    # no empty or half file that looks like a result
+                except OSError:
+                    pass
+        for mode, kind, reason in listener.controller_events:
+            if kind == BUFFER_SAVE_FAULT and mode == "fault":
+                lost.append(f"the controller could not save its learning buffers: {reason}")
                 break
-            if time.monotonic() - started > timeout:
-                raise TimeoutError(f"trial did not finish {iterations} iterations in {timeout:g} s")
-    except KeyboardInterrupt:
-        interrupted = True
+        if record and failed is None:
+            lost += recorded_losses(folder, listener.sim_status, namespace)
+        done = sorted(arrivals)
+        plant_rate = listener.sim_status.get("loop_samples_per_s")
+        if plant_rate is not None:
+            # The plant's own figure (lockstep): arrival times of the summaries here can bunch
+            # up when this process is slow to discover a fast trial.
+            print(f"[pm_bringup] loop throughput: {plant_rate} samples/s over "
+                  f"{listener.sim_status.get('loop_samples')} samples from iteration 2 on "
+                  f"({clock_mode}, {'recording' if record else 'not recording'}, measured by the "
+                  "plant)", file=log)
+        elif len(done) >= 2:
+            # Between the first and the last iteration end: start-up excluded.
+            span = arrivals[done[-1]] - arrivals[done[0]]
+            samples = (len(done) - 1) * scenario.reference().samples
+            print(f"[pm_bringup] loop throughput: {samples} samples in {span:.2f} s = "
+                  f"{samples / span:.0f} samples/s ({clock_mode}, "
+                  f"{'recording' if record else 'not recording'}, iterations "
+                  f"{done[1]}-{done[-1]})", file=log)
+        status = listener.sim_status
+        if status:
+            print(f"[pm_bringup] plant: {status.get('samples_published', '?')} samples, late "
+                  f"commands {status.get('late_commands', '?')}, missing commands "
+                  f"{status.get('missing_commands', '?')} "
+                  f"({status.get('clock_mode', clock_mode)}); "
+                  f"{status.get('samples_before_first_command', '0')} samples held before the "
+                  f"first command, {status.get('tick_overruns', '0')} tick overruns", file=log)
+        if failed is not None:
+            raise RuntimeError(f"node {failed.name} exited with code {failed.poll()} during the "
+                               f"trial; its log ({failed.log_path}) ends:\n{failed.log_tail()}")
+        for name, sig in processes.forced.items():
+            print(f"[pm_bringup] {name} did not stop within its grace period after SIGINT: "
+                  f"ended with {sig}; see {folder / 'logs' / (name + '.log')}", file=log)
+        bad = {name: code for name, code in codes.items()
+               if code not in (0, None, -2, 130) and name not in processes.forced}
+        if bad:
+            print(f"[pm_bringup] warning: exit codes {bad}; see {folder / 'logs'}", file=log)
+        if interrupted or deferred.count:
+            print("[pm_bringup] interrupted: every node stopped", file=log)
+        return folder, rows
     finally:
-        codes = processes.stop()
-        discovery = listener.discovery_state()
-        listener.close()
-        if caller_range is None:
-            os.environ.pop(DISCOVERY_RANGE, None)
-        else:
-            os.environ[DISCOVERY_RANGE] = caller_range
         signal.signal(signal.SIGTERM, previous_sigterm)
         signal.signal(signal.SIGINT, previous_sigint)
-    live = dict(listener.rows)
-    if len(live) < iterations:
-        recorded = recorded_summaries(folder) if record else {}
-        added = sorted(set(recorded) - set(live))
-        live.update({i: recorded[i] for i in added})
-        print(f"[pm_bringup] {len(live) - len(added)} of {iterations} iteration summaries "
-              f"arrived here live ({discovery})"
-              + (f"; iterations {', '.join(map(str, added))} read from the bag" if added else "")
-              + (f"; the trial has {len(live)} of {iterations}" if len(live) < iterations
-                 else ""), file=log)
-    rows = [live[i] for i in sorted(live)]
-    if rows:
-        write_csv(rows, folder / "summary.csv")
-    if memory:
-        _write_memory(memory, folder / "memory.csv", log)
-    done = sorted(arrivals)
-    plant_rate = listener.sim_status.get("loop_samples_per_s")
-    if plant_rate is not None:
-        # The plant's own figure (lockstep): arrival times of the summaries here can bunch
-        # up when this process is slow to discover a fast trial.
-        print(f"[pm_bringup] loop throughput: {plant_rate} samples/s over "
-              f"{listener.sim_status.get('loop_samples')} samples from iteration 2 on "
-              f"({clock_mode}, {'recording' if record else 'not recording'}, measured by the "
-              "plant)", file=log)
-    elif len(done) >= 2:
-        # Between the first and the last iteration end: start-up excluded.
-        span = arrivals[done[-1]] - arrivals[done[0]]
-        samples = (len(done) - 1) * scenario.reference().samples
-        print(f"[pm_bringup] loop throughput: {samples} samples in {span:.2f} s = "
-              f"{samples / span:.0f} samples/s ({clock_mode}, "
-              f"{'recording' if record else 'not recording'}, iterations "
-              f"{done[1]}-{done[-1]})", file=log)
-    status = listener.sim_status
-    if status:
-        print(f"[pm_bringup] plant: {status.get('samples_published', '?')} samples, late "
-              f"commands {status.get('late_commands', '?')}, missing commands "
-              f"{status.get('missing_commands', '?')} ({status.get('clock_mode', clock_mode)}); "
-              f"{status.get('samples_before_first_command', '0')} samples held before the "
-              f"first command, {status.get('tick_overruns', '0')} tick overruns", file=log)
-    if failed is not None:
-        raise RuntimeError(f"node {failed.name} exited with code {failed.poll()} during the "
-                           f"trial; its log ({failed.log_path}) ends:\n{failed.log_tail()}")
-    bad = {name: code for name, code in codes.items() if code not in (0, None, -2, 130)}
-    if bad:
-        print(f"[pm_bringup] warning: exit codes {bad}; see {folder / 'logs'}", file=log)
-    if interrupted:
-        print("[pm_bringup] interrupted: every node stopped", file=log)
-    return folder, rows
 
 
 def _build_parser() -> argparse.ArgumentParser:
@@ -568,11 +831,32 @@ def parse_node_params(items: Sequence[str]) -> dict[str, dict[str, Any]]:
     return out
 
 
-def main(argv: Sequence[str] | None = None) -> int:
+def _os_error_text(exc: OSError) -> str:
+    """Return "<file>: <error>" for an OSError (no traceback, no errno noise)."""
+    where = exc.filename if exc.filename is not None else "?"
+    return f"{where}: {exc.strerror or exc}"
+
+
+def trial_paths(folder: Path, trial: str, record: bool) -> list[str]:
+    """Return the lines that list the trial's files: only those that exist."""
+    lines = []
+    if record and (folder / "metadata.yaml").is_file():
+        lines.append(f"  bag:       {folder}/  (rosbag2, MCAP storage: metadata.yaml + "
+                     f"{trial}_0.mcap)")
+    elif record and (folder / f"{trial}_0.mcap").is_file():
+        lines.append(f"  bag:       {folder / (trial + '_0.mcap')}  (incomplete: no "
+                     f"metadata.yaml; python -m pm_bag recover {folder})")
+    for label, path in (("summary:", folder / "summary.csv"), ("buffers:", folder / "buffers"),
+                        ("logs:", folder / "logs")):
+        if path.exists():
+            lines.append(f"  {label:<10} {path}" + ("/" if path.is_dir() else ""))
+    return lines
+
+
+def _main(argv: Sequence[str] | None = None) -> int:
     args = _build_parser().parse_args(argv)
+    losses: list[str] = []
     try:
-        if args.iterations < 1:
-            raise ScenarioError(f"--iterations {args.iterations} must be >= 1")
         if not 0 <= args.rt_priority <= 99:
             raise ScenarioError(f"--rt-priority {args.rt_priority} must be in 0..99 "
                                 "(0 = normal scheduling)")
@@ -587,13 +871,13 @@ def main(argv: Sequence[str] | None = None) -> int:
             raise ScenarioError(f"--rig-params '{args.rig_params}' does not exist")
         path = args.scenario if args.scenario is not None else paper_scenario_path(args.case)
         overrides = parse_overrides(args.set)
-        node_params = parse_node_params(args.param)
+        node_params = check_node_params(parse_node_params(args.param))
         if args.clock_mode == "realtime" and "initial_state__mode" not in overrides:
             # A realtime trial starts from rest, as a rig does, and runs the lead-in: the
             # paper's on-orbit start needs the plant moving at exactly t0, which only
             # lockstep can arrange (a realtime controller takes over ~0.1 s late).
             overrides["initial_state__mode"] = "rest"
-        scenario = load_scenario(path).with_values(**overrides)
+        scenario = with_absolute_files(load_scenario(path).with_values(**overrides))
         reference = scenario.reference()
         plant = scenario.plant()
         lead = scenario.lead_in(reference)
@@ -602,19 +886,28 @@ def main(argv: Sequence[str] | None = None) -> int:
                             None if lead is not None else scenario.initial_state(reference),
                             sample_period=reference.dt)
         kind = "rig" if args.plant == "rig" else args.clock_mode
-        trial = args.trial or f"{scenario.name}_{kind}_{datetime.now().strftime('%Y%m%d-%H%M%S')}"
+        trial = check_trial_name(
+            args.trial or f"{scenario.name}_{kind}_{datetime.now().strftime('%Y%m%d-%H%M%S')}")
         seconds = args.iterations * reference.period + (lead.period if lead else 0.0)
+        check_iterations(args.iterations, seconds,
+                         time.time() if args.clock_mode == "realtime" else 0.0)
         timeout = args.timeout if args.timeout is not None else 60.0 + 10.0 * seconds
         folder, rows = run_trial(scenario, Path(path), args.iterations, args.clock_mode,
                                  args.bags, trial, not args.no_record, timeout,
                                  plant=args.plant, rig={"port": args.port, "emulate": args.emulate,
                                                         "params": args.rig_params},
-                                 node_params=node_params, rt_priority=args.rt_priority)
+                                 node_params=node_params, rt_priority=args.rt_priority,
+                                 losses=losses)
     except (ScenarioError, TrajectoryError) as exc:
         print(f"pm_bringup: error: {exc}", file=sys.stderr)
         return 2
     except (RuntimeError, TimeoutError) as exc:
+        for line in losses:
+            print(f"pm_bringup: lost: {line}", file=sys.stderr)
         print(f"pm_bringup: {exc}", file=sys.stderr)
+        return 1
+    except OSError as exc:    # a read-only or full bags folder: the file and the error
+        print(f"pm_bringup: error: {_os_error_text(exc)}", file=sys.stderr)
         return 1
     settings = scenario.controller()
     limits = Limits(float(settings.kb1), float(settings.kb2), scenario.position_limit,
@@ -623,12 +916,20 @@ def main(argv: Sequence[str] | None = None) -> int:
         print(format_table(rows, title=f"{trial}: {len(rows)} iterations "
                                        f"(kb1 = {limits.kb1:g} m, kb2 = {limits.kb2:g} m/s)"))
     print(f"\ntrial folder: {folder}/")
-    if not args.no_record:
-        print(f"  bag:       {folder}/  (rosbag2, MCAP storage: metadata.yaml + {trial}_0.mcap)")
-    print(f"  summary:   {folder / 'summary.csv'}")
-    print(f"  buffers:   {folder / 'buffers'}/")
-    print(f"  logs:      {folder / 'logs'}/")
-    return 0 if len(rows) >= args.iterations else 1
+    for line in trial_paths(folder, trial, record=not args.no_record):
+        print(line)
+    for line in losses:
+        print(f"pm_bringup: lost: {line}", file=sys.stderr)
+    return 0 if len(rows) >= args.iterations and not losses else 1
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    """Run ``pm_bringup``; Ctrl-C at any moment ends with one line and no traceback."""
+    try:
+        return _main(argv)
+    except KeyboardInterrupt:   # outside run_trial's own stop (which reports itself)
+        print("pm_bringup: interrupted", file=sys.stderr)
+        return 130
 
 
 if __name__ == "__main__":
