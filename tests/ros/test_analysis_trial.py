@@ -42,7 +42,8 @@ from support.analysis import assert_rows_close, run_cli
 
 ITERATIONS = 3
 TRIAL = "lockstep3"
-FIGURES = ("fig_errors.png", "fig_control_first.png", "fig_control_last.png", "fig_states.png")
+FIGURES = ("fig_errors.png", "fig_control_first.png", "fig_control_last.png", "fig_states.png",
+           "fig_energy.png")
 ROOT = Path(__file__).resolve().parents[2]
 
 

@@ -180,6 +180,12 @@ class RecordedTrial:
         return [iteration_metrics(self.iteration_signals(i), self.limits, int(label))
                 for i, label in enumerate(self.iterations)]
 
+    def energy(self) -> Any:
+        """E_i(T) of (9) per complete iteration (:func:`pm_ilc_tools.energy.trial_energy`)."""
+        from .energy import trial_energy
+
+        return trial_energy(self.scenario, self.iterations, self.signals, self.lead_in["u"])
+
     def summary_difference(self, rows: Sequence[Mapping[str, Any]] | None = None
                            ) -> tuple[float, int] | None:
         """Compare :meth:`table` with the controller's own ``iteration_summary``.
@@ -743,7 +749,7 @@ def draw_convergence(tables: Mapping[str, Sequence[Mapping[str, Any]]], path: Pa
 
 
 def draw_trial_figures(trial: RecordedTrial, out_dir: Path) -> list[Path]:
-    """Fig. 3/4 (errors), Fig. 5/6 (control, first and last iteration) and the states.
+    """Fig. 3/4 (errors), Fig. 5/6 (control, first and last iteration), the states, E_i(T).
 
     The same figure functions as ``pm_ilc_offline``; ``u_d`` (the desired input
     of the scenario's plant model) is drawn when the model can be built.
@@ -771,4 +777,6 @@ def draw_trial_figures(trial: RecordedTrial, out_dir: Path) -> list[Path]:
         figures.states_with_constraints(t, s["x1"], s["x2"], s["x1r"], s["x2r"],
                                         trial.limits.ks1, trial.limits.ks2,
                                         out_dir / "fig_states.png", name),
+        figures.energy({trial.label: trial.energy()}, out_dir / "fig_energy.png",
+                       f"composite energy (9) -- {name}"),
     ]

@@ -10,6 +10,7 @@ offline run's table, computed by the same function -- and writes into
     <bag>/fig_errors.png    Fig. 3/4: e1 over the period, gamma2 and e2, with the barriers
     <bag>/fig_control_first.png, fig_control_last.png   Fig. 5/6: u, u_ilc, u_r
     <bag>/fig_states.png    x1, x2 of the first and last iteration against the constraints
+    <bag>/fig_energy.png    E_i(T) of (9) per iteration, against Theorem 1's bound (26)
 
 ``--rerun`` also runs the control law on each bag's recorded states and
 reference, sample by sample as the controller did, and prints the largest

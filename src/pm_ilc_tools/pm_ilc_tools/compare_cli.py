@@ -50,7 +50,8 @@ from pm_ilc_controller.metrics import Limits, trial_table, write_csv
 from pm_ilc_controller.simulation import simulate
 
 __all__ = ["main", "ComparisonRow", "summarize", "run_offline", "load_bags", "format_comparison",
-           "comparison_csv", "iterations_csv", "draw_comparison", "LAW_LABELS"]
+           "comparison_csv", "iterations_csv", "draw_comparison", "violating_iterations",
+           "LAW_LABELS"]
 
 #: How each law is named in the table and the figure.
 LAW_LABELS = {"blf_ilc": "BLF-ILC", "p_ilc": "P-type ILC", "pd": "PD"}
@@ -228,8 +229,29 @@ def iterations_csv(results: Sequence[ComparisonRow], path: Path | None = None) -
     return text
 
 
+def violating_iterations(rows: Sequence[Mapping[str, Any]]) -> dict[str, list[int]]:
+    """Return the iterations that violated a constraint or crossed a barrier (table margins).
+
+    ``constraint``: ``|x1| >= ks1`` or ``|x2| >= ks2`` somewhere in the iteration
+    (margin_ks1 or margin_ks2 <= 0); ``barrier``: ``|e1| >= kb1`` or
+    ``|gamma2| >= kb2`` (margin_kb1 or margin_kb2 <= 0).
+    """
+    def where(*columns: str) -> list[int]:
+        return [int(r["iteration"]) for r in rows if any(r[c] <= 0.0 for c in columns)]
+
+    return {"constraint": where("margin_ks1", "margin_ks2"),
+            "barrier": where("margin_kb1", "margin_kb2")}
+
+
 def draw_comparison(results: Sequence[ComparisonRow], path: Path) -> Path:
-    """RMS e1 per iteration (log axis): colour and marker by law, line style by case."""
+    """RMS e1 per iteration (log axis): colour by law, marker fill and line style by case.
+
+    The first case's markers are filled, the others' open and larger, so two
+    cases whose curves coincide (a law that does not use kb1, kb2 gives the
+    same run in both bound cases) both stay visible; such a curve says so in
+    its label.  Iterations that crossed a barrier or violated a constraint are
+    marked (:func:`violating_iterations`).
+    """
     from . import figures  # matplotlib only when drawing
 
     cases = list(dict.fromkeys(r.case for r in results))
@@ -238,14 +260,25 @@ def draw_comparison(results: Sequence[ComparisonRow], path: Path) -> Path:
     lines = ("-", "--", ":", "-.")
     series: dict[str, dict[str, list[float]]] = {}
     styles: dict[str, dict[str, Any]] = {}
+    marks: dict[str, dict[str, list[int]]] = {}
+    drawn: list[tuple[ComparisonRow, str]] = []
     for r in results:
         label = f"{r.case}, {LAW_LABELS.get(r.law, r.law)}"
-        series[label] = {name: [row[name] for row in r.rows] for name in ("iteration", "rms_e1")}
-        j = laws.index(r.law)
+        values = {name: [row[name] for row in r.rows] for name in ("iteration", "rms_e1")}
+        same = [other.case for other, _ in drawn if other.law == r.law
+                and [row["rms_e1"] for row in other.rows] == values["rms_e1"]]
+        if same:
+            label += f" (identical to {same[0]})"
+        series[label] = values
+        drawn.append((r, label))
+        j, c = laws.index(r.law), cases.index(r.case)
         styles[label] = {"color": f"C{j}", "marker": markers[j % len(markers)],
-                         "linestyle": lines[cases.index(r.case) % len(lines)]}
+                         "linestyle": lines[c % len(lines)],
+                         "ms": 4 if c == 0 else 8, "lw": 1.6 if c == 0 else 1.0,
+                         "markerfacecolor": f"C{j}" if c == 0 else "none"}
+        marks[label] = violating_iterations(r.rows)
     return figures.convergence(series, path, "BLF-ILC against the baselines: RMS $e_1$ per "
-                               "iteration", columns=("rms_e1",), styles=styles)
+                               "iteration", columns=("rms_e1",), styles=styles, marks=marks)
 
 
 def _build_parser() -> argparse.ArgumentParser:

@@ -6,7 +6,8 @@ per-iteration table and writes, per scenario, into ``--out/<scenario>/``:
 
 * ``iterations.csv`` -- the table;
 * ``fig_errors.png`` (Fig. 3 / 4), ``fig_control_first.png`` (Fig. 5),
-  ``fig_control_last.png`` (Fig. 6), ``fig_convergence.png``, ``fig_states.png``;
+  ``fig_control_last.png`` (Fig. 6), ``fig_convergence.png``, ``fig_states.png``,
+  ``fig_energy.png`` (E_i(T) of (9) per iteration, :mod:`pm_ilc_tools.energy`);
 * ``learning_buffers.npz`` -- the final u_ilc and theta_hat, with the scenario;
 * ``scenario.yaml`` -- the full scenario as run (every parameter explicit).
 
@@ -28,6 +29,7 @@ from pm_description.scenario import PAPER_CASES, Scenario, ScenarioError, load_s
 from pm_description.trajectory import TrajectoryError
 
 from . import figures
+from .energy import trial_energy
 from pm_ilc_controller.buffers import BufferFileError
 from pm_ilc_controller.preconditions import desired_input_profile
 from pm_ilc_controller.metrics import Limits, format_table, iteration_metrics, write_csv
@@ -90,6 +92,9 @@ def draw_trial(record: TrialRecord, rows: list[dict[str, Any]], out_dir: Path) -
                             out_dir / "fig_convergence.png", f"learning convergence -- {name}"),
         figures.states_with_constraints(t, s["x1"], s["x2"], s["x1r"], s["x2r"], limits.ks1,
                                         limits.ks2, out_dir / "fig_states.png", name),
+        figures.energy({name: trial_energy(record.scenario, [r["iteration"] for r in rows], s,
+                                           record.lead_in.get("u"))},
+                       out_dir / "fig_energy.png", f"composite energy (9) -- {name}"),
     ]
     return paths
 

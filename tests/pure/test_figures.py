@@ -1,0 +1,118 @@
+"""Figures read at a glance: integer iteration ticks, log |e1|, legends off the barriers, marks."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from pm_ilc_tools import figures
+from pm_ilc_tools.compare_cli import draw_comparison, run_offline, violating_iterations
+from pm_ilc_tools.energy import trial_energy
+from pm_description.scenario import load_scenario, paper_scenario_path
+from pm_ilc_controller.simulation import simulate
+
+
+@pytest.fixture
+def drawn(monkeypatch):
+    """Keep the figures instead of writing them: the list of every figure drawn."""
+    kept = []
+
+    def keep(fig, path: Path) -> Path:
+        fig.canvas.draw()
+        kept.append(fig)
+        return path
+
+    monkeypatch.setattr(figures, "_save", keep)
+    yield kept
+    for fig in kept:
+        figures.plt.close(fig)
+
+
+def _legends_clear_of_axes(fig) -> None:
+    renderer = fig.canvas.get_renderer()
+    for ax in fig.axes:
+        legend = ax.get_legend()
+        if legend is None:
+            continue
+        box, area = legend.get_window_extent(renderer), ax.get_window_extent(renderer)
+        assert box.x0 >= area.x1, f"legend of {ax.get_title()!r} lies on the axes"
+
+
+def _iteration_ticks_are_integers(ax) -> None:
+    ticks = [t for t in ax.get_xticks() if ax.get_xlim()[0] <= t <= ax.get_xlim()[1]]
+    assert ticks and all(float(t).is_integer() for t in ticks), ticks
+
+
+def _series(count=8):
+    it = np.arange(1, count + 1)
+    return {"a": {"iteration": it, "rms_e1": 1e-4 / it, "max_e1": 2e-4 / it}}
+
+
+def test_convergence_ticks_are_whole_iterations_and_the_legend_is_off_the_axes(drawn):
+    figures.convergence(_series(), Path("x.png"))
+    (fig,) = drawn
+    _iteration_ticks_are_integers(fig.axes[0])
+    _legends_clear_of_axes(fig)
+
+
+def test_violations_are_marked_at_their_iterations(drawn):
+    figures.convergence(_series(), Path("x.png"), columns=("rms_e1",),
+                        marks={"a": {"constraint": [2, 5], "barrier": [7]}})
+    ax = drawn[0].axes[0]
+    points = {tuple(c.get_offsets()[:, 0].tolist()) for c in ax.collections}
+    assert points == {(2.0, 5.0), (7.0,)}
+    labels = ax.get_legend_handles_labels()[1]
+    assert figures.VIOLATION_MARKS["constraint"][0] in labels
+
+
+def test_the_errors_figure_has_a_log_e1_panel_and_its_legends_clear_the_barriers(drawn):
+    t = np.arange(100) * 0.01
+    e1 = np.outer(np.logspace(-3, -6, 20), np.sin(2 * np.pi * t) + 1.5)
+    figures.error_profiles(t, e1, e1, e1, 0.0048, 0.006, Path("x.png"), "test")
+    (fig,) = drawn
+    scales = [ax.get_yscale() for ax in fig.axes]
+    assert scales == ["linear", "log", "linear"]
+    # on the log panel the last iteration is not squashed onto the first
+    lines = fig.axes[1].get_lines()
+    assert lines[0].get_ydata().min() / lines[-2].get_ydata().max() > 100
+    _legends_clear_of_axes(fig)
+
+
+def test_the_comparison_tells_the_coinciding_baselines_apart_and_marks_their_violations(
+        drawn):
+    scenarios = [load_scenario(paper_scenario_path(c)) for c in ("paper_case1", "paper_case2")]
+    results = run_offline(scenarios, ["blf_ilc", "p_ilc"], 3, log=None)
+    draw_comparison(results, Path("x.png"))
+    ax = drawn[0].axes[0]
+    lines = {line.get_label(): line for line in ax.get_lines()}
+    twin = [name for name in lines if "identical to paper_case1" in name]
+    assert twin == ["paper_case2, P-type ILC (identical to paper_case1): RMS $e_1$"]
+    first = lines["paper_case1, P-type ILC: RMS $e_1$"]
+    assert lines[twin[0]].get_markerfacecolor() == "none" != first.get_markerfacecolor()
+    assert lines[twin[0]].get_markersize() > first.get_markersize()
+    p_type = next(r for r in results if r.law == "p_ilc")
+    violated = violating_iterations(p_type.rows)["constraint"]
+    assert violated, "the P-type baseline violates the constraints in these runs"
+    marked = sorted(x for c in ax.collections for x in c.get_offsets()[:, 0].tolist())
+    assert set(violated) <= set(marked)
+    blf = next(r for r in results if r.law == "blf_ilc")
+    assert violating_iterations(blf.rows) == {"constraint": [], "barrier": []}
+    _iteration_ticks_are_integers(ax)
+    _legends_clear_of_axes(drawn[0])
+
+
+def test_the_energy_figure_draws_e_and_the_bound_of_26(drawn):
+    scenario = load_scenario(paper_scenario_path("paper_case1"))
+    record = simulate(scenario, 4)
+    energy = trial_energy(scenario, range(1, 5), record.signals)
+    figures.energy({"case1": energy}, Path("x.png"))
+    (fig,) = drawn
+    top, bottom = fig.axes
+    total = next(line for line in top.get_lines() if line.get_label() == "$E_i(T)$")
+    np.testing.assert_array_equal(total.get_ydata(), energy.total)
+    bound = next(line for line in bottom.get_lines() if "bound of (26)" in line.get_label())
+    np.testing.assert_array_equal(bound.get_ydata(), -energy.dissipation[1:])
+    _iteration_ticks_are_integers(bottom)
+    _legends_clear_of_axes(fig)
