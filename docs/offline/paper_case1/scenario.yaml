@@ -17,6 +17,7 @@
       file: ''
     alignment:
       lead_in_duration: 1.0
+      dwell: 0.75
       position_tolerance: 1.0e-06
       velocity_tolerance: 1.0e-05
 pm_sim:
