@@ -106,6 +106,17 @@ def test_table_from_the_bag_is_the_offline_table(recorded, offline_table):
     assert recorded.summary_difference() == (0.0, ITERATIONS)
 
 
+def test_the_bags_composite_energy_is_the_offline_runs(recorded, offline_table):
+    from pm_ilc_tools.energy import trial_energy
+
+    record, _ = offline_table
+    offline = trial_energy(record.scenario, range(1, ITERATIONS + 1), record.signals)
+    from_bag = recorded.energy()
+    assert np.isfinite(from_bag.total).all()
+    np.testing.assert_allclose(from_bag.total, offline.total, rtol=1e-9)
+    np.testing.assert_allclose(from_bag.dissipation, offline.dissipation, rtol=1e-9)
+
+
 def test_cli_writes_the_csv_and_the_figures(trial_bag, recorded, tmp_path, capsys):
     import matplotlib.image
 
