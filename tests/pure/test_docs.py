@@ -176,7 +176,8 @@ def test_the_readme_links_every_docs_page():
         assert f"(docs/{page.name})" in readme, f"README.md does not link docs/{page.name}"
 
 
-README_TEST_COMMAND = "scripts/setup.sh && .venv/bin/python -m pytest tests"
+README_TEST_COMMAND = ("scripts/setup.sh && scripts/install_browser.sh && "
+                       ".venv/bin/python -m pytest tests")
 
 
 def test_the_readme_test_command_is_the_one_ci_runs():
@@ -185,10 +186,11 @@ def test_the_readme_test_command_is_the_one_ci_runs():
     blocks = re.findall(r"^```bash\n(.*?)^```", readme, flags=re.S | re.M)
     commands = [line.strip() for block in blocks for line in block.splitlines()]
     assert README_TEST_COMMAND in commands
-    setup, test = README_TEST_COMMAND.split(" && ")
+    *setup, test = README_TEST_COMMAND.split(" && ")
     ci = [line.strip() for line in (ROOT / ".ci" / "run").read_text().splitlines()
           if line.strip() and not line.strip().startswith("#")]
-    assert setup in ci, f".ci/run does not run {setup}"
+    for step in setup:
+        assert step in ci, f".ci/run does not run {step}"
     runs = re.findall(r"(\S*python -m pytest[^|&;\n]*)", "\n".join(ci))
     assert runs, ".ci/run runs no pytest"
     assert all(run.strip() == test for run in runs), runs

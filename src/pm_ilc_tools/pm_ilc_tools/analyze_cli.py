@@ -11,6 +11,9 @@ offline run's table, computed by the same function -- and writes into
     <bag>/fig_control_first.png, fig_control_last.png   Fig. 5/6: u, u_ilc, u_r
     <bag>/fig_states.png    x1, x2 of the first and last iteration against the constraints
     <bag>/fig_energy.png    E_i(T) of (9) per iteration, against Theorem 1's bound (26)
+    report.html             one self-contained page of every bag: scenario, table, E_i(T),
+                            the figures, faults and rejected samples, the bag's metadata
+                            (:mod:`pm_ilc_tools.report`; ``--no-report`` skips it)
 
 ``--rerun`` also runs the control law on each bag's recorded states and
 reference, sample by sample as the controller did, and prints the largest
@@ -27,6 +30,7 @@ from __future__ import annotations
 
 import argparse
 import sys
+import tempfile
 from pathlib import Path
 from typing import Any, Sequence
 
@@ -51,7 +55,9 @@ def _build_parser() -> argparse.ArgumentParser:
                         help="bag folder (bags/<trial>) or its .mcap file; several side by side")
     parser.add_argument("--out", type=Path, default=Path("results/analysis"),
                         help="output folder (results/analysis)")
-    parser.add_argument("--no-figures", action="store_true", help="skip the PNG figures")
+    parser.add_argument("--no-figures", action="store_true",
+                        help="skip the PNG files (the report still shows the figures)")
+    parser.add_argument("--no-report", action="store_true", help="skip report.html")
     parser.add_argument("--rerun", action="store_true",
                         help="re-run the law on the recorded states and compare with the "
                              "recorded u, u_ilc, u_r")
@@ -90,6 +96,30 @@ def _combined_table(tables: dict[str, list[dict[str, Any]]]) -> str:
     head = ["trial".ljust(width), "".ljust(width)]
     return "\n".join(prefix + "  " + line for prefix, line in
                      zip(head + [label.ljust(width) for label in labels], lines))
+
+
+def _write_report(trials: Sequence[RecordedTrial], labels: Sequence[str],
+                  tables: dict[str, list[dict[str, Any]]], out: Path,
+                  figures_dir: Path | None) -> Path:
+    """Write ``out/report.html``, drawing the figures into a scratch folder if not drawn."""
+    from .report import FIGURE_TITLES, TrialSection, read_status, render_report
+
+    with tempfile.TemporaryDirectory(prefix="pm_ilc_report_") as scratch:
+        where = figures_dir if figures_dir is not None else Path(scratch)
+        if figures_dir is None:
+            draw_convergence(tables, where / "fig_convergence.png")
+            for label, trial in zip(labels, trials):
+                draw_trial_figures(trial, where / label)
+        sections = []
+        for label, trial in zip(labels, trials):
+            pngs = {name: (where / label / name).read_bytes() for name, _ in FIGURE_TITLES
+                    if (where / label / name).is_file()}
+            sections.append(TrialSection(trial, label, tables[label], trial.energy(),
+                                         read_status(trial.bag), pngs))
+        convergence = (where / "fig_convergence.png").read_bytes()
+        path = out / "report.html"
+        render_report(sections, convergence, path=path)
+    return path
 
 
 def main(argv: Sequence[str] | None = None) -> int:
@@ -157,6 +187,9 @@ def main(argv: Sequence[str] | None = None) -> int:
         written.append(draw_convergence(tables, args.out / "fig_convergence.png"))
         for label, trial in zip(labels, trials):
             written += draw_trial_figures(trial, args.out / label)
+    if not args.no_report:
+        written.append(_write_report(trials, labels, tables, args.out,
+                                     None if args.no_figures else args.out))
     print(f"\nwritten to {args.out}/: " + ", ".join(str(p.relative_to(args.out)) for p in written))
     if skipped or failed_checks:
         for problem in [f"{bag}: skipped (unusable)" for bag in skipped] + failed_checks:

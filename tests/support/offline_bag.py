@@ -1,0 +1,111 @@
+"""A trial bag written from an offline run, without ROS: what pm_recorder would have recorded.
+
+The messages are built and serialised with rosbags' Jazzy type store and
+written with :class:`pm_bag.Rosbag2Writer` under the contract's topics, QoS
+and metadata records, so ``pm_ilc_tools.analysis.load_trial`` reads it as a
+recorded trial.  ``statuses`` adds ``controller_status`` / ``sim_status``
+messages (faults, rejected samples) at chosen sample indices.
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+from typing import Any, Mapping, Sequence
+
+import numpy as np
+from rosbags.typesys import Stores, get_typestore
+
+from pm_bag import QosProfile, Rosbag2Writer
+from pm_description import interface as api
+from pm_description.scenario import Scenario
+from pm_ilc_controller.simulation import simulate
+from pm_ilc_tools.analysis import SCENARIO_METADATA, SIGNAL_OF_LABEL, TRIAL_METADATA
+
+STORE = get_typestore(Stores.ROS2_JAZZY)
+T0_NS = 1_700_000_000_000_000_000  # the stamps' epoch: a plausible trial start
+
+
+def _new(type_name: str, **fields: Any) -> Any:
+    return STORE.types[type_name](**fields)
+
+
+def _cdr(msg: Any) -> bytes:
+    return bytes(STORE.serialize_cdr(msg, msg.__msgtype__))
+
+
+def _header(stamp_ns: int, frame_id: str = "") -> Any:
+    sec, nanosec = divmod(stamp_ns, 1_000_000_000)
+    return _new("std_msgs/msg/Header", frame_id=frame_id,
+                stamp=_new("builtin_interfaces/msg/Time", sec=sec, nanosec=nanosec))
+
+
+def _duration(seconds: float) -> Any:
+    ns = int(round(seconds * 1e9))
+    return _new("builtin_interfaces/msg/Duration", sec=ns // 1_000_000_000,
+                nanosec=ns % 1_000_000_000)
+
+
+def _joint_state(stamp_ns: int, names: Sequence[str], position: Sequence[float],
+                 velocity: Sequence[float] = ()) -> bytes:
+    return _cdr(_new("sensor_msgs/msg/JointState", header=_header(stamp_ns), name=list(names),
+                     position=np.asarray(position, dtype=float),
+                     velocity=np.asarray(velocity, dtype=float), effort=np.zeros(0)))
+
+
+def diagnostic_array(stamp_ns: int, level: int, name: str, message: str,
+                     values: Mapping[str, str]) -> bytes:
+    """Return one DiagnosticArray with one status (the controller's and the plant's format)."""
+    status = _new("diagnostic_msgs/msg/DiagnosticStatus", level=level, name=name,
+                  message=message, hardware_id="",
+                  values=[_new("diagnostic_msgs/msg/KeyValue", key=k, value=str(v))
+                          for k, v in values.items()])
+    return _cdr(_new("diagnostic_msgs/msg/DiagnosticArray", header=_header(stamp_ns),
+                     status=[status]))
+
+
+def write_offline_bag(folder: Path, scenario: Scenario, iterations: int, trial: str = "offline",
+                      statuses: Sequence[tuple[str, int, bytes]] = ()) -> Path:
+    """Simulate ``scenario`` and write it as ``pm_recorder`` would; return the bag folder.
+
+    ``statuses``: (topic, sample index, CDR bytes) of extra status messages.
+    """
+    record = simulate(scenario, iterations)
+    dt_ns = int(round(1e9 / scenario.sample_rate))
+    labels = [label for label, *_ in api.CONTROLLER_STATE_FIELDS]
+    signal_of = dict(SIGNAL_OF_LABEL)
+    s = record.signals
+    n = record.samples
+    with Rosbag2Writer(folder) as writer:
+        writer.add_metadata(SCENARIO_METADATA, {"path": "", "yaml": scenario.to_yaml()})
+        writer.add_metadata(TRIAL_METADATA, {"trial": trial, "started_unix_ns": str(T0_NS),
+                                             "use_sim_time": "false"})
+        channel = {spec.name: writer.add_topic("/" + spec.name, spec.type_name,
+                                               QosProfile(depth=spec.qos.depth))
+                   for spec in (api.STATE, api.REFERENCE, api.CONTROLLER_STATE,
+                                api.CONTROLLER_STATUS, api.SIM_STATUS)}
+        extra = {}
+        for topic, index, data in statuses:
+            extra.setdefault(index, []).append((topic, data))
+        for i in range(iterations):
+            for k in range(n):
+                index = i * n + k
+                stamp = T0_NS + index * dt_ns
+                for topic, data in extra.get(index, ()):
+                    writer.write_channel(channel[topic], data, stamp)
+                writer.write_channel(channel[api.STATE.name], _joint_state(
+                    stamp, [api.JOINT_NAME], [s["x1"][i, k]], [s["x2"][i, k]]), stamp)
+                point = _new("trajectory_msgs/msg/JointTrajectoryPoint",
+                             positions=np.array([s["x1r"][i, k]]),
+                             velocities=np.array([s["x2r"][i, k]]),
+                             accelerations=np.array([record.reference.x2_dot[k]]),
+                             effort=np.zeros(0),
+                             time_from_start=_duration(k / scenario.sample_rate))
+                writer.write_channel(channel[api.REFERENCE.name], _cdr(_new(
+                    "trajectory_msgs/msg/JointTrajectory", header=_header(stamp),
+                    joint_names=[api.JOINT_NAME], points=[point])), stamp)
+                values = [float(i + 1) if label == "iteration" else float(k)
+                          if label == "sample" else float(s[signal_of[label]][i, k])
+                          for label in labels]
+                writer.write_channel(channel[api.CONTROLLER_STATE.name],
+                                     _joint_state(stamp, labels, values), stamp)
+    return folder
