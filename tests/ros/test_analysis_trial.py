@@ -106,6 +106,14 @@ def test_table_from_the_bag_is_the_offline_table(recorded, offline_table):
     assert recorded.summary_difference() == (0.0, ITERATIONS)
 
 
+def test_the_trial_bag_stores_qos_as_rosbag2_jazzy_does(trial_bag):
+    infinite = {"sec": 9223372036, "nsec": 854775807}
+    for topic, meta in bag_info(trial_bag)["topics"].items():
+        for profile in meta["offered_qos_profiles"]:
+            assert profile["liveliness"] == "automatic", topic
+            assert profile["deadline"] == profile["lifespan"] == infinite, topic
+
+
 def test_the_bags_composite_energy_is_the_offline_runs(recorded, offline_table):
     from pm_ilc_tools.energy import trial_energy
 

@@ -3,12 +3,20 @@
 Messages are serialised with rclpy (as a raw subscription hands them over),
 written with :class:`pm_bag.Rosbag2Writer`, read back with :func:`pm_bag.read_bag`
 and decoded with :mod:`pm_bag.rclpy_decode` (rclpy message classes) and
-rosbags; rclpy ``QoSProfile`` objects are accepted as offered QoS.  Everything
-that needs no rclpy is tests/pure/test_bag.py.
+rosbags; rclpy ``QoSProfile`` objects are accepted as offered QoS and stored as
+rosbag2 Jazzy stores an offered profile (automatic liveliness, infinite
+durations, the lease).  The bags ``ros2 bag record`` wrote
+(tests/fixtures/rosbag2) replay with pm_replay.  Everything that needs no rclpy
+is tests/pure/test_bag.py and tests/pure/test_rosbag2_fixtures.py.
 """
 
 from __future__ import annotations
 
+import os
+import signal
+import subprocess
+import sys
+import time
 from pathlib import Path
 
 import pytest
@@ -128,6 +136,10 @@ def test_qos_from_rclpy_profile_and_storage_config_lz4(tmp_path):
     assert profiles[0]["durability"] == "transient_local"
     assert profiles[0]["depth"] == 5
     assert profiles[0]["deadline"] == {"sec": 1, "nsec": 500}
+    # as rosbag2 Jazzy stores what rmw reports of an rclpy default: nothing left to the system
+    infinite = {"sec": 9223372036, "nsec": 854775807}
+    assert profiles[0]["liveliness"] == "automatic"
+    assert profiles[0]["lifespan"] == profiles[0]["liveliness_lease_duration"] == infinite
     assert profiles[1] == QosProfile().to_rosbag2_dict()
     with open(folder / "lz4_0.mcap", "rb") as handle:
         summary = make_reader(handle).get_summary()
@@ -136,3 +148,69 @@ def test_qos_from_rclpy_profile_and_storage_config_lz4(tmp_path):
     with Reader(folder) as reader:
         assert reader.message_count == 200
         assert len(list(reader.messages())) == 200
+
+
+def test_an_offered_lease_is_recorded(tmp_path):
+    from pm_description import interface as api
+    from pm_ros_common.qos import qos_profile, with_liveliness
+
+    offered = with_liveliness(qos_profile(api.REFERENCE_TRAJECTORY), 1.25)
+    with Rosbag2Writer(tmp_path / "lease") as writer:
+        writer.add_topic("/reference_trajectory", api.REFERENCE_TRAJECTORY.type_name, offered)
+    profile = load_metadata_yaml(tmp_path / "lease")["topics_with_message_count"][0][
+        "topic_metadata"]["offered_qos_profiles"][0]
+    assert profile["liveliness"] == "automatic"
+    assert profile["liveliness_lease_duration"] == {"sec": 1, "nsec": 250_000_000}
+    assert profile["durability"] == "transient_local"
+
+
+FIXTURES = Path(__file__).resolve().parents[1] / "fixtures" / "rosbag2"
+
+
+def test_pm_replay_replays_a_ros2_bag_record_bag(tmp_path):
+    import rclpy
+    from rclpy.context import Context
+    from rclpy.executors import SingleThreadedExecutor
+    from rclpy.node import Node
+    from std_msgs.msg import String
+
+    received: list[str] = []
+    context = Context()
+    rclpy.init(context=context)
+    node = Node("pm_replay_fixture_test", context=context)
+    executor = SingleThreadedExecutor(context=context)
+    executor.add_node(node)
+    node.create_subscription(String, "/topic", lambda m: received.append(m.data), 10)
+    log_path = tmp_path / "replay.log"
+    with log_path.open("w") as log:
+        proc = subprocess.Popen(
+            [sys.executable, "-m", "pm_bag.replay_node", "--ros-args",
+             "-p", f"bag:={FIXTURES / 'talker'}", "-p", "rate:=10.0",
+             "-p", "topics:=[/topic]", "-p", "start.min_subscribers:=1",
+             "-p", "start.timeout:=20.0"], stdout=log, stderr=subprocess.STDOUT)
+        try:
+            deadline = time.monotonic() + 40.0
+            while len(received) < 10:
+                assert time.monotonic() < deadline, (received, log_path.read_text())
+                if proc.poll() is not None and proc.returncode != 0:
+                    pytest.fail(f"pm_replay exited {proc.returncode}:\n{log_path.read_text()}")
+                executor.spin_once(timeout_sec=0.05)
+            code = proc.wait(timeout=15.0)
+        finally:
+            if proc.poll() is None:
+                os.kill(proc.pid, signal.SIGKILL)
+                proc.wait(5.0)
+            executor.shutdown(timeout_sec=1.0)
+            node.destroy_node()
+            rclpy.try_shutdown(context=context)
+    assert code == 0, log_path.read_text()
+    assert received == [f"Hello, world! {k}" for k in range(10)]
+
+
+def test_pm_replay_says_which_types_it_cannot_replay(tmp_path):
+    proc = subprocess.run(
+        [sys.executable, "-m", "pm_bag.replay_node", "--ros-args",
+         "-p", f"bag:={FIXTURES / 'cdr_test'}"], capture_output=True, text=True, timeout=60)
+    assert proc.returncode == 2, proc.stdout + proc.stderr
+    text = proc.stdout + proc.stderr
+    assert "test_msgs/msg/Arrays" in text and "test_msgs/msg/BasicTypes" in text

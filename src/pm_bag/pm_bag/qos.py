@@ -7,6 +7,21 @@ as a YAML *string* (``serialize_rclcpp_qos_vector``) and in metadata.yaml
 ``{sec, nsec}``.  :class:`QosProfile` is one such profile; it reads rosbag2
 dicts, rmw integers and rclpy ``QoSProfile`` objects (by attribute, without
 importing rclpy).
+
+As rosbag2 Jazzy (rosbag2_storage/qos.cpp) does:
+
+* a bag stores what rmw reports of a publisher's *offered* profile, in which
+  nothing is left to the system: a default rclpy/rclcpp publisher is reported
+  with ``liveliness: automatic`` and infinite deadline, lifespan and lease
+  (``{sec: 9223372036, nsec: 854775807}``, ``RMW_DURATION_INFINITE``).  An rclpy
+  ``QoSProfile`` (or a ``TopicEndpointInfo`` from ``get_publishers_info_by_topic``)
+  given to the writer is therefore stored so: ``system_default`` liveliness as
+  ``automatic``, an unspecified (0) duration as infinite, a set lease as it is;
+* the "infinite" durations Foxy-era rmw implementations wrote (Fast DDS
+  ``{2147483647, 4294967295}``, Connext ``{2147483647, 2147483647}``, Cyclone
+  ``2**63 - 1`` ns) read as infinite (``ros2 bag record`` bags of that time
+  hold them, e.g. tests/fixtures/rosbag2/talker);
+* a profile read from a bag (a dict) is taken as written.
 """
 
 from __future__ import annotations
@@ -23,6 +38,8 @@ __all__ = ["INFINITE_DURATION_NS", "QosProfile", "parse_qos_yaml", "qos_profiles
 
 #: ``RMW_DURATION_INFINITE`` (2**63 - 1 ns), as rmw reports unset deadlines and lifespans.
 INFINITE_DURATION_NS = 2**63 - 1
+#: Foxy-era "infinite" ``{sec, nsec}`` of Fast DDS and Connext (rosbag2's qos.cpp translates them).
+_FOXY_INFINITIES = ((0x7FFFFFFF, 0xFFFFFFFF), (0x7FFFFFFF, 0x7FFFFFFF))
 
 # rmw enum values -> the names rmw_qos_*_policy_to_str gives (rosbag2 writes the names).
 _HISTORY_NAMES = {0: "system_default", 1: "keep_last", 2: "keep_all", 3: "unknown"}
@@ -63,9 +80,12 @@ def _duration_ns(field: str, value: Any) -> int:
     """Return the nanoseconds of a duration: int ns, ``{sec, nsec}`` or ``.nanoseconds``."""
     if isinstance(value, Mapping):
         try:
-            total = int(value["sec"]) * 1_000_000_000 + int(value["nsec"])
+            sec, nsec = int(value["sec"]), int(value["nsec"])
         except (KeyError, TypeError, ValueError) as err:
             raise ValueError(f"QoS {field} {value!r} is not a {{sec, nsec}} mapping") from err
+        if (sec, nsec) in _FOXY_INFINITIES:
+            return INFINITE_DURATION_NS
+        total = sec * 1_000_000_000 + nsec
     elif hasattr(value, "nanoseconds"):  # rclpy.duration.Duration
         total = int(value.nanoseconds)
     elif isinstance(value, int) and not isinstance(value, bool):
@@ -120,6 +140,8 @@ class QosProfile:
         """
         if isinstance(value, cls):
             return value
+        if hasattr(value, "qos_profile") and hasattr(value, "node_name"):  # TopicEndpointInfo
+            value = value.qos_profile
         if isinstance(value, Mapping):
             known = set(_POLICY_NAMES) | set(_DURATION_FIELDS) | {
                 "depth", "avoid_ros_namespace_conventions"}
@@ -128,8 +150,7 @@ class QosProfile:
                 raise ValueError(f"QoS profile has unknown keys {unknown}; known: {sorted(known)}")
             get = value.get
         elif hasattr(value, "reliability") and hasattr(value, "durability"):  # rclpy QoSProfile
-            def get(key: str, default: Any = None) -> Any:
-                return getattr(value, key, default)
+            return cls._as_offered(value)
         else:
             raise TypeError(f"cannot read a QoS profile from {value!r}")
         defaults = cls()
@@ -142,6 +163,22 @@ class QosProfile:
         kwargs["avoid_ros_namespace_conventions"] = bool(
             get("avoid_ros_namespace_conventions", defaults.avoid_ros_namespace_conventions))
         return cls(**kwargs)
+
+    @classmethod
+    def _as_offered(cls, profile: Any) -> QosProfile:
+        """Return an rclpy profile as rmw reports a publisher offering it (module docstring)."""
+        def duration(field: str) -> int:
+            ns = _duration_ns(field, getattr(profile, field))
+            return INFINITE_DURATION_NS if ns == 0 else ns  # 0: RMW_DURATION_UNSPECIFIED
+
+        liveliness = _policy_name("liveliness", profile.liveliness)
+        return cls(history=profile.history, depth=int(profile.depth),
+                   reliability=profile.reliability, durability=profile.durability,
+                   deadline_ns=duration("deadline"), lifespan_ns=duration("lifespan"),
+                   liveliness="automatic" if liveliness == "system_default" else liveliness,
+                   liveliness_lease_duration_ns=duration("liveliness_lease_duration"),
+                   avoid_ros_namespace_conventions=bool(
+                       getattr(profile, "avoid_ros_namespace_conventions", False)))
 
     def to_rosbag2_dict(self) -> dict[str, Any]:
         """Return the profile as rosbag2 (metadata version 9) serialises it, keys in its order."""

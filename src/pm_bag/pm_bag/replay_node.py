@@ -2,38 +2,34 @@
 
 What it publishes, and how:
 
-* the recorded CDR bytes as they are (``Publisher.publish`` takes serialized
-  ``bytes``), never decoded and re-encoded;
-* on each topic with the QoS the recorder stored (the channel's
-  ``offered_qos_profiles``), so latched topics (``reference_trajectory``,
-  ``iteration_summary``) are transient_local again and a late subscriber still
-  gets them;
-* at ``start + (log_time - first log_time) / rate`` on the monotonic clock:
-  every deadline is absolute, so a late message never delays the ones after it
-  (no drift).  ``log_time`` is the header stamp (the sample time) in a pm-ilc
-  bag, so a lockstep trial replays at its simulated 1 kHz;
-* optionally ``/clock`` (``publish_clock``) with each message group's log time,
-  for tools on ``use_sim_time``; a ``/clock`` recorded in the bag is then not
-  replayed as well.
+* the recorded CDR bytes as they are (``Publisher.publish`` takes serialized ``bytes``),
+  never decoded and re-encoded;
+* on each topic with the QoS the recorder stored (the channel's ``offered_qos_profiles``),
+  so latched topics (``reference_trajectory``, ``iteration_summary``) are transient_local
+  again and a late subscriber still gets them;
+* at ``start + (log_time - first log_time) / rate`` on the monotonic clock: every
+  deadline is absolute, so a late message never delays the ones after it (no drift).
+  ``log_time`` is the header stamp (the sample time) in a pm-ilc bag, so a lockstep trial
+  replays at its simulated 1 kHz;
+* optionally ``/clock`` (``publish_clock``) with each message group's log time, for tools
+  on ``use_sim_time``; a ``/clock`` recorded in the bag is then not replayed as well.
 
-Parameters: ``bag`` (folder or .mcap, required), ``rate`` (1.0 = original
-speed), ``start_offset`` (s into the bag; the newest message of each latched
-topic before it is published first), ``loop`` (bool), ``topics`` (string
-array, empty = all), ``publish_clock`` (bool), ``start.min_subscribers``
-(wait until every replayed topic has that many matched subscribers before the
-first message, default 0) and ``start.timeout`` (s to wait for them, 0 = for ever).
+Parameters: ``bag`` (folder or .mcap, required), ``rate`` (1.0 = original speed),
+``start_offset`` (s into the bag; the newest message of each latched topic before it is
+published first), ``loop`` (bool), ``topics`` (string array, empty = all: a topic whose
+type this install lacks is then left out and said), ``publish_clock`` (bool),
+``start.min_subscribers`` (wait until every replayed topic has that many matched
+subscribers before the first message, default 0), ``start.timeout`` (s, 0 = for ever).
 
-The whole selected range is read and scheduled at start-up (bytes, publisher
-and deadline per message group), so the replay loop does nothing per message
-but wait and publish; memory is about the size of the replayed part of the
-bag.  The loop runs in its own thread; when it has replayed everything (not
-looping) it logs the count and the time taken and shuts the context down, so
-the node exits by itself with code 0.  SIGINT/SIGTERM stop it at any time.
+The whole selected range is read and scheduled at start-up (bytes, publisher and
+deadline per message group), so the replay loop does nothing per message but wait and
+publish; memory is about the size of the replayed part of the bag.  The loop runs in its
+own thread; when it has replayed everything (not looping) it logs the count and the time
+taken and shuts the context down: the node exits by itself with code 0 (SIGINT/SIGTERM: now).
 
 Replay a trial and watch it (with a full ROS 2 install for ``ros2``)::
 
-    python -m pm_bag.replay_node --ros-args -p bag:=bags/<trial> -p rate:=1.0
-    ros2 topic echo /controller_state
+    python -m pm_bag.replay_node --ros-args -p bag:=bags/<trial>   # ros2 topic echo /reference
 """
 
 from __future__ import annotations
@@ -156,15 +152,24 @@ class ReplayNode(Node):
             self.get_logger().warning(f"{bag}: truncated ({info.get('error')}); replaying the "
                                       f"{info['message_count']} messages that are readable")
 
+        classes, missing = {}, []
+        for name in names:
+            try:
+                classes[name] = message_class(info["topics"][name]["type"])
+            except LookupError as exc:
+                missing.append(f"{name}: {exc}")
+        if missing and (wanted or not classes):
+            raise ScenarioError(f"cannot replay {'; '.join(missing)}")
+        elif missing:  # a bag from another install (ros2 bag record): types this one lacks
+            self.get_logger().warning(f"not replayed: {'; '.join(missing)}")
+        names = list(classes)
         self._replay_publishers: dict[str, Any] = {}
         latched: set[str] = set()
         for name in names:
-            topic = info["topics"][name]
-            qos, note = recorded_qos(topic["offered_qos_profiles"])
+            qos, note = recorded_qos(info["topics"][name]["offered_qos_profiles"])
             if note:
                 self.get_logger().info(f"{name}: {note}")
-            self._replay_publishers[name] = self.create_publisher(
-                message_class(topic["type"]), name, qos)
+            self._replay_publishers[name] = self.create_publisher(classes[name], name, qos)
             if qos.durability == DurabilityPolicy.TRANSIENT_LOCAL:
                 latched.add(name)
         self._clock_publish = (self.create_publisher(message_class(CLOCK_TYPE), CLOCK_TOPIC,
