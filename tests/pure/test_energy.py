@@ -138,3 +138,18 @@ def test_the_offline_trials_energy_parts_follow_the_learning():
     # the learning error V2 shrinks as u_ilc approaches u_r (Fig. 6)
     assert (np.diff(out.v2) < 0).all()
     assert out.dissipation[0] > out.dissipation[-1] > 0.0
+
+
+def test_a_scenario_whose_model_cannot_be_built_leaves_v2_and_v3_unknown(monkeypatch):
+    from pm_description.scenario import ScenarioError
+
+    scenario = load_scenario(paper_scenario_path("paper_case1"))
+    record = simulate(scenario, 2)
+
+    def refuse(self):
+        raise ScenarioError("plant.model 'x' is not known")
+
+    monkeypatch.setattr(type(scenario), "plant", refuse)
+    out = trial_energy(scenario, [1, 2], record.signals)
+    assert np.isnan(out.v2).all() and np.isnan(out.v3).all() and np.isnan(out.total).all()
+    assert np.isfinite(out.v1_e1).all() and np.isfinite(out.dissipation).all()

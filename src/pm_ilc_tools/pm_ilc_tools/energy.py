@@ -46,7 +46,8 @@ from typing import Any, Mapping
 import numpy as np
 
 from pm_description.numerics import ARRAY
-from pm_description.scenario import Scenario
+from pm_description.scenario import Scenario, ScenarioError
+from pm_description.trajectory import TrajectoryError
 from pm_ilc_controller.law import tangent_blf
 from pm_ilc_controller.preconditions import desired_input_profile
 
@@ -151,14 +152,18 @@ def model_terms(scenario: Scenario, u: np.ndarray, lead_in_u: np.ndarray | None 
 
     ``u`` (I, N) is the commanded input of each iteration, ``lead_in_u`` the
     lead-in's (they fix theta's branch and the plant's time).  theta is NaN
-    for a plant model without ``coefficients(t, ...)`` (module docstring).
+    for a plant model without ``coefficients(t, ...)`` (module docstring); all
+    three are NaN when the scenario's model cannot be built.
     """
-    plant = scenario.plant()
-    reference = scenario.reference()
     u = np.asarray(u, dtype=float)
-    u_desired = desired_input_profile(plant, reference)
-    g_r = np.asarray(plant.gain(reference.x1, reference.x2), dtype=float)
     theta = np.full(u.shape + (2,), np.nan)
+    try:
+        plant = scenario.plant()
+        reference = scenario.reference()
+        u_desired = desired_input_profile(plant, reference)
+    except (ScenarioError, TrajectoryError, OSError):  # no model: V2 and V3 are unknown
+        return np.full(u.shape[-1], np.nan), np.full(u.shape[-1], np.nan), theta
+    g_r = np.asarray(plant.gain(reference.x1, reference.x2), dtype=float)
     coefficients = getattr(plant, "coefficients", None)
     if coefficients is not None:
         lead = np.asarray(lead_in_u if lead_in_u is not None else [], dtype=float)
