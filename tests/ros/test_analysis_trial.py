@@ -47,7 +47,8 @@ from support.analysis import assert_rows_close, run_cli
 ITERATIONS = 3
 TRIAL = "lockstep3"
 NS = trial_namespace(TRIAL)     # its topics: /lockstep3/joint_states, ...
-FIGURES = ("fig_errors.png", "fig_control_first.png", "fig_control_last.png", "fig_states.png")
+FIGURES = ("fig_errors.png", "fig_control_first.png", "fig_control_last.png", "fig_states.png",
+           "fig_energy.png")
 ROOT = Path(__file__).resolve().parents[2]
 
 
@@ -114,6 +115,25 @@ def test_table_from_the_bag_is_the_offline_table(recorded, offline_table):
                                    atol=1e-9, err_msg=name)
     # ... and the controller's own per-iteration summary, computed on its side
     assert recorded.summary_difference() == (0.0, ITERATIONS)
+
+
+def test_the_trial_bag_stores_qos_as_rosbag2_jazzy_does(trial_bag):
+    infinite = {"sec": 9223372036, "nsec": 854775807}
+    for topic, meta in bag_info(trial_bag)["topics"].items():
+        for profile in meta["offered_qos_profiles"]:
+            assert profile["liveliness"] == "automatic", topic
+            assert profile["deadline"] == profile["lifespan"] == infinite, topic
+
+
+def test_the_bags_composite_energy_is_the_offline_runs(recorded, offline_table):
+    from pm_ilc_tools.energy import trial_energy
+
+    record, _ = offline_table
+    offline = trial_energy(record.scenario, range(1, ITERATIONS + 1), record.signals)
+    from_bag = recorded.energy()
+    assert np.isfinite(from_bag.total).all()
+    np.testing.assert_allclose(from_bag.total, offline.total, rtol=1e-9)
+    np.testing.assert_allclose(from_bag.dissipation, offline.dissipation, rtol=1e-9)
 
 
 def test_cli_writes_the_csv_and_the_figures(trial_bag, recorded, tmp_path, capsys):

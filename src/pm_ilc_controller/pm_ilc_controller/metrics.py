@@ -26,7 +26,7 @@ from typing import Any, Iterable, Mapping, Sequence
 import numpy as np
 
 __all__ = ["Limits", "COLUMNS", "COUNTS", "iteration_metrics", "trial_table", "format_table",
-           "write_csv"]
+           "write_csv", "table_columns"]
 
 
 @dataclass(frozen=True)
@@ -108,7 +108,7 @@ def iteration_metrics(signals: Mapping[str, Any], limits: Limits,
 _INTEGER = ("iteration", "barrier_samples")
 
 
-def _columns(rows: Sequence[Mapping[str, Any]]) -> list[tuple[str, str, str, str]]:
+def table_columns(rows: Sequence[Mapping[str, Any]]) -> list[tuple[str, str, str, str]]:
     """Return :data:`COLUMNS` and the :data:`COUNTS` every row has."""
     return list(COLUMNS) + [c for c in COUNTS if rows and all(c[0] in r for r in rows)]
 
@@ -133,7 +133,7 @@ def _fmt(value: Any) -> str:
 def format_table(rows: Sequence[Mapping[str, Any]], title: str = "",
                  columns: Iterable[str] | None = None) -> str:
     """Fixed-width text table with units in the header."""
-    wanted = list(columns) if columns is not None else [c[0] for c in _columns(rows)]
+    wanted = list(columns) if columns is not None else [c[0] for c in table_columns(rows)]
     meta = {c[0]: c for c in COLUMNS + COUNTS}
     headers = [meta[c][1] for c in wanted]
     units = [f"[{meta[c][2]}]" if meta[c][2] else "" for c in wanted]
@@ -152,7 +152,7 @@ def format_table(rows: Sequence[Mapping[str, Any]], title: str = "",
 def write_csv(rows: Sequence[Mapping[str, Any]], path: Any = None,
               extra: Mapping[str, Any] | None = None) -> str:
     """CSV with a header of ``column_unit`` names; returns the text, writes it if ``path``."""
-    columns = _columns(rows)
+    columns = table_columns(rows)
     names = [c[0] for c in columns]
     header = [f"{c[0]}_{c[2].replace('/', 'p')}" if c[2] else c[0] for c in columns]
     extra = dict(extra or {})
