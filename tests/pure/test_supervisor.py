@@ -513,3 +513,127 @@ def test_samples_missing_at_the_end_of_an_iteration_are_held_when_the_next_one_s
     assert dict(summary.values)["missing_samples_total"] == "5"
     assert rig.status["missing_samples_total"] == "5"
     assert same_values(rig.saved[0], expected.law.finished)
+
+
+# -- issue 13: stamps judged against the trial's time base ----------------------------------
+
+def test_a_stamp_far_ahead_is_rejected_and_cannot_lock_the_real_stream_out():
+    rig = Rig()
+    expected = ExpectedLaw()
+    for n in range(60):
+        x1, x2 = state_of(n)
+        assert rig.step(n) == expected.pressure(n, x1, x2), n
+        if n == 20:    # 1e9 samples ahead: far more than input.max_stamp_lead (0.5 s)
+            assert rig.step(0, *state_of(0), stamp_ns=(n + 10**9) * DT_NS) is None
+        if n == 30:    # just past the bound: 0.5 s + 2 dt ahead of the plant's clock
+            assert rig.step(0, *state_of(0), stamp_ns=(n + 2 + 500) * DT_NS) is None
+    assert rig.status["rejected_stamp_ahead"] == "2"
+    assert rig.status["rejected_stamp_backwards"] == "0"
+    assert rig.sup.mode == "running"
+    assert any("rejected state sample (stamp_ahead" in m and str((20 + 10**9) * DT_NS) in m
+               for _, m in rig.log.lines)
+
+
+def test_a_stamp_within_the_bound_after_a_silence_is_the_plant_clock_going_on():
+    rig = Rig()
+    expected = ExpectedLaw()
+    for n in range(10):
+        expected.pressure(n, *state_of(n))
+        rig.step(n)
+    rig.now += 300 * DT_NS             # the controller was starved for 0.3 s
+    x1, x2 = state_of(310)             # the plant's clock went on: 300 samples later
+    assert rig.step(310) == expected.pressure(310, x1, x2)
+    assert rig.status["rejected_total"] == "0"
+
+
+def test_in_lockstep_only_the_next_sample_is_accepted():
+    rig = Rig(clock_mode="lockstep")
+    for n in range(10):
+        assert rig.step(n) is not None
+    assert rig.step(12) is None        # the simulator publishes n + 1 only after answering n
+    assert rig.status["rejected_stamp_ahead"] == "1"
+    assert rig.step(10) is not None
+
+
+def test_a_first_sample_past_the_trial_end_is_rejected():
+    rig = Rig(trial_iterations=2)
+    assert rig.step(2 * N + 7) is None
+    assert rig.status["rejected_stamp_ahead"] == "1"
+    assert rig.step(0) is not None and rig.sup.mode == "running"
+
+
+def test_a_future_stamp_taken_first_is_dropped_once_the_stream_stays_behind_it():
+    """The supervisor recovers from the watchdog a stamp from the future caused."""
+    rig = Rig()
+    assert rig.step(10**9) is not None              # no time base yet: taken
+    behind = WATCHDOG_NS // DT_NS - 2
+    for n in range(behind):                         # the real stream: all older
+        assert rig.step(n) is None
+    assert rig.status["rejected_stamp_backwards"] == str(behind)
+    rig.now += 2 * DT_NS                            # the deadline passed without a valid one
+    assert rig.sup.check_watchdog(rig.now) == (10**9 * DT_NS, SAFE_PA)
+    assert rig.sup.mode == "watchdog"
+    pressure = rig.step(behind + 1)
+    assert pressure is not None and pressure != SAFE_PA
+    assert rig.sup.mode == "running"
+    assert rig.status["stream_rebases"] == "1"
+    assert any(level == "error" and "re-anchored on joint_states" in m
+               for level, m in rig.log.lines)
+    for n in range(behind + 2, behind + 20):        # and the stream goes on
+        assert rig.step(n) is not None
+    # a latched fault in that state can be reset once the stream is back
+    rig.sup.on_plant_status([(api.PLANT_FAULT_LEVEL, "x")], rig.now)
+    rig.sup.on_plant_status([(0, "ok")], rig.now)
+    assert rig.sup.reset_fault(rig.now)[0]
+
+
+def test_a_joint_state_with_one_name_and_two_positions_is_malformed():
+    rig = Rig()
+    rig.step(0)
+    assert rig.message(1, [api.JOINT_NAME], [0.0, 0.0], [0.0]) is None
+    assert rig.message(2, [api.JOINT_NAME], [0.0], [0.0, 1.0]) is None
+    assert rig.status["rejected_malformed"] == "2"
+    assert rig.message(3, [api.JOINT_NAME], [0.0], [0.0]) is not None
+
+
+# -- issue 13: lockstep is immune to the wall clock -------------------------------------------
+
+def test_in_lockstep_the_watchdog_and_the_reference_liveliness_never_command():
+    rig = Rig(clock_mode="lockstep")
+    expected = ExpectedLaw()
+    for n in range(30):
+        x1, x2 = state_of(n)
+        assert rig.step(n) == expected.pressure(n, x1, x2)
+    assert rig.wait(5 * WATCHDOG_NS) == []          # a loaded machine: no command
+    assert rig.sup.on_reference_liveliness(False, rig.now) is None
+    for n in range(30, 60):                         # every answer is still the law's
+        x1, x2 = state_of(n)
+        assert rig.step(n) == expected.pressure(n, x1, x2)
+    assert rig.sup.mode == "running"
+    assert "lockstep: the plant waits" in rig.log.text()
+    assert "lockstep: the trial goes on unchanged" in rig.log.text()
+
+
+# -- issue 13: every loss is loud --------------------------------------------------------------
+
+def test_a_failed_buffer_save_latches_a_buffer_save_fault():
+    rig = Rig()
+    for n in range(N + 5):
+        rig.step(n)
+    rig.sup.on_save_failed(1, OSError(28, "No space left on device"))   # the saver's thread
+    assert rig.sup.mode == "running"                 # latched on the supervisor's thread
+    assert rig.sup.check_watchdog(rig.now) == ((N + 4) * DT_NS, SAFE_PA)
+    assert rig.sup.mode == "fault" and rig.sup.fault_kind == "buffer_save"
+    assert "iteration 1" in rig.sup.reason and "No space left on device" in rig.sup.reason
+    assert any(level == "error" and "FAULT (buffer_save)" in m for level, m in rig.log.lines)
+    assert rig.step(N + 5) == SAFE_PA
+    assert rig.sup.reset_fault(rig.now)[0]
+
+
+def test_in_lockstep_a_failed_buffer_save_latches_without_a_wall_clock_command():
+    rig = Rig(clock_mode="lockstep")
+    for n in range(5):
+        rig.step(n)
+    rig.sup.on_save_failed(0, OSError(30, "Read-only file system"))
+    assert rig.sup.check_watchdog(rig.now) is None
+    assert rig.sup.fault_kind == "buffer_save" and rig.step(5) == SAFE_PA

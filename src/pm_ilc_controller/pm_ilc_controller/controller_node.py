@@ -270,8 +270,10 @@ class IlcControllerNode(Node):
         return SetParametersResult(successful=successful, reason=reason)
 
     def _on_save_failed(self, buffers: LearningBuffers, exc: BaseException) -> None:
+        """Say it at once (the saver's thread); the supervisor latches ``buffer_save``."""
         self.get_logger().error(f"saving the learning buffers of iteration {buffers.iteration} "
-                                f"failed: {exc}")
+                                f"to {self._saver.folder if self._saver else '?'} failed: {exc}")
+        self.supervisor.on_save_failed(buffers.iteration, exc)
 
     def close(self) -> None:
         """Finish pending buffer saves (called by run_node before destroy_node)."""

@@ -29,17 +29,22 @@ from pm_description.scenario import CONTROLLER_NODE, SCHEMA, Scenario, ScenarioE
 
 from .preconditions import check_preconditions
 
-__all__ = ["REJECTION_RULES", "FAULT_KINDS", "LATCHABLE_FAULTS", "SafetyLimits", "SafetyConfig",
-           "safety_parameters", "RejectionCounter", "check_layout", "check_state", "check_values",
-           "runtime_change", "RUNTIME_PARAMETERS", "describe_changes"]
+__all__ = ["REJECTION_RULES", "FAULT_KINDS", "LATCHABLE_FAULTS", "CONTROLLER_CLOCK_MODES",
+           "SafetyLimits", "SafetyConfig", "safety_parameters", "RejectionCounter",
+           "check_layout", "check_state", "check_values", "runtime_change", "RUNTIME_PARAMETERS",
+           "describe_changes"]
 
 #: Why a state sample is rejected: (rule, what it means).
 REJECTION_RULES: tuple[tuple[str, str], ...] = (
     ("off_grid", "stamp not on the sample grid t0 + n dt"),
     ("stamp_repeated", "stamp equal to the last accepted sample's"),
     ("stamp_backwards", "stamp older than the last accepted sample's"),
+    ("stamp_ahead", "stamp further ahead of the trial's time base than the plant's clock can "
+                    "be (input.max_stamp_lead; lockstep: more than one sample after the last "
+                    "accepted; a first sample or a jump at or past the trial's end)"),
     ("wrong_joint", "joint names are not the rig's one joint"),
-    ("malformed", "bytes that are no JointState, or no position or no velocity value"),
+    ("malformed", "bytes that are no JointState, or not one position and one velocity per "
+                  "joint name"),
     ("non_finite", "position or velocity is NaN or infinite"),
     ("out_of_range", "position or velocity outside the sensor's physical range"),
 )
@@ -50,6 +55,8 @@ FAULT_KINDS: tuple[tuple[str, str], ...] = (
     ("barrier", "a sample at or beyond a barrier: |e1| >= kb1 or |gamma2| >= kb2"),
     ("valve_range", "a command P0 + u outside [valve.min_pressure, valve.max_pressure]"),
     ("plant", "the plant (simulator or driver) reported a fault (sim_status level ERROR)"),
+    ("buffer_save", "a finished iteration's learning buffers could not be saved "
+                    "(buffers.directory: a full disk, a read-only folder)"),
 )
 
 
@@ -81,8 +88,8 @@ def check_layout(names: Any, position: Any, velocity: Any, joint_names: list[str
     """Return the rule a sample's layout breaks (joint names, no values), or None."""
     if names != joint_names:
         return "wrong_joint"
-    if len(position) < 1 or len(velocity) < 1:
-        return "malformed"
+    if len(position) != len(names) or len(velocity) != len(names):
+        return "malformed"    # JointState: one position and one velocity per name
     return None
 
 
@@ -108,9 +115,14 @@ def check_values(x1: float, x2: float, limits: SafetyLimits) -> str | None:
     return None
 
 
-#: The fault kinds a parameter ``faults.<kind>`` can switch off (a plant's fault always latches).
+#: The fault kinds a parameter ``faults.<kind>`` can switch off (a plant's fault and a failed
+#: buffer save always latch).
 LATCHABLE_FAULTS: tuple[tuple[str, str], ...] = tuple(
-    (kind, meaning) for kind, meaning in FAULT_KINDS if kind != "plant")
+    (kind, meaning) for kind, meaning in FAULT_KINDS if kind not in ("plant", "buffer_save"))
+
+#: The controller's ``clock_mode`` values: in lockstep the simulated plant waits for every
+#: answer, so nothing on the wall clock (the watchdog, the reference's liveliness) commands.
+CONTROLLER_CLOCK_MODES = ("realtime", "lockstep")
 
 
 def safety_parameters(scenario: Scenario) -> tuple[tuple[str, Any, str], ...]:
@@ -131,6 +143,15 @@ def safety_parameters(scenario: Scenario) -> tuple[tuple[str, Any, str], ...]:
          "|x1| beyond this is not a reading of the rig: rejected [m]"),
         ("input.velocity_range", 2.0,
          "|x2| beyond this is not a reading of the rig: rejected [m/s]"),
+        ("input.max_stamp_lead", 0.5,
+         "realtime: a sample whose stamp leads the last accepted one by more than the "
+         "monotonic time elapsed since plus this is rejected (stamp_ahead), so a stamp from "
+         "the future cannot lock the real stream out [s]"),
+        ("clock_mode", "realtime",
+         "the plant's clock: realtime (the watchdog and the reference's liveliness command "
+         "the safe pressure) or lockstep (a simulator that waits for every answer: nothing on "
+         "the wall clock commands, each sample must be the next one; one of: "
+         + ", ".join(CONTROLLER_CLOCK_MODES) + ")"),
     ) + tuple((f"faults.{kind}", True, f"latch a fault on: {meaning}")
               for kind, meaning in LATCHABLE_FAULTS)
 
@@ -144,6 +165,8 @@ class SafetyConfig:
     limits: SafetyLimits
     valve_range: tuple[float, float]          # Pa, absolute
     fault_on: Mapping[str, bool]              # kind of LATCHABLE_FAULTS -> latch it
+    max_stamp_lead_s: float = 0.5             # realtime: the stamp_ahead bound
+    lockstep: bool = False                    # clock_mode == "lockstep"
 
     @property
     def watchdog_timeout_ns(self) -> int:
@@ -163,8 +186,16 @@ class SafetyConfig:
         limits = SafetyLimits(float(values["input.position_range"]),
                               float(values["input.velocity_range"]),
                               scenario.position_limit, scenario.velocity_limit)
+        lead = float(values["input.max_stamp_lead"])
+        if not (lead > 0.0 and isfinite(lead)):
+            raise ScenarioError(f"input.max_stamp_lead = {lead!r} s must be a finite time > 0")
+        clock_mode = str(values["clock_mode"])
+        if clock_mode not in CONTROLLER_CLOCK_MODES:
+            raise ScenarioError(f"clock_mode = {clock_mode!r} must be one of "
+                                + ", ".join(CONTROLLER_CLOCK_MODES))
         return cls(timeout, safe, limits, (valve.min_pressure, valve.max_pressure),
-                   {kind: bool(values[f"faults.{kind}"]) for kind, _ in LATCHABLE_FAULTS})
+                   {kind: bool(values[f"faults.{kind}"]) for kind, _ in LATCHABLE_FAULTS},
+                   lead, clock_mode == "lockstep")
 
 
 @dataclass

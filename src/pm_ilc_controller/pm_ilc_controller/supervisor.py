@@ -105,6 +105,8 @@ class ControllerSupervisor:
         self._safe_pressure = safety.safe_pressure
         self._valve_range = safety.valve_range
         self._watchdog_ns = safety.watchdog_timeout_ns
+        self._max_lead_ns = int(round(safety.max_stamp_lead_s * 1e9))
+        self.lockstep = safety.lockstep
         self._fault_on = dict(safety.fault_on)
         self._log = log
         self._publish_status = publish_status
@@ -144,6 +146,9 @@ class ControllerSupervisor:
         self._plant_fault = ""        # the plant's current ERROR message ('' = none)
         self._reference_alive = True
         self._pending_scenario: Scenario | None = None
+        self._end_n: int | None = None     # the first sample past the trial (None: no end)
+        self.rebases = 0
+        self._save_failures: list[tuple[int, str]] = []   # appended by the saver's thread
 
     def _set_scenario(self, scenario: Scenario) -> None:
         self.scenario = scenario
@@ -180,6 +185,7 @@ class ControllerSupervisor:
         self.law = make_law(self.settings, reference.samples, initial_buffers=initial)
         self.t0_ns = t0_ns
         self.samples = n = reference.samples
+        self._end_n = self.trial_iterations * n if self.trial_iterations else None
         self.reference = reference
         self._ref = (reference.x1.tolist(), reference.x2.tolist(), reference.x2_dot.tolist())
         self._set_alignment(lead, -(lead.samples if lead is not None else 0))
@@ -222,11 +228,14 @@ class ControllerSupervisor:
         self.law_sample_ready = False
         n, off_grid = divmod(t_ns - self.t0_ns, self.dt_ns)
         last_n = self._last_n
-        if off_grid or (last_n is not None and n <= last_n):
-            rule = "off_grid" if off_grid else ("stamp_repeated" if n == last_n
-                                                else "stamp_backwards")
-            self._reject(rule, f"stamp {t_ns} ns (last accepted {self._last_t_ns} ns)", now_ns)
-            return None
+        if off_grid or last_n is None or n - last_n != 1:   # not the usual next sample
+            rule = self._stamp_rule(n, off_grid, t_ns, now_ns)
+            if rule == "stamp_backwards" and self._stream_lost(now_ns):
+                self._rebase(t_ns, now_ns)
+            elif rule is not None:
+                self._reject(rule, f"stamp {t_ns} ns (last accepted {self._last_t_ns} ns)",
+                             now_ns)
+                return None
         rule = check_values(x1, x2, self._input_limits)
         if rule is not None:
             self._reject(rule, f"position {x1!r}, velocity {x2!r} at {t_ns} ns", now_ns)
@@ -316,11 +325,57 @@ class ControllerSupervisor:
         self.law_sample_ready = True
         return pressure
 
+    def _stamp_rule(self, n: int, off_grid: int, t_ns: int, now_ns: int) -> str | None:
+        """Return the stamp rule a sample other than the next one breaks, or None.
+
+        The time base: the grid ``t0 + n dt``; the last accepted sample and the
+        monotonic time since it (realtime: the plant's clock cannot have run further
+        than that plus ``input.max_stamp_lead``; lockstep: the plant publishes
+        sample n + 1 only after the answer to n); the trial's end.
+        """
+        if off_grid:
+            return "off_grid"
+        end = self._end_n
+        if end is not None and n >= end:
+            return "stamp_ahead"        # the plant publishes nothing at or after t_end
+        last_n = self._last_n
+        if last_n is None:
+            return None
+        if n == last_n:
+            return "stamp_repeated"
+        if n < last_n:
+            return "stamp_backwards"
+        if self.lockstep:
+            return "stamp_ahead"
+        lead = (t_ns - self._last_t_ns) - (now_ns - (self._last_valid_ns or now_ns))
+        return "stamp_ahead" if lead > self._max_lead_ns else None
+
+    def _stream_lost(self, now_ns: int) -> bool:
+        """Return True when no sample was accepted for the watchdog deadline (re-anchor)."""
+        return (self._last_valid_ns is not None and self.mode not in ("waiting", "done")
+                and now_ns - self._last_valid_ns >= self._watchdog_ns)
+
+    def _rebase(self, t_ns: int, now_ns: int) -> None:
+        """Take the stream as it is: the last accepted stamp was ahead of it.
+
+        A stamp from the future accepted first, or a plant restarted on a new
+        epoch; nothing was accepted for the watchdog deadline.
+        """
+        self.rebases += 1
+        self._log.error(
+            f"re-anchored on {api.STATE.name}: every sample for "
+            f"{(now_ns - (self._last_valid_ns or now_ns)) * 1e-9:.3f} s was older than the last "
+            f"accepted stamp {self._last_t_ns} ns (now {t_ns} ns); the iteration in progress "
+            "is abandoned, learning goes on from the last finished one")
+        self._abandon_iteration()
+        self._last_n = None
+
     def on_state_message(self, t_ns: int, names: Any, position: Any, velocity: Any,
                          now_ns: int) -> float | None:
         """Return :meth:`on_state`'s answer for a fully decoded sample (any layout)."""
         n, off_grid = divmod(t_ns - self.t0_ns, self.dt_ns)
-        if not off_grid and (self._last_n is None or n > self._last_n):
+        if not off_grid and (self._last_n is None or n > self._last_n
+                             or self._stream_lost(now_ns)):
             # the layout here; the values (and everything else) in on_state, once
             rule = check_layout(names, position, velocity, self._joint_names)
             if rule is not None:
@@ -429,17 +484,35 @@ class ControllerSupervisor:
             return False
         self.faults_latched += 1
         self.fault_kind = kind
-        law = self.law
-        if law is not None and law.in_iteration:
-            # The iteration in progress is abandoned: learning resumes, after a reset,
-            # from the last finished iteration's buffers.
-            self.law = make_law(self.settings, self.samples, initial_buffers=law.finished)
-            self._iteration_index = None
-            self.iteration_complete = False
+        self._abandon_iteration()
         self._log.error(f"FAULT ({kind}): {reason}; commanding the safe pressure "
                         f"{self.safety.safe_pressure:g} Pa until {api.RESET_FAULT.name}")
         self._set_mode("fault", f"{kind}: {reason}")
         return True
+
+    def _abandon_iteration(self) -> None:
+        """Drop the iteration in progress: learning goes on from the last finished buffers."""
+        law = self.law
+        if law is not None and law.in_iteration:
+            self.law = make_law(self.settings, self.samples, initial_buffers=law.finished)
+            self._iteration_index = None
+            self.iteration_complete = False
+
+    def on_save_failed(self, iteration: int, error: BaseException) -> None:
+        """Note a failed buffer save (the saver's worker thread); latched at the next check.
+
+        Only appends (atomic under the GIL): the fault latches on the supervisor's
+        thread, in :meth:`check_watchdog`.
+        """
+        self._save_failures.append((iteration, f"{type(error).__name__}: {error}"))
+
+    def _latch_save_failure(self) -> bool:
+        failures, self._save_failures = self._save_failures, []
+        iteration, error = failures[-1]
+        more = f" ({len(failures)} saves failed)" if len(failures) > 1 else ""
+        return self._latch("buffer_save", f"saving the learning buffers of iteration "
+                           f"{iteration} failed: {error}{more}; what is not saved cannot be "
+                           "resumed from")
 
     def _reenter(self, n: int, x1: float, x2: float) -> None:
         """After a reset, at an iteration boundary: a lead-in from the measured state."""
@@ -501,8 +574,14 @@ class ControllerSupervisor:
         """Return the safe command if no valid sample came for ``watchdog.timeout``.
 
         Asked on a timer (a fifth of the timeout); while the silence lasts the
-        safe pressure is repeated every timeout.
+        safe pressure is repeated every timeout.  A failed buffer save latches here.
+        In lockstep nothing is commanded: the simulated plant waits for the answer
+        to its sample, and a command from the wall clock would make the trial
+        depend on the machine's load; the silence is said and counted.
         """
+        if self._save_failures and self.mode not in ("waiting", "done"):
+            if self._latch_save_failure() and not self.lockstep and self._last_valid_ns:
+                return self._command_safe(now_ns)
         if self._last_valid_ns is None or self.mode in ("waiting", "done"):
             return None
         silence = now_ns - self._last_valid_ns
@@ -513,10 +592,17 @@ class ControllerSupervisor:
             reason = (f"no valid {api.STATE.name} for {silence * 1e-9:.3f} s (watchdog.timeout "
                       f"{self.safety.watchdog_timeout_s:g} s; last accepted stamp "
                       f"{self._last_t_ns} ns, {self.rejections.total} rejected so far)")
+            if self.lockstep:
+                self._log.warning(f"WATCHDOG: {reason}; lockstep: the plant waits for the "
+                                  "answer, nothing is commanded")
+                self._set_mode("watchdog", reason)
+                return None
             self._log.error(f"WATCHDOG: {reason}; commanding the safe pressure "
                             f"{self.safety.safe_pressure:g} Pa")
             self._set_mode("watchdog", reason)
             return self._command_safe(now_ns)
+        if self.lockstep:
+            return None
         if now_ns - self._last_safe_ns >= self._watchdog_ns:
             return self._command_safe(now_ns)
         return None
@@ -544,6 +630,13 @@ class ControllerSupervisor:
         has the latched trajectory), and a liveliness blip on a starved machine
         must not end a trial.  Returns the safe command when it is lost now.
         """
+        if self.lockstep:
+            # The controller has the latched trajectory and the plant waits for each
+            # answer: a lapsed lease (a loaded machine) must not change a command.
+            if not alive:
+                self._log.warning(f"{api.REFERENCE_TRAJECTORY.name}'s publisher (pm_reference) "
+                                  "lost its liveliness; lockstep: the trial goes on unchanged")
+            return None
         self._reference_alive = alive
         if not alive and self.mode == "running":
             self.watchdog_trips += 1
@@ -568,6 +661,7 @@ class ControllerSupervisor:
                   ("faults_latched", str(self.faults_latched)),
                   ("rejected_total", str(self.rejections.total)),
                   ("missing_samples_total", str(self.missing_samples)),
+                  ("stream_rebases", str(self.rebases)),
                   ("learned_iterations",
                    str(self.law.completed_iterations if self.law is not None else 0)),
                   ("resumed_sha256", self.resumed_sha256)]
