@@ -65,8 +65,9 @@ PLANTS = ("sim", "rig")   # --plant: the simulator, or the rig driver (docs/rig.
 _PLANT_NODES = ("pm_sim", "pm_rig_driver", "pm_board_emulator")
 #: Safety settings for lockstep trials: a simulated plant waits for its command, so a
 #: pause of the loop (a loaded machine) is no danger, and a short watchdog would
-#: only interrupt a deterministic trial; a dead peer is still noticed within 1 s.
-LOCKSTEP_SAFETY = {"pm_ilc_controller": {"watchdog.timeout": 1.0},
+#: only interrupt a deterministic trial; a dead peer is still noticed within 1 s, and
+#: the controller's clock_mode keeps the wall clock (watchdog, liveliness) from commanding.
+LOCKSTEP_SAFETY = {"pm_ilc_controller": {"watchdog.timeout": 1.0, "clock_mode": "lockstep"},
                    "pm_reference": {"liveliness.lease": 1.0}}
 
 
