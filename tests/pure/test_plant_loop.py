@@ -7,9 +7,12 @@ import pytest
 from pm_description.scenario import ScenarioError
 from pm_description.interface import LEVEL_OK as OK
 from pm_description.interface import LEVEL_WARN as WARN
-from pm_sim_node.plant_loop import (DurationHistogram, LockstepLoop, PlantStart,
+from pm_description import interface as api
+from pm_sim_node.plant_loop import (DurationHistogram, LockstepLoop, PlantStart, judge_reference,
                                     RealtimeLoop, TrialEnd, TrialEndError, check_sim_settings,
                                     trial_end)
+from support.fault_script import (HOSTILE_REFERENCES, N, REFERENCE, SCENARIO,
+                                  hostile_references)
 
 DT = 1_000_000            # 1 kHz
 S = 1_000_000_000
@@ -329,3 +332,47 @@ def test_lost_samples_are_neither_published_nor_missing():
     assert loop.late_commands == 1
     loop.finish()
     assert loop.missing_commands() == 2                   # 5 and 6
+
+
+# -- issue 13: the plants judge reference_trajectory before using its t0 and N --------------
+
+@pytest.mark.parametrize("variant", HOSTILE_REFERENCES)
+@pytest.mark.parametrize("mode", ["lockstep", "realtime"])
+def test_a_hostile_reference_is_refused_by_the_plant_and_never_replaces_the_good_one(
+        variant, mode):
+    from pm_ros_common.reference_codec import message_to_trajectory, trajectory_to_message
+
+    dt = api.sample_period_ns(SCENARIO.sample_rate)
+    loop = LockstepLoop(dt, applied, 5.0) if mode == "lockstep" else RealtimeLoop(dt, applied)
+    limits = (SCENARIO.position_limit, SCENARIO.velocity_limit)
+    ros_now = 0 if mode == "lockstep" else 5 * S     # the hostile t0 is 1000 s
+    loop.start(0 if mode == "lockstep" else ros_now)
+    loop.publishing(0)
+    with pytest.raises(TrialEndError) as refused:
+        judge_reference(hostile_references()[variant], loop, dt, 3, *limits, ros_now)
+    assert str(refused.value)           # the reason, for the log line
+    t0 = loop.clock_ns(ros_now)
+    good = message_to_trajectory(trajectory_to_message(None, REFERENCE, t0))
+    end = judge_reference(good, loop, dt, 3, *limits, ros_now)
+    assert end.t_end_ns == t0 + 3 * N * dt
+    loop.set_trial_end(end)
+    assert judge_reference(good, loop, dt, 3, *limits, ros_now) == end   # sent again: same
+    other = message_to_trajectory(trajectory_to_message(None, REFERENCE, t0 + dt))
+    with pytest.raises(TrialEndError, match="the first is kept"):
+        judge_reference(other, loop, dt, 3, *limits, ros_now)
+    assert loop.t_end_ns == t0 + 3 * N * dt
+
+
+def test_a_reference_planned_ahead_of_the_plant_clock_is_refused_with_the_numbers():
+    from pm_ros_common.reference_codec import message_to_trajectory, trajectory_to_message
+
+    dt = api.sample_period_ns(SCENARIO.sample_rate)
+    loop = LockstepLoop(dt, applied, 5.0)
+    loop.start(0)
+    loop.publishing(0)
+    ahead = message_to_trajectory(trajectory_to_message(None, REFERENCE, 11 * 10**9))
+    with pytest.raises(TrialEndError, match=r"11\.000 s after the newest state stamp 0 ns"):
+        judge_reference(ahead, loop, dt, 3, SCENARIO.position_limit, SCENARIO.velocity_limit, 0)
+    within = message_to_trajectory(trajectory_to_message(None, REFERENCE, 9 * 10**9))
+    assert judge_reference(within, loop, dt, 3, SCENARIO.position_limit,
+                           SCENARIO.velocity_limit, 0).t0_ns == 9 * 10**9

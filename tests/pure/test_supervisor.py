@@ -20,8 +20,8 @@ from pm_ilc_controller.buffers import LearningBuffers
 from pm_ilc_controller.safety import SafetyConfig, safety_parameters
 from pm_ilc_controller.supervisor import ControllerSupervisor, IterationSummary
 
-from support.fault_script import (N, P0_KPA, REFERENCE, SAFE_PA, SCENARIO, WATCHDOG_S,
-                                  ExpectedLaw, state_of)
+from support.fault_script import (HOSTILE_REFERENCES, N, P0_KPA, REFERENCE, SAFE_PA, SCENARIO,
+                                  WATCHDOG_S, ExpectedLaw, hostile_references, state_of)
 from support.scenarios import case
 
 DT_NS = api.sample_period_ns(SCENARIO.sample_rate)
@@ -637,3 +637,44 @@ def test_in_lockstep_a_failed_buffer_save_latches_without_a_wall_clock_command()
     rig.sup.on_save_failed(0, OSError(30, "Read-only file system"))
     assert rig.sup.check_watchdog(rig.now) is None
     assert rig.sup.fault_kind == "buffer_save" and rig.step(5) == SAFE_PA
+
+
+# -- issue 13: a hostile reference_trajectory is refused, never replaces a good one ---------
+
+@pytest.mark.parametrize("variant", HOSTILE_REFERENCES)
+def test_a_hostile_reference_is_refused_with_the_reason_and_the_good_one_is_taken(variant):
+    from pm_ros_common.reference_codec import message_to_trajectory, trajectory_to_message
+
+    log = RecordingLog()
+    sup = ControllerSupervisor(SCENARIO, safety_config(), log, lambda: None,
+                               lambda summary: None)
+    reason = {"amplitude x100": "constraint", "empty points": "a period needs at least 2",
+              "NaN position": "positions = [nan] is not finite",
+              "t0 + 1000 s": "after the newest state stamp", "inconsistent dt": "expected",
+              "another dt": "dt = 2000000 ns"}[variant]
+    assert not sup.offer_reference(hostile_references()[variant], None, 0)
+    assert not sup.has_reference and sup.references_refused == 1
+    (line,) = [m for level, m in log.lines if level == "error"]
+    assert line.startswith("refused reference_trajectory: ") and reason in line, line
+    good = message_to_trajectory(trajectory_to_message(None, REFERENCE, 0))
+    assert sup.offer_reference(good, 0, 0) and sup.has_reference
+    # once the trial has its reference, nothing replaces it
+    assert not sup.offer_reference(hostile_references()[variant], 0, 0)
+    assert sup.t0_ns == 0 and sup.reference is not None and sup.samples == N
+
+
+def test_a_reference_is_judged_against_the_newest_state_or_the_clock_of_its_mode():
+    from pm_ros_common.reference_codec import message_to_trajectory, trajectory_to_message
+
+    def offer(t0_s: float, newest: int | None, ros_now: int, **safety: Any) -> bool:
+        sup = ControllerSupervisor(SCENARIO, safety_config(**safety), RecordingLog(),
+                                   lambda: None, lambda summary: None)
+        decoded = message_to_trajectory(trajectory_to_message(None, REFERENCE, int(t0_s * 1e9)))
+        return sup.offer_reference(decoded, newest, ros_now)
+
+    day = 86_400 * 10**9
+    assert offer(2.0, 0, 0) and not offer(20.0, 0, 0)               # the newest state seen
+    assert offer(20.0, 15 * 10**9, 0)
+    assert offer(2.0, None, 0, clock_mode="lockstep")                 # no state yet: 0
+    assert not offer(1000.0, None, day, clock_mode="lockstep")
+    assert offer(86_402.0, None, day) and not offer(87_400.0, None, day)   # realtime: now

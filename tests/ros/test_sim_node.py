@@ -250,7 +250,8 @@ def test_lockstep_trial_iterations_ends_at_t_end(launch, graph):
     # the test plays pm_reference: t0 = 300 ms, T = 0.1 s  ->  t_end = 500 ms
     traj_pub = node.create_publisher(msg_type(REFERENCE_TRAJECTORY), REFERENCE_TRAJECTORY.name,
                                      qos_profile(REFERENCE_TRAJECTORY))
-    traj_pub.publish(trajectory_to_message(None, sinusoid(0.015, 0.1, 1000.0), 300 * DT_NS))
+    # (0.002 m: a 0.1 s period stays inside the constraints, as the plant now checks)
+    traj_pub.publish(trajectory_to_message(None, sinusoid(0.002, 0.1, 1000.0), 300 * DT_NS))
     spin_until(lambda: traj_pub.get_subscription_count() >= 1, 10.0,
                "the sim's reference_trajectory subscription", (sim,))
 

@@ -54,3 +54,48 @@ class ExpectedLaw:
         out = law.step(k, x1, x2, float(REFERENCE.x1[k]), float(REFERENCE.x2[k]),
                        float(REFERENCE.x2_dot[k]))
         return (P0_KPA + out.u) * api.PA_PER_KPA
+
+
+#: The hostile ``reference_trajectory`` variants of issue 13 (each refused with its reason).
+HOSTILE_REFERENCES = ("amplitude x100", "empty points", "NaN position", "t0 + 1000 s",
+                      "inconsistent dt", "another dt")
+
+
+def hostile_messages() -> dict[str, Any]:
+    """Return a hostile ``reference_trajectory`` message per variant (HOSTILE_REFERENCES)."""
+    from pm_description.trajectory import PeriodicReference
+    from pm_ros_common.reference_codec import trajectory_to_message
+    from pm_ros_common.stamps import set_stamp
+
+    big = PeriodicReference(REFERENCE.x1 * 100, REFERENCE.x2 * 100, REFERENCE.x2_dot * 100,
+                            REFERENCE.period, tuple(v * 100 for v in REFERENCE.end_state))
+    empty = trajectory_to_message(None, REFERENCE, 0)
+    empty.points = []
+    nan = trajectory_to_message(None, REFERENCE, 0)
+    nan.points[7].positions = [math.nan]
+    uneven = trajectory_to_message(None, REFERENCE, 0)
+    dt_ns = api.sample_period_ns(SCENARIO.sample_rate)
+    set_stamp(uneven.points[9].time_from_start, 9 * dt_ns + 1)    # off the grid by 1 ns
+    return {"amplitude x100": trajectory_to_message(None, big, 0),
+            "empty points": empty,
+            "NaN position": nan,
+            "t0 + 1000 s": trajectory_to_message(None, REFERENCE, 1000 * 10**9),
+            "inconsistent dt": uneven,
+            "another dt": trajectory_to_message(
+                None, PeriodicReference(REFERENCE.x1[::2], REFERENCE.x2[::2],
+                                        REFERENCE.x2_dot[::2], REFERENCE.period,
+                                        REFERENCE.end_state), 0)}
+
+
+def hostile_references() -> dict[str, Any]:
+    """Return per variant the decoded reference, or why the codec refuses the message."""
+    from pm_description.trajectory import TrajectoryError
+    from pm_ros_common.reference_codec import message_to_trajectory
+
+    out: dict[str, Any] = {}
+    for name, msg in hostile_messages().items():
+        try:
+            out[name] = message_to_trajectory(msg)
+        except TrajectoryError as exc:
+            out[name] = str(exc)
+    return out

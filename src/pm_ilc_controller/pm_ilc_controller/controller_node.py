@@ -49,19 +49,18 @@ from rclpy.node import Node
 from rclpy.parameter import Parameter
 
 from pm_description import interface as api
-from pm_description.scenario import CONTROLLER_NODE, ScenarioError
-from pm_ros_common.cdr import joint_names_bytes, read_joint_state
+from pm_description.scenario import CONTROLLER_NODE
+from pm_ros_common.cdr import joint_names_bytes, read_joint_state, read_stamp
 from pm_ros_common.diagnostics import diagnostic_array
 from pm_ros_common.node_runner import run_node
 from pm_ros_common.parameters import declare_extra, declare_scenario
 from pm_ros_common.qos import msg_type, qos_profile, srv_type, with_liveliness
-from pm_ros_common.reference_codec import message_to_trajectory
-from pm_ros_common.serialization import cdr_template, deserialize_or_none
+from pm_ros_common.serialization import cdr_template, decode_reference, deserialize_or_none
 from pm_ros_common.stamps import stamp_ns
 
 from .baselines import describe_law
 from .buffers import LearningBuffers
-from .persistence import LATEST_BUFFERS, BackgroundSaver, load_latest
+from .persistence import LATEST_BUFFERS, BackgroundSaver, resume_buffers
 from .safety import SafetyConfig, safety_parameters
 from .supervisor import MODE_LEVEL, ControllerSupervisor, IterationSummary, SafeCommand
 
@@ -95,8 +94,8 @@ class IlcControllerNode(Node):
             name: declare_extra(self, name, default, description)
             for name, default, description in safety_parameters(scenario)})
         folder = Path(buffer_dir) if buffer_dir else None
-        initial, sha256 = self._load_resume_buffers(folder, scenario.to_yaml()) if resume \
-            else (None, "")
+        initial, sha256 = (resume_buffers(folder, scenario.to_yaml(), self.get_logger())
+                           if resume else (None, ""))
         self._saver = (BackgroundSaver(folder, self._on_save_failed) if folder is not None
                        else None)
 
@@ -133,6 +132,8 @@ class IlcControllerNode(Node):
         self._state_type = msg_type(api.STATE)
 
         self._pending: bytes | None = None
+        self._newest_stamp: int | None = None      # of the states held before the gate
+        self._reference_type = msg_type(api.REFERENCE_TRAJECTORY)
         self._gate_open = False
         steady = Clock(clock_type=ClockType.STEADY_TIME)
         self._gate_timer = self.create_timer(0.01, self._release_pending, clock=steady)
@@ -140,16 +141,16 @@ class IlcControllerNode(Node):
         # most that): its death is noticed within the deadline.
         reference_qos = with_liveliness(qos_profile(api.REFERENCE_TRAJECTORY),
                                         safety.watchdog_timeout_s)
-        self.create_subscription(
-            msg_type(api.REFERENCE_TRAJECTORY), api.REFERENCE_TRAJECTORY.name,
-            self._on_reference, reference_qos,
+        self.create_subscription(   # raw: any bytes, decoded and judged here
+            self._reference_type, api.REFERENCE_TRAJECTORY.name,
+            self._on_reference, reference_qos, raw=True,
             event_callbacks=SubscriptionEventCallbacks(
                 liveliness=self._on_reference_liveliness,
                 incompatible_qos=self._on_reference_incompatible))
         self.create_subscription(msg_type(api.STATE), api.STATE.name, self._on_state,
                                  qos_profile(api.LOOP_CONSUMER_QOS), raw=True)
         self.create_subscription(DiagnosticArray, api.SIM_STATUS.name, self._on_plant_status,
-                                 qos_profile(api.SIM_STATUS))
+                                 qos_profile(api.SIM_STATUS), raw=True)
         self.create_service(srv_type(api.RESET_FAULT), api.RESET_FAULT.name, self._on_reset)
         self.create_timer(safety.watchdog_timeout_s / 5.0, self._check_watchdog, clock=steady)
         self.create_timer(_STATUS_PERIOD_S, self._publish_status, clock=steady)
@@ -160,25 +161,12 @@ class IlcControllerNode(Node):
         self._publish_status()
 
     # -- start-up -----------------------------------------------------------
-    def _load_resume_buffers(self, folder: Path | None, scenario_yaml: str
-                             ) -> tuple[LearningBuffers | None, str]:
-        if folder is None:
-            raise ScenarioError("buffers.resume = true needs buffers.directory")
-        buffers = load_latest(folder, scenario_yaml)
-        path = folder / LATEST_BUFFERS
-        if buffers is None:
-            self.get_logger().info(f"buffers.resume: no {path} yet, starting from zero")
-            return None, ""
-        sha256 = buffers.sha256()
-        self.get_logger().info(f"resuming from {path}: {buffers.iteration} iterations learned, "
-                               f"sha256 {sha256}")
-        return buffers, sha256
-
-    def _on_reference(self, msg: Any) -> None:
-        if self.supervisor.has_reference:
-            return  # the trial's reference is fixed once learning runs
-        self.supervisor.set_reference(*message_to_trajectory(msg))
-        self._release_pending()
+    def _on_reference(self, data: bytes) -> None:
+        if not self.supervisor.has_reference:   # the trial's reference is fixed once known
+            self.supervisor.offer_reference(decode_reference(data, self._reference_type),
+                                            self._newest_stamp,
+                                            self.get_clock().now().nanoseconds)
+            self._release_pending()
 
     def _release_pending(self) -> None:
         """Open the start gate once the reference and the subscribers are there."""
@@ -199,6 +187,9 @@ class IlcControllerNode(Node):
     def _on_state(self, data: bytes) -> None:
         """Answer a ``joint_states`` sample, as the CDR bytes that came over the wire."""
         if not self._gate_open:
+            stamp = read_stamp(data)
+            if stamp is not None and (self._newest_stamp is None or stamp > self._newest_stamp):
+                self._newest_stamp = stamp
             self._pending = data
             self._release_pending()
             return
@@ -244,7 +235,11 @@ class IlcControllerNode(Node):
     def _check_watchdog(self) -> None:
         self._send(self.supervisor.check_watchdog(time.monotonic_ns()))   # none while waiting
 
-    def _on_plant_status(self, msg: Any) -> None:
+    def _on_plant_status(self, data: bytes) -> None:
+        msg = deserialize_or_none(data, DiagnosticArray)
+        if msg is None:
+            self.supervisor.on_undecodable_status(len(data))
+            return
         self._send(self.supervisor.on_plant_status(
             ((ord(s.level), s.message or s.name) for s in msg.status), time.monotonic_ns()))
 

@@ -12,10 +12,11 @@ from pathlib import Path
 from typing import Any, Callable
 
 from pm_description.scenario import ScenarioError
+from pm_ros_common.log import Log
 
 from .buffers import BufferFileError, LearningBuffers
 
-__all__ = ["LATEST_BUFFERS", "BackgroundSaver", "load_latest"]
+__all__ = ["LATEST_BUFFERS", "BackgroundSaver", "load_latest", "resume_buffers"]
 
 LATEST_BUFFERS = "latest.npz"
 
@@ -33,6 +34,24 @@ def load_latest(folder: Path, scenario_yaml: str) -> LearningBuffers | None:
         return LearningBuffers.load(path, expected_scenario_yaml=scenario_yaml)
     except BufferFileError as exc:
         raise ScenarioError(f"buffers.resume: {exc}") from None
+
+
+def resume_buffers(folder: Path | None, scenario_yaml: str, log: Log
+                   ) -> tuple[LearningBuffers | None, str]:
+    """Return the buffers ``buffers.resume`` starts from and their SHA-256 (None, '' if none).
+
+    Raises ScenarioError without a folder, or for a file that cannot be resumed from.
+    """
+    if folder is None:
+        raise ScenarioError("buffers.resume = true needs buffers.directory")
+    buffers = load_latest(folder, scenario_yaml)
+    path = folder / LATEST_BUFFERS
+    if buffers is None:
+        log.info(f"buffers.resume: no {path} yet, starting from zero")
+        return None, ""
+    sha256 = buffers.sha256()
+    log.info(f"resuming from {path}: {buffers.iteration} iterations learned, sha256 {sha256}")
+    return buffers, sha256
 
 
 class BackgroundSaver:

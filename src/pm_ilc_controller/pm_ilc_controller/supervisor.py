@@ -48,6 +48,7 @@ import numpy as np
 from pm_description import interface as api
 from pm_description.scenario import Scenario, ScenarioError
 from pm_ros_common.log import Log
+from pm_ros_common.reference_codec import check_reference
 from pm_description.trajectory import TrajectoryError, plan_lead_in
 
 from .baselines import describe_law, make_law
@@ -148,6 +149,8 @@ class ControllerSupervisor:
         self._pending_scenario: Scenario | None = None
         self._end_n: int | None = None     # the first sample past the trial (None: no end)
         self.rebases = 0
+        self.references_refused = 0
+        self.malformed_status = 0
         self._save_failures: list[tuple[int, str]] = []   # appended by the saver's thread
 
     def _set_scenario(self, scenario: Scenario) -> None:
@@ -162,6 +165,38 @@ class ControllerSupervisor:
     def has_reference(self) -> bool:
         """Return True once the trial's reference is known (it is fixed from then on)."""
         return self.law is not None
+
+    def offer_reference(self, decoded: tuple[Any, Any, int, int] | str,
+                        newest_stamp_ns: int | None, ros_now_ns: int) -> bool:
+        """Take a ``reference_trajectory`` if it is valid; False (logged, counted) if not.
+
+        ``decoded`` is :func:`~pm_ros_common.reference_codec.message_to_trajectory`'s
+        result, or why the message does not decode; ``newest_stamp_ns`` the newest
+        state stamp seen, or None: then the plant's clock is taken as at its start
+        (lockstep: 0; realtime: the node's clock, ``ros_now_ns``).  Judged by
+        :func:`~pm_ros_common.reference_codec.check_reference` and
+        :meth:`set_reference`; a refused reference leaves the controller waiting for a
+        valid one, and the first valid one is the trial's for good.
+        """
+        if self.has_reference:
+            return False
+        try:
+            if isinstance(decoded, str):
+                raise TrajectoryError(decoded)
+            lead, reference, t0_ns, dt_ns = decoded
+            if newest_stamp_ns is None:
+                newest_stamp_ns = 0 if self.lockstep else ros_now_ns
+            check_reference(lead, reference, t0_ns, dt_ns, self.dt_ns,
+                            self.scenario.position_limit, self.scenario.velocity_limit,
+                            newest_stamp_ns)
+            self.set_reference(lead, reference, t0_ns, dt_ns)
+        except (TrajectoryError, ScenarioError, ValueError) as exc:
+            self.law = None
+            self.references_refused += 1
+            self._log.error(f"refused {api.REFERENCE_TRAJECTORY.name}: {exc}; waiting for a "
+                            f"valid one ({self.references_refused} refused)")
+            return False
+        return True
 
     def set_reference(self, lead: Any, reference: Any, t0_ns: int, dt_ns: int) -> None:
         """Take the trial's reference (lead-in or None, one period, t0, dt); make the law.
@@ -623,6 +658,14 @@ class ControllerSupervisor:
         self._plant_fault = ""
         return None
 
+    def on_undecodable_status(self, size: int) -> None:
+        """Count bytes on ``sim_status`` that are no DiagnosticArray (the first is logged)."""
+        self.malformed_status += 1
+        if self.malformed_status == 1:
+            self._log.warning(f"dropped {size} bytes on {api.SIM_STATUS.name} that do not decode "
+                              "as diagnostic_msgs/msg/DiagnosticArray (counted in "
+                              "malformed_status)")
+
     def on_reference_liveliness(self, alive: bool, now_ns: int) -> SafeCommand | None:
         """Follow pm_reference's liveliness: lost -> the watchdog's safe pressure until back.
 
@@ -662,6 +705,8 @@ class ControllerSupervisor:
                   ("rejected_total", str(self.rejections.total)),
                   ("missing_samples_total", str(self.missing_samples)),
                   ("stream_rebases", str(self.rebases)),
+                  ("references_refused", str(self.references_refused)),
+                  ("malformed_status", str(self.malformed_status)),
                   ("learned_iterations",
                    str(self.law.completed_iterations if self.law is not None else 0)),
                   ("resumed_sha256", self.resumed_sha256)]

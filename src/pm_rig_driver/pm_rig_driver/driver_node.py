@@ -26,7 +26,6 @@ from __future__ import annotations
 
 import sys
 import threading
-from typing import Any
 
 import rclpy
 from rclpy.exceptions import InvalidParameterTypeException, InvalidParameterValueException
@@ -38,7 +37,7 @@ from pm_description.scenario import ScenarioError
 from pm_ros_common.diagnostics import diagnostic_array
 from pm_ros_common.node_runner import run_node
 from pm_ros_common.parameters import declare_extra, declare_scenario
-from pm_sim_node.plant_side import (PlantTopics, declare_plant_start, trial_end_from_message,
+from pm_sim_node.plant_side import (PlantTopics, declare_plant_start, take_reference,
                                     wall_timers)
 
 from . import serial_protocol as proto
@@ -107,6 +106,7 @@ class PmRigDriverNode(Node):
             raise ScenarioError(f"{name}: {exc}") from None
         self._hardware_id = f"{backend}:{port}"
         self._dt_ns = dt_ns
+        self._limits = (scenario.position_limit, scenario.velocity_limit)
         self._start = start
         self._offset_nm = settings.position_offset_nm
         self._status_lock = threading.Lock()
@@ -155,10 +155,9 @@ class PmRigDriverNode(Node):
         if command is not None:
             self._link.on_command(*command)
 
-    def _on_reference_trajectory(self, msg: Any) -> None:
-        end = trial_end_from_message(self, msg, self._dt_ns, self._start.iterations)
-        if end is not None:
-            self._link.loop.set_trial_end(end)
+    def _on_reference_trajectory(self, data: bytes) -> None:
+        take_reference(self, data, self._topics, self._link.loop, self._dt_ns,
+                       self._start.iterations, self._limits)
 
     def _status_message(self) -> DiagnosticArray:
         level, message, values = self._link.status()

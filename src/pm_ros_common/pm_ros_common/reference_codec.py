@@ -32,6 +32,7 @@ conversion is testable without a ROS graph.
 
 from __future__ import annotations
 
+import math
 from array import array
 from typing import Sequence
 
@@ -41,9 +42,17 @@ from pm_description.interface import JOINT_NAME, NANOSECONDS_PER_SECOND, sample_
 from pm_ros_common.stamps import set_stamp, stamp_ns
 from pm_description.trajectory import PeriodicReference, TrajectoryError
 
-__all__ = ["trajectory_to_message", "message_to_trajectory", "reference_dt_ns"]
+__all__ = ["trajectory_to_message", "message_to_trajectory", "reference_dt_ns",
+           "check_reference", "REFERENCE_START_LEAD_NS"]
 
 _DECODED = "from reference_trajectory"
+
+#: A reference is planned from a state sample already published: its lead-in starts
+#: (``t0 - M dt``) at most this long after the newest state stamp a node has seen.  Wide,
+#: because the latched reference is sent once and an honest one must never be refused
+#: (a realtime controller may be seconds behind the plant on a loaded machine); a hostile
+#: ``t0 + 1000 s`` is far beyond it.
+REFERENCE_START_LEAD_NS = 10 * NANOSECONDS_PER_SECOND
 
 
 def reference_dt_ns(trajectory: PeriodicReference) -> int:
@@ -93,7 +102,11 @@ def _scalar(values: Sequence[float], field: str, index: int) -> float:
     if len(values) != 1:
         raise TrajectoryError(f"reference_trajectory point {index}: {field} has {len(values)} "
                               f"values; one joint ({JOINT_NAME!r}) needs exactly 1")
-    return float(values[0])
+    value = float(values[0])
+    if not math.isfinite(value):
+        raise TrajectoryError(f"reference_trajectory point {index}: {field} = [{value!r}] is "
+                              "not finite")
+    return value
 
 
 def message_to_trajectory(msg: JointTrajectory
@@ -139,3 +152,40 @@ def message_to_trajectory(msg: JointTrajectory
                                     m_total * dt_ns / NANOSECONDS_PER_SECOND, start,
                                     description=f"lead-in {_DECODED}")
     return lead_in, reference, stamp_ns(msg.header.stamp), dt_ns
+
+
+def check_reference(lead_in: PeriodicReference | None, reference: PeriodicReference,
+                    t0_ns: int, dt_ns: int, expected_dt_ns: int, position_limit: float,
+                    velocity_limit: float, newest_stamp_ns: int,
+                    max_lead_ns: int = REFERENCE_START_LEAD_NS) -> None:
+    """Refuse a decoded reference a node must not use, with :class:`TrajectoryError`.
+
+    For every node that reads the latched ``reference_trajectory`` (the
+    controller, the plants), before it is used: its sample period is the
+    node's (``expected_dt_ns``); every point of the lead-in and the period is
+    strictly inside the constraints (``|x1r| < position_limit``, ``|x2r| <
+    velocity_limit``); its lead-in starts no later than ``max_lead_ns`` after
+    ``newest_stamp_ns``, the newest state stamp the node knows (its own clock
+    for a plant): pm_reference plans it from a published sample.
+    """
+    if dt_ns != expected_dt_ns:
+        raise TrajectoryError(f"reference_trajectory has dt = {dt_ns} ns; this node runs at "
+                              f"dt = {expected_dt_ns} ns")
+    for part, name in ((lead_in, "lead-in"), (reference, "period")):
+        if part is None:
+            continue
+        for values, field, limit, unit in ((part.x1, "positions", position_limit, "m"),
+                                           (part.x2, "velocities", velocity_limit, "m/s")):
+            peak = float(max(abs(float(values.max())), abs(float(values.min()))))
+            if not peak < limit:
+                raise TrajectoryError(
+                    f"reference_trajectory {name}: |{field}| reaches {peak!r} {unit}, not "
+                    f"inside the constraint {limit:g} {unit}")
+    lead_samples = lead_in.samples if lead_in is not None else 0
+    start_ns = t0_ns - lead_samples * dt_ns
+    if start_ns - newest_stamp_ns > max_lead_ns:
+        raise TrajectoryError(
+            f"reference_trajectory t0 = {t0_ns} ns puts its start ({lead_samples} lead-in "
+            f"samples before t0) {(start_ns - newest_stamp_ns) * 1e-9:.3f} s after the newest "
+            f"state stamp {newest_stamp_ns} ns (at most {max_lead_ns * 1e-9:g} s: a reference "
+            "is planned from a published sample)")

@@ -8,9 +8,13 @@ from typing import Any, Sequence
 
 from rclpy.serialization import deserialize_message, serialize_message
 
-from .cdr import CdrTemplate, find_double, find_time
+from pm_description.trajectory import TrajectoryError
 
-__all__ = ["serialize_exact", "deserialize_or_none", "message_class", "cdr_template"]
+from .cdr import CdrTemplate, find_double, find_time
+from .reference_codec import message_to_trajectory
+
+__all__ = ["serialize_exact", "deserialize_or_none", "decode_reference", "message_class",
+           "cdr_template"]
 
 
 def serialize_exact(msg: Any) -> bytes:
@@ -47,6 +51,21 @@ def deserialize_or_none(data: bytes, kind: Any) -> Any | None:
         return deserialize_message(data, kind)
     except RuntimeError:
         return None
+
+
+def decode_reference(data: bytes, kind: Any) -> tuple[Any, Any, int, int] | str:
+    """Return raw ``reference_trajectory`` bytes decoded (message_to_trajectory), or why not.
+
+    Never raises: bytes that are no ``kind`` message, or a message the codec
+    refuses, give the reason as a string, for the node to log and count.
+    """
+    msg = deserialize_or_none(data, kind)
+    if msg is None:
+        return f"{len(data)} bytes that do not decode as a {kind.__name__} message"
+    try:
+        return message_to_trajectory(msg)
+    except (TrajectoryError, ValueError) as exc:
+        return str(exc)
 
 
 def cdr_template(msg: Any, markers: Sequence[float],

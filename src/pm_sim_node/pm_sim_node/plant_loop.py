@@ -41,9 +41,12 @@ from pm_description.interface import LEVEL_OK as OK
 from pm_description.interface import LEVEL_WARN as WARN
 from pm_description.interface import PRESSURE_COMMAND, REFERENCE_TRAJECTORY, STATE
 from pm_description.scenario import ScenarioError
+from pm_description.trajectory import TrajectoryError
+from pm_ros_common.reference_codec import check_reference
 
 __all__ = ["CLOCK_MODES", "DurationHistogram", "PlantStart", "TrialEnd", "TrialEndError",
-           "trial_end", "check_sim_settings", "PlantLoop", "LockstepLoop", "RealtimeLoop"]
+           "trial_end", "judge_reference", "check_sim_settings", "PlantLoop", "LockstepLoop",
+           "RealtimeLoop"]
 
 CLOCK_MODES = ("lockstep", "realtime")
 SENT_RING = 4096                     # send times kept for the state-to-command latency
@@ -203,6 +206,33 @@ def trial_end(t0_ns: int, samples: int, reference_dt_ns: int, dt_ns: int,
     return TrialEnd(t0_ns, samples, t_end)
 
 
+def judge_reference(decoded: tuple[Any, Any, int, int] | str, loop: "PlantLoop", dt_ns: int,
+                    iterations: int, position_limit: float, velocity_limit: float,
+                    ros_now_ns: int) -> TrialEnd:
+    """Return the trial end of a decoded ``reference_trajectory``, or raise TrialEndError.
+
+    ``decoded`` is the codec's result or why the bytes do not decode.  Refused
+    (:func:`pm_ros_common.reference_codec.check_reference`): another sample
+    period, a point at or past the constraints, a start ahead of this plant's
+    clock (:meth:`PlantLoop.clock_ns`); and a reference other than the one the
+    trial already has (the first valid one is kept).
+    """
+    if isinstance(decoded, str):
+        raise TrialEndError(decoded)
+    lead, reference, t0_ns, msg_dt_ns = decoded
+    try:
+        check_reference(lead, reference, t0_ns, msg_dt_ns, dt_ns, position_limit,
+                        velocity_limit, loop.clock_ns(ros_now_ns))
+    except TrajectoryError as exc:
+        raise TrialEndError(str(exc)) from None
+    end = trial_end(t0_ns, reference.samples, msg_dt_ns, dt_ns, iterations)
+    known = loop.reference
+    if known is not None and known != (end.t0_ns, end.samples):
+        raise TrialEndError(f"it (t0 = {end.t0_ns} ns, N = {end.samples}) differs from the "
+                            f"trial's (t0 = {known[0]} ns, N = {known[1]}): the first is kept")
+    return end
+
+
 # --- the loop ----------------------------------------------------------------------------
 
 class PlantLoop:
@@ -223,6 +253,8 @@ class PlantLoop:
         self.started = False
         self.complete = False
         self.t_end_ns: int | None = None
+        self.reference: tuple[int, int] | None = None   # the trial's (t0, N), once known
+        self.references_refused = 0
         self.commands_received = 0
         self.stale_commands = 0
         self.malformed_commands = 0
@@ -257,8 +289,18 @@ class PlantLoop:
         """Record when sample k's state went out (the latency's start)."""
         self._sent_ns[k % SENT_RING] = now_ns
 
+    def clock_ns(self, ros_now_ns: int) -> int:
+        """Return this plant's clock: the last published stamp; before sample 0 the start's.
+
+        Before sample 0: 0 in lockstep (the simulator's epoch), ``ros_now_ns`` in realtime.
+        """
+        if self.k >= 0:
+            return self.epoch_ns + self.k * self.dt_ns
+        return 0 if self.mode == "lockstep" else ros_now_ns
+
     def set_trial_end(self, end: TrialEnd) -> None:
         """Take t0 and t_end; the statistics window starts at t0 (counted again from there)."""
+        self.reference = (end.t0_ns, end.samples)
         if self.stats_from_ns != end.t0_ns:
             self.stats_from_ns = end.t0_ns
             self._reset_window()
@@ -298,6 +340,7 @@ class PlantLoop:
                 ("commands_received", self.commands_received),
                 ("stale_commands", self.stale_commands),
                 ("malformed_commands", self.malformed_commands),
+                ("references_refused", self.references_refused),
                 ("late_commands", self.late_commands),
                 ("missing_commands", self.missing_commands()), ("sim_time", sim_time),
                 ("trial_complete", "true" if self.complete else "false"),

@@ -23,17 +23,15 @@ from pm_description.interface import (JOINT_NAME, PRESSURE, PRESSURE_COMMAND, PR
                                       REFERENCE_TRAJECTORY, SIM_STATUS, STATE, QosSpec,
                                       TopicSpec)
 from pm_description.scenario import ScenarioError
-from pm_description.trajectory import TrajectoryError
 from pm_ros_common.cdr import read_fluid_pressure
 from pm_ros_common.parameters import declare_extra
 from pm_ros_common.qos import msg_type, qos_profile
-from pm_ros_common.reference_codec import message_to_trajectory
-from pm_ros_common.serialization import cdr_template, deserialize_or_none
+from pm_ros_common.serialization import cdr_template, decode_reference, deserialize_or_none
 from pm_ros_common.stamps import stamp_ns
 
-from .plant_loop import PlantLoop, PlantStart, TrialEnd, TrialEndError, trial_end
+from .plant_loop import PlantLoop, PlantStart, TrialEndError, judge_reference
 
-__all__ = ["PlantTopics", "declare_plant_start", "trial_end_from_message", "read_command",
+__all__ = ["PlantTopics", "declare_plant_start", "take_reference", "read_command",
            "wall_timers"]
 
 _MARKER = 1.0e300          # a value no template field holds: finds the offsets to patch
@@ -51,7 +49,7 @@ class PlantTopics:
     """
 
     def __init__(self, node: Node, on_command: Callable[[bytes], None],
-                 on_reference: Callable[[Any], None],
+                 on_reference: Callable[[bytes], None],
                  command_qos: QosSpec | TopicSpec) -> None:
         js_type = msg_type(STATE)
         state = js_type(name=[JOINT_NAME], position=array("d", [_MARKER]),
@@ -70,8 +68,9 @@ class PlantTopics:
         self.command_sub = node.create_subscription(self.command_type, PRESSURE_COMMAND.name,
                                                     on_command, qos_profile(command_qos),
                                                     raw=True)
-        node.create_subscription(msg_type(REFERENCE_TRAJECTORY), REFERENCE_TRAJECTORY.name,
-                                 on_reference, qos_profile(REFERENCE_TRAJECTORY))
+        self.reference_type = msg_type(REFERENCE_TRAJECTORY)
+        node.create_subscription(self.reference_type, REFERENCE_TRAJECTORY.name,   # any bytes
+                                 on_reference, qos_profile(REFERENCE_TRAJECTORY), raw=True)
 
     def command(self, data: bytes, loop: PlantLoop) -> tuple[int, float] | None:
         """Return ``(stamp_ns, pressure_pa)`` of a raw ``pressure_command``, or None.
@@ -127,21 +126,25 @@ def declare_plant_start(node: Node, node_name: str) -> PlantStart:
     return PlantStart.checked(node_name, values)
 
 
-def trial_end_from_message(node: Node, msg: Any, dt_ns: int, iterations: int
-                           ) -> TrialEnd | None:
-    """Return the trial end of a ``reference_trajectory`` message; None (logged) if unusable.
+def take_reference(node: Node, data: bytes, topics: PlantTopics, loop: PlantLoop, dt_ns: int,
+                   iterations: int, limits: tuple[float, float]) -> None:
+    """Give ``loop`` the trial end of raw ``reference_trajectory`` bytes, if they are valid.
 
-    Unusable: undecodable, or another sample period than this plant's.
+    Judged by :func:`.plant_loop.judge_reference` (``limits``: the constraints
+    ``k_s1``, ``k_s2``); a refused one is logged with the reason, counted
+    (``references_refused``) and changes nothing.
     """
     try:
-        _lead, reference, t0_ns, msg_dt_ns = message_to_trajectory(msg)
-        end = trial_end(t0_ns, reference.samples, msg_dt_ns, dt_ns, iterations)
-    except (TrajectoryError, TrialEndError) as exc:
-        node.get_logger().error(f"ignoring {REFERENCE_TRAJECTORY.name}: {exc}")
-        return None
-    if end.t_end_ns is not None:
+        end = judge_reference(decode_reference(data, topics.reference_type), loop, dt_ns,
+                              iterations, limits[0], limits[1],
+                              node.get_clock().now().nanoseconds)
+    except TrialEndError as exc:
+        loop.references_refused += 1
+        node.get_logger().error(f"refused {REFERENCE_TRAJECTORY.name}: {exc}")
+        return
+    if end.t_end_ns is not None and loop.reference is None:
         node.get_logger().info(end.describe(iterations))
-    return end
+    loop.set_trial_end(end)
 
 
 def read_command(data: bytes, command_type: Any) -> tuple[int, float] | None:

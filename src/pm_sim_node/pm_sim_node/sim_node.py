@@ -38,7 +38,7 @@ import functools
 import sys
 import threading
 import time
-from typing import Any, Callable
+from typing import Callable
 
 import rclpy
 from rclpy.exceptions import InvalidParameterTypeException, InvalidParameterValueException
@@ -59,7 +59,7 @@ from pm_ros_common.serialization import cdr_template
 from pm_ros_common.realtime import set_thread_timer_slack
 
 from .plant_loop import CLOCK_MODES, LockstepLoop, RealtimeLoop, check_sim_settings
-from .plant_side import PlantTopics, declare_plant_start, trial_end_from_message, wall_timers
+from .plant_side import PlantTopics, declare_plant_start, take_reference, wall_timers
 
 __all__ = ["PmSimNode", "main", "CLOCK_MODES"]
 
@@ -95,6 +95,7 @@ class PmSimNode(Node):
         plant, noise = scenario.plant(), scenario.noise()
         x1_0, x2_0 = scenario.initial_state(reference)
         self._realtime, self._dt_ns = mode == "realtime", dt_ns
+        self._limits = (scenario.position_limit, scenario.velocity_limit)
         self._held_pa = scenario.nominal_pressure
         self._p0_kpa = self._held_pa / PA_PER_KPA
         applied = scenario.valve().applied_command  # range clip + Pa -> kPa
@@ -255,11 +256,10 @@ class PmSimNode(Node):
         self.get_logger().info(self._loop.completion_text(k))
         self._publish_status()
 
-    def _on_reference_trajectory(self, msg: Any) -> None:
+    def _on_reference_trajectory(self, data: bytes) -> None:
         """Learn t0 and T from the latched trajectory: the trial ends at t0 + iterations T."""
-        end = trial_end_from_message(self, msg, self._dt_ns, self._start.iterations)
-        if end is not None:
-            self._loop.set_trial_end(end)
+        take_reference(self, data, self._topics, self._loop, self._dt_ns, self._start.iterations,
+                       self._limits)
 
     def _status_message(self) -> DiagnosticArray:
         loop = self._loop
