@@ -7,6 +7,7 @@ import pytest
 from pm_description.scenario import ScenarioError
 from pm_description.interface import LEVEL_OK as OK
 from pm_description.interface import LEVEL_WARN as WARN
+from pm_description.interface import PLANT_FAULT_LEVEL as ERROR
 from pm_description import interface as api
 from pm_sim_node.plant_loop import (DurationHistogram, LockstepLoop, PlantStart, judge_reference,
                                     RealtimeLoop, TrialEnd, TrialEndError, check_sim_settings,
@@ -376,3 +377,56 @@ def test_a_reference_planned_ahead_of_the_plant_clock_is_refused_with_the_number
     within = message_to_trajectory(trajectory_to_message(None, REFERENCE, 9 * 10**9))
     assert judge_reference(within, loop, dt, 3, SCENARIO.position_limit,
                            SCENARIO.velocity_limit, 0).t0_ns == 9 * 10**9
+
+
+# -- issue 13: one commander, finite commands, a command timeout in realtime ---------------
+
+def test_with_a_second_publisher_every_command_is_refused_and_counted():
+    for loop in (RealtimeLoop(DT, applied), LockstepLoop(DT, applied, 5.0)):
+        assert not loop.needs_screening(P0_PA, 1)              # the usual command: no cost
+        assert loop.needs_screening(P0_PA, 2)
+        assert loop.screen_command(P0_PA, 2) == "foreign"
+        loop.commander_error = "2 publishers on pressure_command (/a, /b)"   # plant_side's
+        assert loop.needs_screening(P0_PA, 1)                  # until plant_side clears it
+        assert loop.status_level() == ERROR
+        assert loop.status_message(PlantStart(1, 0, 0, 0)) == loop.commander_error
+        assert dict(loop.status_values("0.0"))["foreign_commands"] == 1
+        assert loop.screen_command(P0_PA, 1) == ""             # one publisher: obeyed
+        loop.commander_error = ""
+        assert loop.status_level() == OK
+
+
+@pytest.mark.parametrize("value", [float("nan"), float("inf"), -float("inf")])
+def test_a_non_finite_command_is_refused_and_counted(value):
+    loop = LockstepLoop(DT, applied, 5.0)
+    assert loop.needs_screening(value, 1)
+    assert loop.screen_command(value, 1) == "non_finite"
+    assert dict(loop.status_values("0.0"))["non_finite_commands"] == 1
+    assert loop.status_level() == WARN
+
+
+def test_realtime_command_timeout_brings_the_valve_to_its_safe_value_and_back():
+    loop = RealtimeLoop(DT, applied)
+    loop.set_command_timeout(3 * DT, -7.0)        # 3 ms; the safe value (u of the safe pressure)
+    loop.start(0)
+    # answers for samples 0..2 on time, then silence until tick 9, then answers again
+    answers = {k + 1: [k] for k in range(3)} | {10: [9], 11: [10]}
+    held = run_ticks(loop, answers, 12)
+    assert held[:4] == [None, 0.0, 1.0, 2.0]
+    assert held[4:6] == [2.0, 2.0]                # 1 and 2 samples late: the last answer held
+    assert held[6:10] == [-7.0] * 4               # older than 3 ms: the safe value
+    assert held[10:] == [9.0, 10.0]               # answers again: obeyed at once
+    assert loop.command_timeouts == 1
+    assert dict(loop.status_values("0.0"))["command_timeouts"] == 1
+
+
+def test_realtime_without_a_command_timeout_holds_the_last_answer():
+    loop = RealtimeLoop(DT, applied)              # the rig: its board has the timeout
+    loop.start(0)
+    held = run_ticks(loop, {1: [0]}, 200)
+    assert held[1:] == [0.0] * 199 and loop.command_timeouts == 0
+
+
+def test_sim_settings_refuse_a_negative_command_timeout():
+    with pytest.raises(ScenarioError, match="realtime.command_timeout = -1.0 s"):
+        check_sim_settings("pm_sim", "realtime", 5.0, 0.0, DT, -1.0)

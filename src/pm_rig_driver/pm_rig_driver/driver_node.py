@@ -113,6 +113,7 @@ class PmRigDriverNode(Node):
         self._topics = topics = PlantTopics(self, self._on_command,
                                             self._on_reference_trajectory, LOOP_CONSUMER_QOS)
         self._state_cdr, self._pressure_cdr = topics.state_cdr, topics.pressure_cdr
+        topics.safe_pa, topics.on_alarm = settings.safe_pa, self._publish_status
         self._publish_state = topics.state_pub.publish
         self._publish_pressure = topics.pressure_pub.publish
         self._link = RigLink(device, settings, start, self.get_logger(), self._publish_sample,

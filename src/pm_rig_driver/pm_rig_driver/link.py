@@ -422,8 +422,10 @@ class RigLink:
         late, missing = loop.late_commands, loop.missing_commands()
         counted = (late or missing or dev.crc_errors or dev.frame_errors or loop.samples_lost
                    or self.link_timeouts or self.disconnects)
-        if self.faults:
-            level, message = PLANT_FAULT_LEVEL, "; ".join(self.faults.values())
+        problems = list(self.faults.values()) + (   # a second commander: plant_side
+            [loop.commander_error] if loop.commander_error else [])
+        if problems:
+            level, message = PLANT_FAULT_LEVEL, "; ".join(problems)
         else:
             level = WARN if (counted or link != "connected") else OK
             if loop.complete:

@@ -39,7 +39,8 @@ import numpy as np
 
 from pm_description.interface import LEVEL_OK as OK
 from pm_description.interface import LEVEL_WARN as WARN
-from pm_description.interface import PRESSURE_COMMAND, REFERENCE_TRAJECTORY, STATE
+from pm_description.interface import (PLANT_FAULT_LEVEL, PRESSURE_COMMAND, REFERENCE_TRAJECTORY,
+                                      STATE)
 from pm_description.scenario import ScenarioError
 from pm_description.trajectory import TrajectoryError
 from pm_ros_common.reference_codec import check_reference
@@ -55,8 +56,11 @@ _NO_WINDOW = -(1 << 62)              # loop statistics from the first sample unt
 
 
 def check_sim_settings(node_name: str, mode: str, stall_warning_s: float, spin_window_us: float,
-                       dt_ns: int) -> None:
-    """Refuse a clock mode, stall warning or spin window the simulator cannot run with."""
+                       dt_ns: int, command_timeout_s: float = 0.0) -> None:
+    """Refuse a clock mode, stall warning, spin window or command timeout pm_sim cannot run."""
+    if not 0.0 <= command_timeout_s < float("inf"):
+        raise ScenarioError(f"{node_name}: realtime.command_timeout = {command_timeout_s!r} s "
+                            "must be >= 0 (0 = none)")
     if mode not in CLOCK_MODES:
         raise ScenarioError(f"{node_name}: clock_mode = {mode!r} must be one of "
                             + ", ".join(CLOCK_MODES))
@@ -258,12 +262,38 @@ class PlantLoop:
         self.commands_received = 0
         self.stale_commands = 0
         self.malformed_commands = 0
+        self.foreign_commands = 0       # arrived while more than one publisher was matched
+        self.non_finite_commands = 0
+        #: while more than one publisher is matched on pressure_command: the ERROR text
+        self.commander_error = ""
         self.late_commands = 0
         self.tick_overruns = 0
         self.samples_before_first_command = 0
         self.stats_from_ns = _NO_WINDOW
         self._sent_ns = array("q", bytes(8 * SENT_RING))
         self.latency = DurationHistogram()
+
+    def screen_command(self, pressure_pa: float, publishers: int) -> str:
+        """Judge a decoded command; return '' to obey it, else why it is refused (counted).
+
+        One commander: with more than one publisher matched on ``pressure_command``
+        no command can be trusted (rclpy 7.1 gives no publisher id per message), so
+        every one is refused (``'foreign'``) until one publisher is left; a NaN or
+        infinite pressure is refused (``'non_finite'``).  The caller applies the safe
+        pressure instead of a refused command.  Called only off the usual path (see
+        :meth:`needs_screening`).
+        """
+        if publishers > 1:
+            self.foreign_commands += 1
+            return "foreign"
+        if not math.isfinite(pressure_pa):
+            self.non_finite_commands += 1
+            return "non_finite"
+        return ""
+
+    def needs_screening(self, pressure_pa: float, publishers: int) -> bool:
+        """Return True unless the command is the usual one: one publisher, a finite value."""
+        return publishers > 1 or self.commander_error != "" or not math.isfinite(pressure_pa)
 
     def on_malformed_command(self) -> bool:
         """Count a ``pressure_command`` that does not decode; return True for the first."""
@@ -325,11 +355,16 @@ class PlantLoop:
         """Fix the missing count at the trial's end (realtime only: lockstep misses none)."""
 
     def status_level(self) -> int:
-        """Return WARN when a command came late or never, else OK."""
-        return WARN if self.late_commands or self.missing_commands() else OK
+        """Return ERROR with a second commander; WARN for late, missing or refused commands."""
+        if self.commander_error:
+            return PLANT_FAULT_LEVEL
+        return WARN if (self.late_commands or self.missing_commands()
+                        or self.non_finite_commands) else OK
 
     def status_message(self, start: PlantStart) -> str:
-        """Return the status message: trial complete, waiting (for the gate) or running."""
+        """Return the status message: a second commander, trial complete, waiting or running."""
+        if self.commander_error:
+            return self.commander_error
         if self.complete:
             return "trial complete"
         return "running" if self.started else start.waiting_text()
@@ -340,6 +375,8 @@ class PlantLoop:
                 ("commands_received", self.commands_received),
                 ("stale_commands", self.stale_commands),
                 ("malformed_commands", self.malformed_commands),
+                ("foreign_commands", self.foreign_commands),
+                ("non_finite_commands", self.non_finite_commands),
                 ("references_refused", self.references_refused),
                 ("late_commands", self.late_commands),
                 ("missing_commands", self.missing_commands()), ("sim_time", sim_time),
@@ -491,6 +528,19 @@ class RealtimeLoop(PlantLoop):
         self.period_jitter = DurationHistogram()
         self.late_in_window = 0
         self._previous_tick = 0
+        self._timeout_ns = 0              # 0: hold the last answer for ever (the rig's board
+        self._safe_value = 0.0            # has its own command timeout)
+        self._timed_out = False
+        self.command_timeouts = 0
+
+    def set_command_timeout(self, timeout_ns: int, safe_value: float) -> None:
+        """Hold ``safe_value`` once the newest answer is older than ``timeout_ns`` (0 = never).
+
+        What the rig's board does (its 50 ms command timeout): a controller that
+        stops answering leaves the valve at the safe pressure, not at its last command.
+        """
+        self._timeout_ns = timeout_ns
+        self._safe_value = safe_value
 
     def on_command(self, stamp_ns: int, pressure_pa: float, now_ns: int) -> int:
         """Hold the newest command; return the sample it answers, or -1 (stale).
@@ -545,6 +595,12 @@ class RealtimeLoop(PlantLoop):
         if latest[1] < 0:
             self.samples_before_first_command += 1
             return None
+        if self._timeout_ns and (k - latest[1]) * dt > self._timeout_ns:
+            if not self._timed_out:
+                self._timed_out = True
+                self.command_timeouts += 1
+            return self._safe_value
+        self._timed_out = False
         return latest[0]
 
     def samples_lost_at(self, first: int, count: int) -> None:
@@ -592,4 +648,5 @@ class RealtimeLoop(PlantLoop):
             ("tick_late_p50_us", f"{l50:.0f}"), ("tick_late_p99_us", f"{l99:.0f}"),
             ("tick_late_max_us", f"{lmax:.0f}"), ("period_jitter_p99_us", f"{j99:.0f}"),
             ("period_jitter_max_us", f"{jmax:.0f}"),
-            ("late_commands_in_window", self.late_in_window))
+            ("late_commands_in_window", self.late_in_window),
+            ("command_timeouts", self.command_timeouts))

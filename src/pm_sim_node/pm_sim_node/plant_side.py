@@ -29,10 +29,10 @@ from pm_ros_common.qos import msg_type, qos_profile
 from pm_ros_common.serialization import cdr_template, decode_reference, deserialize_or_none
 from pm_ros_common.stamps import stamp_ns
 
-from .plant_loop import PlantLoop, PlantStart, TrialEndError, judge_reference
+from .plant_loop import CLOCK_MODES, PlantLoop, PlantStart, TrialEndError, judge_reference
 
-__all__ = ["PlantTopics", "declare_plant_start", "take_reference", "read_command",
-           "wall_timers"]
+__all__ = ["PlantTopics", "declare_plant_start", "declare_sim_settings", "take_reference",
+           "read_command", "wall_timers"]
 
 _MARKER = 1.0e300          # a value no template field holds: finds the offsets to patch
 _START_POLL_S = 0.02       # wall period of the start-gate poll
@@ -45,8 +45,14 @@ class PlantTopics:
     ``state_cdr.pack(t, (x1, x2))`` and ``pressure_cdr.pack1(t, pa)`` are the
     contract's ``joint_states`` and ``pressure`` bytes, byte for byte, patched in
     place (:mod:`pm_ros_common.cdr`: rclpy's conversion was most of a publish).
-    ``pressure_command`` is taken raw (:meth:`command`: its stamp and pressure).
+    ``pressure_command`` is taken raw (:meth:`command`: its stamp and pressure) and
+    screened for one commander (:meth:`.plant_loop.PlantLoop.screen_command`): a
+    refused command becomes ``safe_pa`` (set by the node), and ``on_alarm`` (the
+    node's status publisher) is called when a second publisher appears or leaves.
     """
+
+    safe_pa = 0.0
+    on_alarm: Callable[[], None] | None = None
 
     def __init__(self, node: Node, on_command: Callable[[bytes], None],
                  on_reference: Callable[[bytes], None],
@@ -81,12 +87,52 @@ class PlantTopics:
         command = read_fluid_pressure(data)   # the usual command: no Python frame more
         if command is None:
             command = read_command(data, self.command_type)
-            if command is None and loop.on_malformed_command():
-                self._node.get_logger().warn(
-                    f"dropped {len(data)} bytes on {PRESSURE_COMMAND.name} that do not decode "
-                    f"as {PRESSURE_COMMAND.type_name} (counted in {SIM_STATUS.name} "
-                    "malformed_commands)")
+            if command is None:
+                if loop.on_malformed_command():
+                    self._node.get_logger().warn(
+                        f"dropped {len(data)} bytes on {PRESSURE_COMMAND.name} that do not "
+                        f"decode as {PRESSURE_COMMAND.type_name} (counted in {SIM_STATUS.name} "
+                        "malformed_commands)")
+                return None
+        publishers = self.command_sub.get_publisher_count()   # one C call: no allocation
+        if loop.needs_screening(command[1], publishers):
+            return self._screened(command, publishers, loop)
         return command
+
+    def _screened(self, command: tuple[int, float], publishers: int, loop: PlantLoop
+                  ) -> tuple[int, float]:
+        """Return the command, or its stamp with the safe pressure when it is refused."""
+        log = self._node.get_logger()
+        if publishers <= 1 and loop.commander_error:
+            log.info(f"one publisher on {PRESSURE_COMMAND.name} again ({self._publishers()}): "
+                     "its commands are obeyed")
+            loop.commander_error = ""
+            self._alarm()
+        refused = loop.screen_command(command[1], publishers)
+        if not refused:
+            return command
+        if refused == "foreign" and not loop.commander_error:
+            loop.commander_error = (
+                f"{publishers} publishers on {PRESSURE_COMMAND.name} ({self._publishers()}): a "
+                "second commander; every command refused, the valve held at the safe pressure "
+                f"{self.safe_pa:g} Pa until one is left")
+            log.error(loop.commander_error)
+            self._alarm()
+        elif refused == "non_finite" and loop.non_finite_commands == 1:
+            log.error(f"refused a non-finite {PRESSURE_COMMAND.name} ({command[1]!r} Pa at "
+                      f"{command[0]} ns): the safe pressure {self.safe_pa:g} Pa instead (counted "
+                      f"in {SIM_STATUS.name} non_finite_commands)")
+        return command[0], self.safe_pa
+
+    def _publishers(self) -> str:
+        """Name the publishers on pressure_command (node and endpoint id), for a log line."""
+        infos = self._node.get_publishers_info_by_topic(PRESSURE_COMMAND.name)
+        return ", ".join(f"{i.node_namespace.rstrip('/')}/{i.node_name} "
+                         f"(gid {bytes(i.endpoint_gid[:8]).hex()})" for i in infos) or "none"
+
+    def _alarm(self) -> None:
+        if self.on_alarm is not None:
+            self.on_alarm()
 
     def gate_open(self, start: PlantStart) -> bool:
         """Return True when the start gate's readers and writers are matched."""
@@ -104,6 +150,40 @@ def wall_timers(node: Node, try_start: Callable[[], None],
     wall = Clock(clock_type=ClockType.STEADY_TIME)
     node.create_timer(_STATUS_PERIOD_S, publish_status, clock=wall)
     return node.create_timer(_START_POLL_S, try_start, clock=wall), wall
+
+
+def declare_sim_settings(node: Node, scenario: Any) -> tuple[str, float, float, float, float]:
+    """Declare pm_sim's own parameters (descriptors), and return their values.
+
+    ``clock_mode``, ``lockstep.stall_warning``, ``realtime.spin_window``,
+    ``safe_pressure``, ``realtime.command_timeout``, in that order; the safe
+    pressure is checked against the valve range here, the rest by
+    :func:`.plant_loop.check_sim_settings`.
+    """
+    mode = declare_extra(node, "clock_mode", "lockstep",
+                         "lockstep: step on each command, publish /clock; realtime: 1 kHz "
+                         "wall-clock loop with zero-order hold (one of: "
+                         + ", ".join(CLOCK_MODES) + ")")
+    stall_warning = declare_extra(
+        node, "lockstep.stall_warning", 5.0,
+        "wall seconds without the awaited command before a warning (once per stall) [s]")
+    spin_us = declare_extra(
+        node, "realtime.spin_window", 0.0,
+        "realtime: busy-wait (sleep(0)) this long before each tick instead of sleeping up to "
+        "it; 0 = sleep (default; a spin starves the command callback of the GIL) [us]")
+    valve = scenario.valve()
+    safe = float(declare_extra(
+        node, "safe_pressure", float(scenario.nominal_pressure),
+        "absolute pressure the simulated valve holds after a command timeout (realtime) and "
+        "instead of a refused command (a second commander, a non-finite value) [Pa]"))
+    timeout = float(declare_extra(
+        node, "realtime.command_timeout", 0.05,
+        "realtime: no new answer for this long -> the valve goes to safe_pressure, as the rig's "
+        "board does (0 = hold the last answer) [s]"))
+    if not valve.min_pressure <= safe <= valve.max_pressure:
+        raise ScenarioError(f"{node.get_name()}: safe_pressure = {safe!r} Pa must be within the "
+                            f"valve range [{valve.min_pressure:g}, {valve.max_pressure:g}] Pa")
+    return mode, stall_warning, spin_us, safe, timeout
 
 
 def declare_plant_start(node: Node, node_name: str) -> PlantStart:

@@ -13,8 +13,13 @@ Parameters: the scenario's shared and ``pm_sim`` sections, ``start.*`` and
 ``trial.iterations`` (:mod:`.plant_side`), ``clock_mode`` ('lockstep' |
 'realtime', default 'lockstep'), ``lockstep.stall_warning`` (s, default 5.0:
 warn once per stall; a new controller during a stall gets the awaited sample
-again) and ``realtime.spin_window`` (us, default 0: busy-wait this long before
-each tick instead of sleeping up to it; see docs/performance.md).
+again), ``realtime.spin_window`` (us, default 0: busy-wait this long before
+each tick instead of sleeping up to it; see docs/performance.md),
+``realtime.command_timeout`` (s, default 0.05: no new answer for this long and
+the valve goes to ``safe_pressure``, default P0, as the rig's board does).  One
+commander: while a second publisher is matched on ``pressure_command`` every
+command is refused (the safe pressure instead) and ``sim_status`` is ERROR
+naming the publishers; a non-finite command is refused and counted.
 
 The loop's decisions, counts and statistics are :mod:`.plant_loop`'s (pure);
 this node holds the plant, the noise and the wiring.  The plant steps exactly as
@@ -52,14 +57,15 @@ from pm_description.scenario import SIM_NODE, ScenarioError
 from pm_description.trajectory import TrajectoryError
 from pm_ros_common.diagnostics import diagnostic_array
 from pm_ros_common.node_runner import run_node
-from pm_ros_common.parameters import declare_extra, declare_scenario
+from pm_ros_common.parameters import declare_scenario
 from pm_ros_common.qos import msg_type, qos_profile
 from pm_ros_common.serialization import cdr_template
 
 from pm_ros_common.realtime import set_thread_timer_slack
 
 from .plant_loop import CLOCK_MODES, LockstepLoop, RealtimeLoop, check_sim_settings
-from .plant_side import PlantTopics, declare_plant_start, take_reference, wall_timers
+from .plant_side import (PlantTopics, declare_plant_start, declare_sim_settings, take_reference,
+                         wall_timers)
 
 __all__ = ["PmSimNode", "main", "CLOCK_MODES"]
 
@@ -72,25 +78,15 @@ class PmSimNode(Node):
         try:
             scenario = declare_scenario(self, SIM_NODE)
             self._start = declare_plant_start(self, SIM_NODE)
-            mode = declare_extra(self, "clock_mode", "lockstep",
-                                 "lockstep: step on each command, publish /clock; realtime: "
-                                 "1 kHz wall-clock loop with zero-order hold (one of: "
-                                 + ", ".join(CLOCK_MODES) + ")")
-            stall_warning = declare_extra(
-                self, "lockstep.stall_warning", 5.0,
-                "wall seconds without the awaited command before a warning (once per stall) [s]")
-            spin_us = declare_extra(
-                self, "realtime.spin_window", 0.0,
-                "realtime: busy-wait (sleep(0)) this long before each tick instead of sleeping "
-                "up to it; 0 = sleep (default; a spin starves the command callback of the GIL) "
-                "[us]")
+            mode, stall_warning, spin_us, safe_pa, timeout_s = declare_sim_settings(self,
+                                                                                    scenario)
         except (InvalidParameterTypeException, InvalidParameterValueException) as exc:
             raise ScenarioError(f"{SIM_NODE}: {exc}") from None
         try:
             reference, dt_ns = scenario.reference(), sample_period_ns(scenario.sample_rate)
         except (TrajectoryError, ValueError) as exc:
             raise ScenarioError(f"{SIM_NODE}: {exc}") from None
-        check_sim_settings(SIM_NODE, mode, stall_warning, spin_us, dt_ns)
+        check_sim_settings(SIM_NODE, mode, stall_warning, spin_us, dt_ns, timeout_s)
         self._spin_window_ns = int(round(spin_us * 1000.0))
         plant, noise = scenario.plant(), scenario.noise()
         x1_0, x2_0 = scenario.initial_state(reference)
@@ -102,6 +98,8 @@ class PmSimNode(Node):
         self._loop: LockstepLoop | RealtimeLoop = (
             RealtimeLoop(dt_ns, applied) if self._realtime
             else LockstepLoop(dt_ns, applied, float(stall_warning)))
+        if self._realtime:
+            self._loop.set_command_timeout(int(round(timeout_s * 1e9)), applied(safe_pa))
         # The offline run's plant: dt = reference.dt, t_k = k dt from 0.
         self._sim = PlantSimulator(plant, reference.dt, x1_0, x2_0, substeps=scenario.substeps)
         self._noise: Callable[[], tuple[float, float]] = noise.source()
@@ -115,6 +113,7 @@ class PmSimNode(Node):
             # command is in flight, and a deeper queue lets stale ones be counted.
             LOOP_CONSUMER_QOS if self._realtime else PRESSURE_COMMAND)
         self._state_cdr, self._pressure_cdr = topics.state_cdr, topics.pressure_cdr
+        topics.safe_pa, topics.on_alarm = safe_pa, self._publish_status
         self._clock_cdr = cdr_template(msg_type(CLOCK)(), ())
         self._sent = (b"", b"", b"")      # the last sample's (clock, pressure, state) bytes
         self._clock_pub = (None if self._realtime else
