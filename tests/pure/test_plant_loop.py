@@ -430,3 +430,20 @@ def test_realtime_without_a_command_timeout_holds_the_last_answer():
 def test_sim_settings_refuse_a_negative_command_timeout():
     with pytest.raises(ScenarioError, match="realtime.command_timeout = -1.0 s"):
         check_sim_settings("pm_sim", "realtime", 5.0, 0.0, DT, -1.0)
+
+
+def test_lockstep_resends_the_awaited_sample_every_stall_warning_while_a_stall_lasts():
+    """A flood on joint_states can push the awaited sample out of a keep-last-1 reader."""
+    loop = LockstepLoop(DT, applied, 2.0)
+    loop.start(0)
+    for k in range(5):
+        loop.publishing(k)
+    assert loop.check_stall(0, 1) == (False, 0.0)                  # stalled at sample 4
+    assert loop.check_stall(int(1.9 * S), 1) == (False, 0.0)
+    resend, stalled_s = loop.check_stall(2 * S, 1)
+    assert resend and stalled_s == 2.0 and "stall_warning" in loop.resend_reason
+    assert loop.check_stall(3 * S, 1) == (False, 0.0)              # warned once
+    assert loop.check_stall(4 * S, 1) == (True, 0.0)               # resent again
+    loop.publishing(5)                                              # progress: no resend
+    assert loop.check_stall(5 * S, 1) == (False, 0.0)
+    assert loop.check_stall(6 * S, 1) == (False, 0.0)

@@ -573,13 +573,14 @@ def test_a_future_stamp_taken_first_is_dropped_once_the_stream_stays_behind_it()
     rig.now += 2 * DT_NS                            # the deadline passed without a valid one
     assert rig.sup.check_watchdog(rig.now) == (10**9 * DT_NS, SAFE_PA)
     assert rig.sup.mode == "watchdog"
-    pressure = rig.step(behind + 1)
+    assert rig.step(behind + 1) is None                 # a candidate time base ...
+    pressure = rig.step(behind + 2)                     # ... confirmed by the next sample
     assert pressure is not None and pressure != SAFE_PA
     assert rig.sup.mode == "running"
     assert rig.status["stream_rebases"] == "1"
     assert any(level == "error" and "re-anchored on joint_states" in m
                for level, m in rig.log.lines)
-    for n in range(behind + 2, behind + 20):        # and the stream goes on
+    for n in range(behind + 3, behind + 20):        # and the stream goes on
         assert rig.step(n) is not None
     # a latched fault in that state can be reset once the stream is back
     rig.sup.on_plant_status([(api.PLANT_FAULT_LEVEL, "x")], rig.now)
@@ -678,3 +679,53 @@ def test_a_reference_is_judged_against_the_newest_state_or_the_clock_of_its_mode
     assert offer(2.0, None, 0, clock_mode="lockstep")                 # no state yet: 0
     assert not offer(1000.0, None, day, clock_mode="lockstep")
     assert offer(86_402.0, None, day) and not offer(87_400.0, None, day)   # realtime: now
+
+
+def test_in_lockstep_the_sample_answered_last_coming_again_is_answered_again():
+    rig = Rig(clock_mode="lockstep")
+    for n in range(5):
+        rig.step(n)
+    assert rig.step(4) is None and rig.sup.answer_again(4 * DT_NS)   # the same answer again
+    assert not rig.sup.answer_again(3 * DT_NS)
+    assert rig.status["rejected_stamp_repeated"] == "1"
+    assert not Rig().sup.answer_again(0)                              # realtime: never
+
+
+def test_in_lockstep_a_sample_ahead_is_never_re_anchored_on():
+    """Even after the deadline: a lockstep plant never runs ahead of its controller."""
+    rig = Rig(clock_mode="lockstep")
+    for n in range(10):
+        rig.step(n)
+    rig.now += 3 * WATCHDOG_NS
+    assert rig.step(10 + 10**9) is None and rig.step(12) is None
+    assert rig.status["stream_rebases"] == "0" and rig.status["rejected_stamp_ahead"] == "2"
+    assert rig.step(10) is not None                      # the awaited sample, resent
+
+
+def test_in_realtime_a_stream_ahead_is_never_re_anchored_on_but_catches_up():
+    rig = Rig()
+    for n in range(10):
+        rig.step(n)
+    rig.now += WATCHDOG_NS * 3
+    assert rig.step(10**6) is None                       # 1000 s ahead after 0.6 s: refused
+    assert rig.status["stream_rebases"] == "0"
+    assert rig.step(10 + WATCHDOG_NS * 3 // DT_NS) is not None   # the plant's clock: taken
+
+
+def test_stray_samples_from_the_past_never_become_the_time_base():
+    """Only a stream confirms itself: the next sample, or the same one again bit for bit."""
+    rig = Rig(clock_mode="lockstep")
+    for n in range(10):
+        rig.step(n)
+    rig.now += 2 * WATCHDOG_NS                          # the loop stalled past the deadline
+    x1, x2 = state_of(3)
+    assert rig.step(3, x1, x2) is None                  # a stray one: a candidate only
+    assert rig.step(3, x1 + 1e-3, x2) is None           # same stamp, other values: no
+    assert rig.step(7, x1, x2) is None                  # not the next one: no
+    assert rig.step(0, 0.5, 0.0) is None                # out of the sensor's range: no
+    assert rig.status["stream_rebases"] == "0"
+    assert rig.step(10) is not None                     # the awaited sample, resent: taken
+    assert rig.step(11) is not None and rig.status["stream_rebases"] == "0"
+    rig.now += 2 * WATCHDOG_NS
+    assert rig.step(4) is None and rig.step(4) is not None   # a resend bit for bit confirms
+    assert rig.status["stream_rebases"] == "1"

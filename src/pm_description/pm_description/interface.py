@@ -288,6 +288,14 @@ def markdown() -> str:
         "(a board fault, a dead sensor link) is a status of level ERROR "
         f"({PLANT_FAULT_LEVEL}), published at once: the controller latches it.",
         "5. Start with the valve at P0 (u = 0) before the first command.",
+        "6. Obey one commander: while more than one publisher is matched on "
+        "`pressure_command`, refuse every command (hold the safe pressure; a lockstep "
+        "simulator waits) and report ERROR naming the publishers; refuse a non-finite "
+        "command. With no new command for the board's command timeout (50 ms), go to the "
+        "safe pressure.",
+        "7. Judge `reference_trajectory` before reading t0 and N from it: the sample period, "
+        "every point inside the constraints and finite, its start not ahead of the plant's "
+        "clock; the first valid one is the trial's.",
         "",
         "## Services",
         "",

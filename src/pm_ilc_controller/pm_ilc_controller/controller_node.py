@@ -132,6 +132,7 @@ class IlcControllerNode(Node):
         self._state_type = msg_type(api.STATE)
 
         self._pending: bytes | None = None
+        self._last_command = b""
         self._newest_stamp: int | None = None      # of the states held before the gate
         self._reference_type = msg_type(api.REFERENCE_TRAJECTORY)
         self._gate_open = False
@@ -206,9 +207,12 @@ class IlcControllerNode(Node):
             t_ns = stamp_ns(msg.header.stamp)
             pressure = supervisor.on_state_message(t_ns, msg.name, msg.position, msg.velocity,
                                                    time.monotonic_ns())
-        if pressure is None:
-            return             # rejected: not answered
-        self._publish_command(self._command_cdr.pack1(t_ns, pressure))
+        if pressure is None:   # rejected: not answered (but a lockstep plant asking again)
+            if supervisor.answer_again(t_ns):
+                self._publish_command(self._last_command)
+            return
+        self._last_command = command = self._command_cdr.pack1(t_ns, pressure)
+        self._publish_command(command)
         if supervisor.law_sample_ready:
             self._publish_law(self._law_cdr.pack(t_ns, supervisor.law_values))
         if supervisor.iteration_complete:

@@ -149,6 +149,7 @@ class ControllerSupervisor:
         self._pending_scenario: Scenario | None = None
         self._end_n: int | None = None     # the first sample past the trial (None: no end)
         self.rebases = 0
+        self._rebase_candidate: tuple[int, float, float] | None = None
         self.references_refused = 0
         self.malformed_status = 0
         self._save_failures: list[tuple[int, str]] = []   # appended by the saver's thread
@@ -265,7 +266,7 @@ class ControllerSupervisor:
         last_n = self._last_n
         if off_grid or last_n is None or n - last_n != 1:   # not the usual next sample
             rule = self._stamp_rule(n, off_grid, t_ns, now_ns)
-            if rule == "stamp_backwards" and self._stream_lost(now_ns):
+            if rule is not None and self._may_rebase(rule, n, x1, x2, now_ns):
                 self._rebase(t_ns, now_ns)
             elif rule is not None:
                 self._reject(rule, f"stamp {t_ns} ns (last accepted {self._last_t_ns} ns)",
@@ -385,25 +386,50 @@ class ControllerSupervisor:
         lead = (t_ns - self._last_t_ns) - (now_ns - (self._last_valid_ns or now_ns))
         return "stamp_ahead" if lead > self._max_lead_ns else None
 
+    def answer_again(self, t_ns: int) -> bool:
+        """Return True when a rejected sample is a lockstep plant asking again for its answer.
+
+        The simulator resends the awaited sample after a long stall: the sample or
+        its answer may have been lost in a flood.  The sample last answered comes
+        again (rejected as ``stamp_repeated``): the node sends the same answer again,
+        byte for byte; the law does not step twice.
+        """
+        return self.lockstep and self._last_n is not None and t_ns == self._last_t_ns
+
     def _stream_lost(self, now_ns: int) -> bool:
         """Return True when no sample was accepted for the watchdog deadline (re-anchor)."""
         return (self._last_valid_ns is not None and self.mode not in ("waiting", "done")
                 and now_ns - self._last_valid_ns >= self._watchdog_ns)
 
-    def _rebase(self, t_ns: int, now_ns: int) -> None:
-        """Take the stream as it is: the last accepted stamp was ahead of it.
+    def _may_rebase(self, rule: str, n: int, x1: float, x2: float, now_ns: int) -> bool:
+        """Return True when the stream has been behind the last accepted stamp for the deadline.
 
-        A stamp from the future accepted first, or a plant restarted on a new
-        epoch; nothing was accepted for the watchdog deadline.
+        A stamp from the future taken first, a plant restarted on an older epoch.
+        The stream must show itself: a first sample behind is only a candidate, and
+        the next one confirms it if it is the sample after it, or the same sample
+        again, bit for bit (a lockstep plant resending it), so one stray sample from
+        the past cannot become the time base.  Never for a stream ahead: in realtime
+        it is accepted anyway once the time since the last sample covers its lead,
+        and in lockstep the simulator never runs ahead of its controller (it waits
+        while a second commander is there), so a sample ahead there is a stranger's.
         """
+        if rule != "stamp_backwards" or not self._stream_lost(now_ns) or \
+                check_values(x1, x2, self._input_limits) is not None:
+            return False
+        candidate, self._rebase_candidate = self._rebase_candidate, (n, x1, x2)
+        return candidate is not None and (n == candidate[0] + 1 or candidate == (n, x1, x2))
+
+    def _rebase(self, t_ns: int, now_ns: int) -> None:
+        """Take the stream as it is (:meth:`_may_rebase`): nothing accepted for the deadline."""
         self.rebases += 1
         self._log.error(
-            f"re-anchored on {api.STATE.name}: every sample for "
-            f"{(now_ns - (self._last_valid_ns or now_ns)) * 1e-9:.3f} s was older than the last "
+            f"re-anchored on {api.STATE.name}: no sample for "
+            f"{(now_ns - (self._last_valid_ns or now_ns)) * 1e-9:.3f} s followed the last "
             f"accepted stamp {self._last_t_ns} ns (now {t_ns} ns); the iteration in progress "
             "is abandoned, learning goes on from the last finished one")
         self._abandon_iteration()
         self._last_n = None
+        self._rebase_candidate = None
 
     def on_state_message(self, t_ns: int, names: Any, position: Any, velocity: Any,
                          now_ns: int) -> float | None:

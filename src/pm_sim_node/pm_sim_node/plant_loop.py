@@ -421,9 +421,12 @@ class LockstepLoop(PlantLoop):
         self._stall_ns = int(stall_warning_s * 1e9)
         self._stall_k = -2
         self._stall_since = 0
+        self._resent_ns = 0
         self._stall_warned = False
         self._publishers_seen = 0
         self._resend_pending = False
+        #: why check_stall asked for a resend (for the log line)
+        self.resend_reason = ""
 
     def publishing(self, k: int) -> int:
         t = self.epoch_ns + k * self.dt_ns
@@ -461,6 +464,10 @@ class LockstepLoop(PlantLoop):
         during a stall of at least 1 s past sample 0 means a restart after a crash
         (the sample went out before it subscribed): resend.  Earlier, it is
         discovery finishing late (two hosts), and a resend would record a sample twice.
+        A stall past sample 0 is resent, too, every ``lockstep.stall_warning`` while
+        it lasts: the sample may have been lost in a flood on ``joint_states`` (the
+        controller reads it keep-last 1), or its answer in one on ``pressure_command``
+        (a lockstep controller answers the sample it answered last again).
         """
         k = self.k
         stalled = self.started and not self.complete and k > 0 and k == self._stall_k
@@ -471,14 +478,20 @@ class LockstepLoop(PlantLoop):
                 and now_ns - self._stall_since >= RESEND_AFTER_NS):
             self._resend_pending = False
             resend = True
+            self.resend_reason = f"a new {PRESSURE_COMMAND.name} publisher during a stall"
         if not stalled:
             self._resend_pending = False
         self._publishers_seen = command_publishers
         if k != self._stall_k:
             self._stall_k = k
-            self._stall_since = now_ns
+            self._stall_since = self._resent_ns = now_ns
             self._stall_warned = False
             return resend, 0.0
+        if stalled and not resend and now_ns - self._resent_ns >= self._stall_ns:
+            resend = True
+            self._resent_ns = now_ns
+            self.resend_reason = ("a stall as long as lockstep.stall_warning (the sample or "
+                                  "its answer lost in a flood?)")
         if self.complete or self._stall_warned or now_ns - self._stall_since < self._stall_ns:
             return resend, 0.0
         self._stall_warned = True

@@ -82,7 +82,8 @@ class PlantTopics:
         """Return ``(stamp_ns, pressure_pa)`` of a raw ``pressure_command``, or None.
 
         None for bytes that do not decode: dropped, never applied, counted by
-        ``loop`` (sim_status ``malformed_commands``); the first is logged.
+        ``loop`` (sim_status ``malformed_commands``); the first is logged.  A decoded
+        command is screened for one commander and a finite value (:meth:`_screened`).
         """
         command = read_fluid_pressure(data)   # the usual command: no Python frame more
         if command is None:
@@ -100,8 +101,14 @@ class PlantTopics:
         return command
 
     def _screened(self, command: tuple[int, float], publishers: int, loop: PlantLoop
-                  ) -> tuple[int, float]:
-        """Return the command, or its stamp with the safe pressure when it is refused."""
+                  ) -> tuple[int, float] | None:
+        """Return the command, its stamp with the safe pressure when it is refused, or None.
+
+        None (nothing applied) for a command refused in lockstep while a second
+        publisher is there: the simulated plant waits (its time stands still) rather
+        than step on an answer of unknown origin, so the controller never falls behind
+        it; once one publisher is left, the stall resend brings the loop back.
+        """
         log = self._node.get_logger()
         if publishers <= 1 and loop.commander_error:
             log.info(f"one publisher on {PRESSURE_COMMAND.name} again ({self._publishers()}): "
@@ -122,6 +129,8 @@ class PlantTopics:
             log.error(f"refused a non-finite {PRESSURE_COMMAND.name} ({command[1]!r} Pa at "
                       f"{command[0]} ns): the safe pressure {self.safe_pa:g} Pa instead (counted "
                       f"in {SIM_STATUS.name} non_finite_commands)")
+        if refused == "foreign" and loop.mode == "lockstep":
+            return None
         return command[0], self.safe_pa
 
     def _publishers(self) -> str:

@@ -192,13 +192,13 @@ class PmSimNode(Node):
         self._publish_sample(k)
 
     def _check_stall(self) -> None:
-        """Warn once per stall; resend the awaited sample to a controller that restarted."""
+        """Warn once per stall and resend the awaited sample (also to a restarted controller)."""
         loop = self._loop
         resend, stalled_s = loop.check_stall(time.monotonic_ns(),
                                              self._topics.command_sub.get_publisher_count())
         if resend:
-            self.get_logger().info(f"a new {PRESSURE_COMMAND.name} publisher during a stall: "
-                                   f"resending sample {loop.k} (stamp {loop.await_ns} ns)")
+            self.get_logger().info(f"{loop.resend_reason}: resending sample {loop.k} (stamp "
+                                   f"{loop.await_ns} ns)")
             clock, pressure, state = self._sent
             if clock:
                 self._publish_clock(clock)
