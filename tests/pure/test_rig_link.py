@@ -419,3 +419,14 @@ def test_link_parameters_are_refused_by_name(parameter, words):
     with pytest.raises(ScenarioError) as err:
         Rig(**parameter)
     assert words in str(err.value) and str(err.value).startswith("pm_rig_driver: ")
+
+
+def test_a_second_commander_is_an_error_on_the_rig_too():
+    """plant_side refuses the commands (the safe pressure instead); the link says ERROR."""
+    rig = Rig()
+    rig.start(1)
+    rig.link.loop.commander_error = "2 publishers on pressure_command (/a, /b): ..."
+    level, message, values = rig.status()
+    assert level == PLANT_FAULT_LEVEL and "2 publishers on pressure_command" in message
+    rig.link.loop.commander_error = ""
+    assert rig.status()[0] != PLANT_FAULT_LEVEL

@@ -265,18 +265,37 @@ class _SummaryListener:
         self.rows: dict[int, dict[str, Any]] = {}
         self.sim_status: dict[str, str] = {}
         self._summary_topic = api.ITERATION_SUMMARY.name
+        # Raw: bytes from the domain are anyone's, and rclpy's own decoding raises inside
+        # the executor; what does not decode, or is no summary, is counted and dropped.
+        self.malformed = 0
+        self._kind = DiagnosticArray
         self._summaries = self.node.create_subscription(
             DiagnosticArray, api.ITERATION_SUMMARY.name, self._on_summary,
-            qos_profile(api.ITERATION_SUMMARY))
+            qos_profile(api.ITERATION_SUMMARY), raw=True)
         self.node.create_subscription(DiagnosticArray, api.SIM_STATUS.name, self._on_sim_status,
-                                      qos_profile(api.SIM_STATUS))
+                                      qos_profile(api.SIM_STATUS), raw=True)
 
-    def _on_summary(self, msg: Any) -> None:
-        for row in summary_rows(msg):
+    def _decoded(self, data: bytes) -> Any:
+        from pm_ros_common.serialization import deserialize_or_none
+
+        msg = deserialize_or_none(data, self._kind)
+        if msg is None:
+            self.malformed += 1
+        return msg
+
+    def _on_summary(self, data: bytes) -> None:
+        msg = self._decoded(data)
+        try:
+            rows = list(summary_rows(msg)) if msg is not None else []
+        except (KeyError, ValueError):     # a DiagnosticArray, but no iteration summary
+            self.malformed += 1
+            return
+        for row in rows:
             self.rows[row["iteration"]] = row
 
-    def _on_sim_status(self, msg: Any) -> None:
-        for status in msg.status:
+    def _on_sim_status(self, data: bytes) -> None:
+        msg = self._decoded(data)
+        for status in msg.status if msg is not None else ():
             self.sim_status = {kv.key: kv.value for kv in status.values}
 
     def summary_publisher_matched(self) -> bool:

@@ -59,6 +59,7 @@ def main(argv: Sequence[str] | None = None) -> int:
 
     from pm_description import interface as api
     from pm_ros_common.qos import qos_profile, srv_type
+    from pm_ros_common.serialization import deserialize_or_none
 
     rclpy.init(args=["--ros-args", "--disable-rosout-logs"])
     node = rclpy.create_node("pm_ilc_ctl")
@@ -74,8 +75,14 @@ def main(argv: Sequence[str] | None = None) -> int:
     try:
         if args.command == "status":
             got: list[Any] = []
-            node.create_subscription(DiagnosticArray, api.CONTROLLER_STATUS.name, got.append,
-                                     qos_profile(api.CONTROLLER_STATUS))
+
+            def take(data: bytes) -> None:   # raw: anyone's bytes on the domain
+                msg = deserialize_or_none(data, DiagnosticArray)
+                if msg is not None and len(msg.status) == 1:
+                    got.append(msg)
+
+            node.create_subscription(DiagnosticArray, api.CONTROLLER_STATUS.name, take,
+                                     qos_profile(api.CONTROLLER_STATUS), raw=True)
             while not got:
                 if time.monotonic() > deadline:
                     raise TimeoutError(f"no {api.CONTROLLER_STATUS.name} within "

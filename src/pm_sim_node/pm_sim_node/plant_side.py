@@ -15,6 +15,7 @@ from array import array
 from typing import Any, Callable
 
 from rclpy.clock import Clock, ClockType
+from rclpy.event_handler import SubscriptionEventCallbacks
 from rclpy.exceptions import InvalidParameterTypeException, InvalidParameterValueException
 from rclpy.node import Node
 
@@ -71,9 +72,10 @@ class PlantTopics:
                                                   qos_profile(PRESSURE))
         self.status_pub = node.create_publisher(DiagnosticArray, SIM_STATUS.name,
                                                 qos_profile(SIM_STATUS))
-        self.command_sub = node.create_subscription(self.command_type, PRESSURE_COMMAND.name,
-                                                    on_command, qos_profile(command_qos),
-                                                    raw=True)
+        self.command_sub = node.create_subscription(
+            self.command_type, PRESSURE_COMMAND.name, on_command, qos_profile(command_qos),
+            raw=True, event_callbacks=SubscriptionEventCallbacks(matched=self._on_matched))
+        self._commanders_of: tuple[int, int] | None = None   # (matched, distinct nodes)
         self.reference_type = msg_type(REFERENCE_TRAJECTORY)
         node.create_subscription(self.reference_type, REFERENCE_TRAJECTORY.name,   # any bytes
                                  on_reference, qos_profile(REFERENCE_TRAJECTORY), raw=True)
@@ -96,6 +98,8 @@ class PlantTopics:
                         "malformed_commands)")
                 return None
         publishers = self.command_sub.get_publisher_count()   # one C call: no allocation
+        if publishers > 1:
+            publishers = self._commanders(publishers)
         if loop.needs_screening(command[1], publishers):
             return self._screened(command, publishers, loop)
         return command
@@ -120,7 +124,7 @@ class PlantTopics:
             return command
         if refused == "foreign" and not loop.commander_error:
             loop.commander_error = (
-                f"{publishers} publishers on {PRESSURE_COMMAND.name} ({self._publishers()}): a "
+                f"{publishers} nodes publish on {PRESSURE_COMMAND.name} ({self._publishers()}): a "
                 "second commander; every command refused, the valve held at the safe pressure "
                 f"{self.safe_pa:g} Pa until one is left")
             log.error(loop.commander_error)
@@ -132,6 +136,28 @@ class PlantTopics:
         if refused == "foreign" and loop.mode == "lockstep":
             return None
         return command[0], self.safe_pa
+
+    def _on_matched(self, _info: Any) -> None:
+        self._commanders_of = None       # a publisher came or went: look at the graph again
+
+    def _commanders(self, matched: int) -> int:
+        """Return how many nodes the ``matched`` publishers on pressure_command belong to.
+
+        rclpy 7.1 gives no publisher id per message, so a plant cannot tell whose
+        command it holds; it tells nodes apart.  Two writers of one node name are
+        one commander: a controller killed and started again leaves its old writer
+        matched until its participant's lease runs out (Fast DDS: 20 s).  Looked up
+        in the graph only when the matched publishers change (the count, or a matched
+        event), and again while the graph does not know a node's name yet.
+        """
+        cached = self._commanders_of
+        if cached is not None and cached[0] == matched:
+            return cached[1]
+        infos = self._node.get_publishers_info_by_topic(PRESSURE_COMMAND.name)
+        nodes = {(i.node_namespace, i.node_name) for i in infos}
+        known = not any(name.startswith("_NODE_NAME_UNKNOWN") for _ns, name in nodes)
+        self._commanders_of = (matched, len(nodes)) if known else None
+        return len(nodes)
 
     def _publishers(self) -> str:
         """Name the publishers on pressure_command (node and endpoint id), for a log line."""
