@@ -120,22 +120,31 @@ def test_every_node_s_own_parameters_are_the_ones_its_source_declares():
     import ast
 
     src = Path(__file__).resolve().parents[2] / "src"
-    sources = {"pm_recorder": ["pm_bag/pm_bag/recorder_node.py"],
-               "pm_ilc_controller": ["pm_ilc_controller/pm_ilc_controller/controller_node.py"],
-               "pm_reference": ["pm_reference/pm_reference/reference_node.py"],
-               "pm_sim": ["pm_sim_node/pm_sim_node/sim_node.py",
-                          "pm_sim_node/pm_sim_node/plant_side.py"],
-               "pm_rig_driver": ["pm_rig_driver/pm_rig_driver/driver_node.py",
-                                 "pm_sim_node/pm_sim_node/plant_side.py"]}
+    plant_side = "pm_sim_node/pm_sim_node/plant_side.py"
+    # (file, the function whose declares are the node's, or None: the whole file)
+    sources = {"pm_recorder": [("pm_bag/pm_bag/recorder_node.py", None)],
+               "pm_ilc_controller": [("pm_ilc_controller/pm_ilc_controller/controller_node.py",
+                                      None)],
+               "pm_reference": [("pm_reference/pm_reference/reference_node.py", None)],
+               "pm_sim": [("pm_sim_node/pm_sim_node/sim_node.py", None),
+                          (plant_side, "declare_sim_settings"),
+                          (plant_side, "declare_plant_start")],
+               "pm_rig_driver": [("pm_rig_driver/pm_rig_driver/driver_node.py", None),
+                                 (plant_side, "declare_plant_start")]}
     for node, files in sources.items():
         declared: dict[str, type] = {}
-        for file in files:
-            for call in ast.walk(ast.parse((src / file).read_text())):
+        for file, function in files:
+            tree = ast.parse((src / file).read_text())
+            if function is not None:
+                (tree,) = [f for f in tree.body
+                           if isinstance(f, ast.FunctionDef) and f.name == function]
+            for call in ast.walk(tree):
                 if (isinstance(call, ast.Call) and getattr(call.func, "id", "") == "declare_extra"
                         and isinstance(call.args[1], ast.Constant)):
                     default = call.args[2]   # a literal's type; None: an expression
                     declared[call.args[1].value] = (type(default.value)
                                                     if isinstance(default, ast.Constant) else None)
+        assert declared, f"no declare_extra found for {node}: {files}"
         own = {name: type(value) for name, value in checks.NODE_OWN_PARAMETERS[node].items()}
         for name, kind in declared.items():
             assert name in own, f"{node} declares {name!r}: add it to NODE_OWN_PARAMETERS"

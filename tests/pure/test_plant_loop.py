@@ -7,9 +7,13 @@ import pytest
 from pm_description.scenario import ScenarioError
 from pm_description.interface import LEVEL_OK as OK
 from pm_description.interface import LEVEL_WARN as WARN
-from pm_sim_node.plant_loop import (DurationHistogram, LockstepLoop, PlantStart,
+from pm_description.interface import PLANT_FAULT_LEVEL as ERROR
+from pm_description import interface as api
+from pm_sim_node.plant_loop import (DurationHistogram, LockstepLoop, PlantStart, judge_reference,
                                     RealtimeLoop, TrialEnd, TrialEndError, check_sim_settings,
                                     trial_end)
+from support.fault_script import (HOSTILE_REFERENCES, N, REFERENCE, SCENARIO,
+                                  hostile_references)
 
 DT = 1_000_000            # 1 kHz
 S = 1_000_000_000
@@ -329,3 +333,117 @@ def test_lost_samples_are_neither_published_nor_missing():
     assert loop.late_commands == 1
     loop.finish()
     assert loop.missing_commands() == 2                   # 5 and 6
+
+
+# -- issue 13: the plants judge reference_trajectory before using its t0 and N --------------
+
+@pytest.mark.parametrize("variant", HOSTILE_REFERENCES)
+@pytest.mark.parametrize("mode", ["lockstep", "realtime"])
+def test_a_hostile_reference_is_refused_by_the_plant_and_never_replaces_the_good_one(
+        variant, mode):
+    from pm_ros_common.reference_codec import message_to_trajectory, trajectory_to_message
+
+    dt = api.sample_period_ns(SCENARIO.sample_rate)
+    loop = LockstepLoop(dt, applied, 5.0) if mode == "lockstep" else RealtimeLoop(dt, applied)
+    limits = (SCENARIO.position_limit, SCENARIO.velocity_limit)
+    ros_now = 0 if mode == "lockstep" else 5 * S     # the hostile t0 is 1000 s
+    loop.start(0 if mode == "lockstep" else ros_now)
+    loop.publishing(0)
+    with pytest.raises(TrialEndError) as refused:
+        judge_reference(hostile_references()[variant], loop, dt, 3, *limits, ros_now)
+    assert str(refused.value)           # the reason, for the log line
+    t0 = loop.clock_ns(ros_now)
+    good = message_to_trajectory(trajectory_to_message(None, REFERENCE, t0))
+    end = judge_reference(good, loop, dt, 3, *limits, ros_now)
+    assert end.t_end_ns == t0 + 3 * N * dt
+    loop.set_trial_end(end)
+    assert judge_reference(good, loop, dt, 3, *limits, ros_now) == end   # sent again: same
+    other = message_to_trajectory(trajectory_to_message(None, REFERENCE, t0 + dt))
+    with pytest.raises(TrialEndError, match="the first is kept"):
+        judge_reference(other, loop, dt, 3, *limits, ros_now)
+    assert loop.t_end_ns == t0 + 3 * N * dt
+
+
+def test_a_reference_planned_ahead_of_the_plant_clock_is_refused_with_the_numbers():
+    from pm_ros_common.reference_codec import message_to_trajectory, trajectory_to_message
+
+    dt = api.sample_period_ns(SCENARIO.sample_rate)
+    loop = LockstepLoop(dt, applied, 5.0)
+    loop.start(0)
+    loop.publishing(0)
+    ahead = message_to_trajectory(trajectory_to_message(None, REFERENCE, 11 * 10**9))
+    with pytest.raises(TrialEndError, match=r"11\.000 s after the newest state stamp 0 ns"):
+        judge_reference(ahead, loop, dt, 3, SCENARIO.position_limit, SCENARIO.velocity_limit, 0)
+    within = message_to_trajectory(trajectory_to_message(None, REFERENCE, 9 * 10**9))
+    assert judge_reference(within, loop, dt, 3, SCENARIO.position_limit,
+                           SCENARIO.velocity_limit, 0).t0_ns == 9 * 10**9
+
+
+# -- issue 13: one commander, finite commands, a command timeout in realtime ---------------
+
+def test_with_a_second_publisher_every_command_is_refused_and_counted():
+    for loop in (RealtimeLoop(DT, applied), LockstepLoop(DT, applied, 5.0)):
+        assert not loop.needs_screening(P0_PA, 1)              # the usual command: no cost
+        assert loop.needs_screening(P0_PA, 2)
+        assert loop.screen_command(P0_PA, 2) == "foreign"
+        loop.commander_error = "2 publishers on pressure_command (/a, /b)"   # plant_side's
+        assert loop.needs_screening(P0_PA, 1)                  # until plant_side clears it
+        assert loop.status_level() == ERROR
+        assert loop.status_message(PlantStart(1, 0, 0, 0)) == loop.commander_error
+        assert dict(loop.status_values("0.0"))["foreign_commands"] == 1
+        assert loop.screen_command(P0_PA, 1) == ""             # one publisher: obeyed
+        loop.commander_error = ""
+        assert loop.status_level() == OK
+
+
+@pytest.mark.parametrize("value", [float("nan"), float("inf"), -float("inf")])
+def test_a_non_finite_command_is_refused_and_counted(value):
+    loop = LockstepLoop(DT, applied, 5.0)
+    assert loop.needs_screening(value, 1)
+    assert loop.screen_command(value, 1) == "non_finite"
+    assert dict(loop.status_values("0.0"))["non_finite_commands"] == 1
+    assert loop.status_level() == WARN
+
+
+def test_realtime_command_timeout_brings_the_valve_to_its_safe_value_and_back():
+    loop = RealtimeLoop(DT, applied)
+    loop.set_command_timeout(3 * DT, -7.0)        # 3 ms; the safe value (u of the safe pressure)
+    loop.start(0)
+    # answers for samples 0..2 on time, then silence until tick 9, then answers again
+    answers = {k + 1: [k] for k in range(3)} | {10: [9], 11: [10]}
+    held = run_ticks(loop, answers, 12)
+    assert held[:4] == [None, 0.0, 1.0, 2.0]
+    assert held[4:6] == [2.0, 2.0]                # 1 and 2 samples late: the last answer held
+    assert held[6:10] == [-7.0] * 4               # older than 3 ms: the safe value
+    assert held[10:] == [9.0, 10.0]               # answers again: obeyed at once
+    assert loop.command_timeouts == 1
+    assert dict(loop.status_values("0.0"))["command_timeouts"] == 1
+
+
+def test_realtime_without_a_command_timeout_holds_the_last_answer():
+    loop = RealtimeLoop(DT, applied)              # the rig: its board has the timeout
+    loop.start(0)
+    held = run_ticks(loop, {1: [0]}, 200)
+    assert held[1:] == [0.0] * 199 and loop.command_timeouts == 0
+
+
+def test_sim_settings_refuse_a_negative_command_timeout():
+    with pytest.raises(ScenarioError, match="realtime.command_timeout = -1.0 s"):
+        check_sim_settings("pm_sim", "realtime", 5.0, 0.0, DT, -1.0)
+
+
+def test_lockstep_resends_the_awaited_sample_every_stall_warning_while_a_stall_lasts():
+    """A flood on joint_states can push the awaited sample out of a keep-last-1 reader."""
+    loop = LockstepLoop(DT, applied, 2.0)
+    loop.start(0)
+    for k in range(5):
+        loop.publishing(k)
+    assert loop.check_stall(0, 1) == (False, 0.0)                  # stalled at sample 4
+    assert loop.check_stall(int(1.9 * S), 1) == (False, 0.0)
+    resend, stalled_s = loop.check_stall(2 * S, 1)
+    assert resend and stalled_s == 2.0 and "stall_warning" in loop.resend_reason
+    assert loop.check_stall(3 * S, 1) == (False, 0.0)              # warned once
+    assert loop.check_stall(4 * S, 1) == (True, 0.0)               # resent again
+    loop.publishing(5)                                              # progress: no resend
+    assert loop.check_stall(5 * S, 1) == (False, 0.0)
+    assert loop.check_stall(6 * S, 1) == (False, 0.0)

@@ -77,8 +77,9 @@ PLANTS = ("sim", "rig")   # --plant: the simulator, or the rig driver (docs/rig.
 _PLANT_NODES = ("pm_sim", "pm_rig_driver", "pm_board_emulator")
 #: Safety settings for lockstep trials: a simulated plant waits for its command, so a
 #: pause of the loop (a loaded machine) is no danger, and a short watchdog would
-#: only interrupt a deterministic trial; a dead peer is still noticed within 1 s.
-LOCKSTEP_SAFETY = {"pm_ilc_controller": {"watchdog.timeout": 1.0},
+#: only interrupt a deterministic trial; a dead peer is still noticed within 1 s, and
+#: the controller's clock_mode keeps the wall clock (watchdog, liveliness) from commanding.
+LOCKSTEP_SAFETY = {"pm_ilc_controller": {"watchdog.timeout": 1.0, "clock_mode": "lockstep"},
                    "pm_reference": {"liveliness.lease": 1.0}}
 
 
@@ -378,20 +379,25 @@ class _SummaryListener:
         self._summary_topic = api.ITERATION_SUMMARY.name
         self._exclusive_topics = [self.node.resolve_topic_name(spec.name) for spec in (
             api.STATE, api.PRESSURE_COMMAND, api.ITERATION_SUMMARY)]
+        # Raw: bytes from the domain are anyone's, and rclpy's own decoding raises inside
+        # the executor; what does not decode, or is no summary, is counted and dropped.
+        self.malformed = 0
+        self._kind = DiagnosticArray
         self._summaries = self.node.create_subscription(
             DiagnosticArray, api.ITERATION_SUMMARY.name, self._on_summary,
-            qos_profile(api.ITERATION_SUMMARY))
+            qos_profile(api.ITERATION_SUMMARY), raw=True)
         self.node.create_subscription(DiagnosticArray, api.SIM_STATUS.name, self._on_sim_status,
-                                      qos_profile(api.SIM_STATUS))
+                                      qos_profile(api.SIM_STATUS), raw=True)
         #: the controller's mode changes worth a console line: (mode, fault_kind, reason)
         self.controller_events: list[tuple[str, str, str]] = []
         self._controller_mode = ""
         self.node.create_subscription(DiagnosticArray, api.CONTROLLER_STATUS.name,
                                       self._on_controller_status,
-                                      qos_profile(api.CONTROLLER_STATUS))
+                                      qos_profile(api.CONTROLLER_STATUS), raw=True)
 
-    def _on_controller_status(self, msg: Any) -> None:
-        for status in msg.status:
+    def _on_controller_status(self, data: bytes) -> None:
+        msg = self._decoded(data)
+        for status in msg.status if msg is not None else ():
             values = {kv.key: kv.value for kv in status.values}
             mode = values.get("mode", "")
             if mode != self._controller_mode:
@@ -400,12 +406,27 @@ class _SummaryListener:
                                                    values.get("reason", "")))
                 self._controller_mode = mode
 
-    def _on_summary(self, msg: Any) -> None:
-        for row in summary_rows(msg):
+    def _decoded(self, data: bytes) -> Any:
+        from pm_ros_common.serialization import deserialize_or_none
+
+        msg = deserialize_or_none(data, self._kind)
+        if msg is None:
+            self.malformed += 1
+        return msg
+
+    def _on_summary(self, data: bytes) -> None:
+        msg = self._decoded(data)
+        try:
+            rows = list(summary_rows(msg)) if msg is not None else []
+        except (KeyError, ValueError):     # a DiagnosticArray, but no iteration summary
+            self.malformed += 1
+            return
+        for row in rows:
             self.rows[row["iteration"]] = row
 
-    def _on_sim_status(self, msg: Any) -> None:
-        for status in msg.status:
+    def _on_sim_status(self, data: bytes) -> None:
+        msg = self._decoded(data)
+        for status in msg.status if msg is not None else ():
             self.sim_status = {kv.key: kv.value for kv in status.values}
 
     def summary_publisher_matched(self) -> bool:

@@ -49,6 +49,7 @@ import numpy as np
 from pm_description import interface as api
 from pm_description.scenario import Scenario, ScenarioError
 from pm_ros_common.log import Log
+from pm_ros_common.reference_codec import check_reference
 from pm_description.trajectory import TrajectoryError, plan_lead_in
 
 from .baselines import describe_law, make_law
@@ -107,6 +108,8 @@ class ControllerSupervisor:
         self._safe_pressure = safety.safe_pressure
         self._valve_range = safety.valve_range
         self._watchdog_ns = safety.watchdog_timeout_ns
+        self._max_lead_ns = int(round(safety.max_stamp_lead_s * 1e9))
+        self.lockstep = safety.lockstep
         self._fault_on = dict(safety.fault_on)
         self._log = log
         self._publish_status = publish_status
@@ -147,6 +150,12 @@ class ControllerSupervisor:
         self._plant_fault = ""        # the plant's current ERROR message ('' = none)
         self._reference_alive = True
         self._pending_scenario: Scenario | None = None
+        self._end_n: int | None = None     # the first sample past the trial (None: no end)
+        self.rebases = 0
+        self._rebase_candidate: tuple[int, float, float] | None = None
+        self.references_refused = 0
+        self.malformed_status = 0
+        self._save_failures: list[tuple[int, str]] = []   # appended by the saver's thread
 
     def _set_scenario(self, scenario: Scenario) -> None:
         self.scenario = scenario
@@ -160,6 +169,38 @@ class ControllerSupervisor:
     def has_reference(self) -> bool:
         """Return True once the trial's reference is known (it is fixed from then on)."""
         return self.law is not None
+
+    def offer_reference(self, decoded: tuple[Any, Any, int, int] | str,
+                        newest_stamp_ns: int | None, ros_now_ns: int) -> bool:
+        """Take a ``reference_trajectory`` if it is valid; False (logged, counted) if not.
+
+        ``decoded`` is :func:`~pm_ros_common.reference_codec.message_to_trajectory`'s
+        result, or why the message does not decode; ``newest_stamp_ns`` the newest
+        state stamp seen, or None: then the plant's clock is taken as at its start
+        (lockstep: 0; realtime: the node's clock, ``ros_now_ns``).  Judged by
+        :func:`~pm_ros_common.reference_codec.check_reference` and
+        :meth:`set_reference`; a refused reference leaves the controller waiting for a
+        valid one, and the first valid one is the trial's for good.
+        """
+        if self.has_reference:
+            return False
+        try:
+            if isinstance(decoded, str):
+                raise TrajectoryError(decoded)
+            lead, reference, t0_ns, dt_ns = decoded
+            if newest_stamp_ns is None:
+                newest_stamp_ns = 0 if self.lockstep else ros_now_ns
+            check_reference(lead, reference, t0_ns, dt_ns, self.dt_ns,
+                            self.scenario.position_limit, self.scenario.velocity_limit,
+                            newest_stamp_ns)
+            self.set_reference(lead, reference, t0_ns, dt_ns)
+        except (TrajectoryError, ScenarioError, ValueError) as exc:
+            self.law = None
+            self.references_refused += 1
+            self._log.error(f"refused {api.REFERENCE_TRAJECTORY.name}: {exc}; waiting for a "
+                            f"valid one ({self.references_refused} refused)")
+            return False
+        return True
 
     def set_reference(self, lead: Any, reference: Any, t0_ns: int, dt_ns: int) -> None:
         """Take the trial's reference (lead-in or None, one period, t0, dt); make the law.
@@ -195,6 +236,7 @@ class ControllerSupervisor:
                                   reference.period, self.scenario.position_limit)
         self.t0_ns = t0_ns
         self.samples = n = reference.samples
+        self._end_n = self.trial_iterations * n if self.trial_iterations else None
         self.reference = reference
         self._ref = (reference.x1.tolist(), reference.x2.tolist(), reference.x2_dot.tolist())
         self._set_alignment(lead, -(lead.samples if lead is not None else 0))
@@ -237,11 +279,14 @@ class ControllerSupervisor:
         self.law_sample_ready = False
         n, off_grid = divmod(t_ns - self.t0_ns, self.dt_ns)
         last_n = self._last_n
-        if off_grid or (last_n is not None and n <= last_n):
-            rule = "off_grid" if off_grid else ("stamp_repeated" if n == last_n
-                                                else "stamp_backwards")
-            self._reject(rule, f"stamp {t_ns} ns (last accepted {self._last_t_ns} ns)", now_ns)
-            return None
+        if off_grid or last_n is None or n - last_n != 1:   # not the usual next sample
+            rule = self._stamp_rule(n, off_grid, t_ns, now_ns)
+            if rule is not None and self._may_rebase(rule, n, x1, x2, now_ns):
+                self._rebase(t_ns, now_ns)
+            elif rule is not None:
+                self._reject(rule, f"stamp {t_ns} ns (last accepted {self._last_t_ns} ns)",
+                             now_ns)
+                return None
         rule = check_values(x1, x2, self._input_limits)
         if rule is not None:
             self._reject(rule, f"position {x1!r}, velocity {x2!r} at {t_ns} ns", now_ns)
@@ -333,11 +378,82 @@ class ControllerSupervisor:
         self.law_sample_ready = True
         return pressure
 
+    def _stamp_rule(self, n: int, off_grid: int, t_ns: int, now_ns: int) -> str | None:
+        """Return the stamp rule a sample other than the next one breaks, or None.
+
+        The time base: the grid ``t0 + n dt``; the last accepted sample and the
+        monotonic time since it (realtime: the plant's clock cannot have run further
+        than that plus ``input.max_stamp_lead``; lockstep: the plant publishes
+        sample n + 1 only after the answer to n); the trial's end.
+        """
+        if off_grid:
+            return "off_grid"
+        end = self._end_n
+        if end is not None and n >= end:
+            return "stamp_ahead"        # the plant publishes nothing at or after t_end
+        last_n = self._last_n
+        if last_n is None:
+            return None
+        if n == last_n:
+            return "stamp_repeated"
+        if n < last_n:
+            return "stamp_backwards"
+        if self.lockstep:
+            return "stamp_ahead"
+        lead = (t_ns - self._last_t_ns) - (now_ns - (self._last_valid_ns or now_ns))
+        return "stamp_ahead" if lead > self._max_lead_ns else None
+
+    def answer_again(self, t_ns: int) -> bool:
+        """Return True when a rejected sample is a lockstep plant asking again for its answer.
+
+        The simulator resends the awaited sample after a long stall: the sample or
+        its answer may have been lost in a flood.  The sample last answered comes
+        again (rejected as ``stamp_repeated``): the node sends the same answer again,
+        byte for byte; the law does not step twice.
+        """
+        return self.lockstep and self._last_n is not None and t_ns == self._last_t_ns
+
+    def _stream_lost(self, now_ns: int) -> bool:
+        """Return True when no sample was accepted for the watchdog deadline (re-anchor)."""
+        return (self._last_valid_ns is not None and self.mode not in ("waiting", "done")
+                and now_ns - self._last_valid_ns >= self._watchdog_ns)
+
+    def _may_rebase(self, rule: str, n: int, x1: float, x2: float, now_ns: int) -> bool:
+        """Return True when the stream has been behind the last accepted stamp for the deadline.
+
+        A stamp from the future taken first, a plant restarted on an older epoch.
+        The stream must show itself: a first sample behind is only a candidate, and
+        the next one confirms it if it is the sample after it, or the same sample
+        again, bit for bit (a lockstep plant resending it), so one stray sample from
+        the past cannot become the time base.  Never for a stream ahead: in realtime
+        it is accepted anyway once the time since the last sample covers its lead,
+        and in lockstep the simulator never runs ahead of its controller (it waits
+        while a second commander is there), so a sample ahead there is a stranger's.
+        """
+        if rule != "stamp_backwards" or not self._stream_lost(now_ns) or \
+                check_values(x1, x2, self._input_limits) is not None:
+            return False
+        candidate, self._rebase_candidate = self._rebase_candidate, (n, x1, x2)
+        return candidate is not None and (n == candidate[0] + 1 or candidate == (n, x1, x2))
+
+    def _rebase(self, t_ns: int, now_ns: int) -> None:
+        """Take the stream as it is (:meth:`_may_rebase`): nothing accepted for the deadline."""
+        self.rebases += 1
+        self._log.error(
+            f"re-anchored on {api.STATE.name}: no sample for "
+            f"{(now_ns - (self._last_valid_ns or now_ns)) * 1e-9:.3f} s followed the last "
+            f"accepted stamp {self._last_t_ns} ns (now {t_ns} ns); the iteration in progress "
+            "is abandoned, learning goes on from the last finished one")
+        self._abandon_iteration()
+        self._last_n = None
+        self._rebase_candidate = None
+
     def on_state_message(self, t_ns: int, names: Any, position: Any, velocity: Any,
                          now_ns: int) -> float | None:
         """Return :meth:`on_state`'s answer for a fully decoded sample (any layout)."""
         n, off_grid = divmod(t_ns - self.t0_ns, self.dt_ns)
-        if not off_grid and (self._last_n is None or n > self._last_n):
+        if not off_grid and (self._last_n is None or n > self._last_n
+                             or self._stream_lost(now_ns)):
             # the layout here; the values (and everything else) in on_state, once
             rule = check_layout(names, position, velocity, self._joint_names)
             if rule is not None:
@@ -446,14 +562,7 @@ class ControllerSupervisor:
             return False
         self.faults_latched += 1
         self.fault_kind = kind
-        law = self.law
-        if law is not None and law.in_iteration:
-            # The iteration in progress is abandoned: learning resumes, after a reset,
-            # from the last finished iteration's buffers.
-            self.law = make_law(self.settings, self.samples, initial_buffers=law.finished,
-                                sample_period=law.sample_period)
-            self._iteration_index = None
-            self.iteration_complete = False
+        self._abandon_iteration()
         if self._hold is not None:
             self._hold.start(self._last_x1)
             held = (f"holding the muscle (a ramped PD hold to rest at x = "
@@ -474,6 +583,31 @@ class ControllerSupervisor:
         if hold is None or self._plant_fault:
             return self._safe_pressure
         return hold.command(x1, x2)
+
+    def _abandon_iteration(self) -> None:
+        """Drop the iteration in progress: learning goes on from the last finished buffers."""
+        law = self.law
+        if law is not None and law.in_iteration:
+            self.law = make_law(self.settings, self.samples, initial_buffers=law.finished,
+                                sample_period=law.sample_period)
+            self._iteration_index = None
+            self.iteration_complete = False
+
+    def on_save_failed(self, iteration: int, error: BaseException) -> None:
+        """Note a failed buffer save (the saver's worker thread); latched at the next check.
+
+        Only appends (atomic under the GIL): the fault latches on the supervisor's
+        thread, in :meth:`check_watchdog`.
+        """
+        self._save_failures.append((iteration, f"{type(error).__name__}: {error}"))
+
+    def _latch_save_failure(self) -> bool:
+        failures, self._save_failures = self._save_failures, []
+        iteration, error = failures[-1]
+        more = f" ({len(failures)} saves failed)" if len(failures) > 1 else ""
+        return self._latch("buffer_save", f"saving the learning buffers of iteration "
+                           f"{iteration} failed: {error}{more}; what is not saved cannot be "
+                           "resumed from")
 
     def _reenter(self, n: int, x1: float, x2: float) -> None:
         """After a reset, at an iteration boundary: a lead-in from the measured state.
@@ -547,8 +681,14 @@ class ControllerSupervisor:
         """Return the safe command if no valid sample came for ``watchdog.timeout``.
 
         Asked on a timer (a fifth of the timeout); while the silence lasts the
-        safe pressure is repeated every timeout.
+        safe pressure is repeated every timeout.  A failed buffer save latches here.
+        In lockstep nothing is commanded: the simulated plant waits for the answer
+        to its sample, and a command from the wall clock would make the trial
+        depend on the machine's load; the silence is said and counted.
         """
+        if self._save_failures and self.mode not in ("waiting", "done"):
+            if self._latch_save_failure() and not self.lockstep and self._last_valid_ns:
+                return self._command_safe(now_ns)
         if self._last_valid_ns is None or self.mode in ("waiting", "done"):
             return None
         silence = now_ns - self._last_valid_ns
@@ -559,10 +699,17 @@ class ControllerSupervisor:
             reason = (f"no valid {api.STATE.name} for {silence * 1e-9:.3f} s (watchdog.timeout "
                       f"{self.safety.watchdog_timeout_s:g} s; last accepted stamp "
                       f"{self._last_t_ns} ns, {self.rejections.total} rejected so far)")
+            if self.lockstep:
+                self._log.warning(f"WATCHDOG: {reason}; lockstep: the plant waits for the "
+                                  "answer, nothing is commanded")
+                self._set_mode("watchdog", reason)
+                return None
             self._log.error(f"WATCHDOG: {reason}; commanding the safe pressure "
                             f"{self.safety.safe_pressure:g} Pa")
             self._set_mode("watchdog", reason)
             return self._command_safe(now_ns)
+        if self.lockstep:
+            return None
         if now_ns - self._last_safe_ns >= self._watchdog_ns:
             return self._command_safe(now_ns)
         return None
@@ -585,6 +732,14 @@ class ControllerSupervisor:
         self._plant_fault = ""
         return None
 
+    def on_undecodable_status(self, size: int) -> None:
+        """Count bytes on ``sim_status`` that are no DiagnosticArray (the first is logged)."""
+        self.malformed_status += 1
+        if self.malformed_status == 1:
+            self._log.warning(f"dropped {size} bytes on {api.SIM_STATUS.name} that do not decode "
+                              "as diagnostic_msgs/msg/DiagnosticArray (counted in "
+                              "malformed_status)")
+
     def on_reference_liveliness(self, alive: bool, now_ns: int) -> SafeCommand | None:
         """Follow pm_reference's liveliness: lost -> the watchdog's safe pressure until back.
 
@@ -592,6 +747,13 @@ class ControllerSupervisor:
         has the latched trajectory), and a liveliness blip on a starved machine
         must not end a trial.  Returns the safe command when it is lost now.
         """
+        if self.lockstep:
+            # The controller has the latched trajectory and the plant waits for each
+            # answer: a lapsed lease (a loaded machine) must not change a command.
+            if not alive:
+                self._log.warning(f"{api.REFERENCE_TRAJECTORY.name}'s publisher (pm_reference) "
+                                  "lost its liveliness; lockstep: the trial goes on unchanged")
+            return None
         self._reference_alive = alive
         if not alive and self.mode == "running":
             self.watchdog_trips += 1
@@ -616,6 +778,9 @@ class ControllerSupervisor:
                   ("faults_latched", str(self.faults_latched)),
                   ("rejected_total", str(self.rejections.total)),
                   ("missing_samples_total", str(self.missing_samples)),
+                  ("stream_rebases", str(self.rebases)),
+                  ("references_refused", str(self.references_refused)),
+                  ("malformed_status", str(self.malformed_status)),
                   ("learned_iterations",
                    str(self.law.completed_iterations if self.law is not None else 0)),
                   ("resumed_sha256", self.resumed_sha256)]

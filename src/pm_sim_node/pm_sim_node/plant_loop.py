@@ -39,11 +39,15 @@ import numpy as np
 
 from pm_description.interface import LEVEL_OK as OK
 from pm_description.interface import LEVEL_WARN as WARN
-from pm_description.interface import PRESSURE_COMMAND, REFERENCE_TRAJECTORY, STATE
+from pm_description.interface import (PLANT_FAULT_LEVEL, PRESSURE_COMMAND, REFERENCE_TRAJECTORY,
+                                      STATE)
 from pm_description.scenario import ScenarioError
+from pm_description.trajectory import TrajectoryError
+from pm_ros_common.reference_codec import check_reference
 
 __all__ = ["CLOCK_MODES", "DurationHistogram", "PlantStart", "TrialEnd", "TrialEndError",
-           "trial_end", "check_sim_settings", "PlantLoop", "LockstepLoop", "RealtimeLoop"]
+           "trial_end", "judge_reference", "check_sim_settings", "PlantLoop", "LockstepLoop",
+           "RealtimeLoop"]
 
 CLOCK_MODES = ("lockstep", "realtime")
 SENT_RING = 4096                     # send times kept for the state-to-command latency
@@ -52,8 +56,11 @@ _NO_WINDOW = -(1 << 62)              # loop statistics from the first sample unt
 
 
 def check_sim_settings(node_name: str, mode: str, stall_warning_s: float, spin_window_us: float,
-                       dt_ns: int) -> None:
-    """Refuse a clock mode, stall warning or spin window the simulator cannot run with."""
+                       dt_ns: int, command_timeout_s: float = 0.0) -> None:
+    """Refuse a clock mode, stall warning, spin window or command timeout pm_sim cannot run."""
+    if not 0.0 <= command_timeout_s < float("inf"):
+        raise ScenarioError(f"{node_name}: realtime.command_timeout = {command_timeout_s!r} s "
+                            "must be >= 0 (0 = none)")
     if mode not in CLOCK_MODES:
         raise ScenarioError(f"{node_name}: clock_mode = {mode!r} must be one of "
                             + ", ".join(CLOCK_MODES))
@@ -203,6 +210,33 @@ def trial_end(t0_ns: int, samples: int, reference_dt_ns: int, dt_ns: int,
     return TrialEnd(t0_ns, samples, t_end)
 
 
+def judge_reference(decoded: tuple[Any, Any, int, int] | str, loop: "PlantLoop", dt_ns: int,
+                    iterations: int, position_limit: float, velocity_limit: float,
+                    ros_now_ns: int) -> TrialEnd:
+    """Return the trial end of a decoded ``reference_trajectory``, or raise TrialEndError.
+
+    ``decoded`` is the codec's result or why the bytes do not decode.  Refused
+    (:func:`pm_ros_common.reference_codec.check_reference`): another sample
+    period, a point at or past the constraints, a start ahead of this plant's
+    clock (:meth:`PlantLoop.clock_ns`); and a reference other than the one the
+    trial already has (the first valid one is kept).
+    """
+    if isinstance(decoded, str):
+        raise TrialEndError(decoded)
+    lead, reference, t0_ns, msg_dt_ns = decoded
+    try:
+        check_reference(lead, reference, t0_ns, msg_dt_ns, dt_ns, position_limit,
+                        velocity_limit, loop.clock_ns(ros_now_ns))
+    except TrajectoryError as exc:
+        raise TrialEndError(str(exc)) from None
+    end = trial_end(t0_ns, reference.samples, msg_dt_ns, dt_ns, iterations)
+    known = loop.reference
+    if known is not None and known != (end.t0_ns, end.samples):
+        raise TrialEndError(f"it (t0 = {end.t0_ns} ns, N = {end.samples}) differs from the "
+                            f"trial's (t0 = {known[0]} ns, N = {known[1]}): the first is kept")
+    return end
+
+
 # --- the loop ----------------------------------------------------------------------------
 
 class PlantLoop:
@@ -223,15 +257,43 @@ class PlantLoop:
         self.started = False
         self.complete = False
         self.t_end_ns: int | None = None
+        self.reference: tuple[int, int] | None = None   # the trial's (t0, N), once known
+        self.references_refused = 0
         self.commands_received = 0
         self.stale_commands = 0
         self.malformed_commands = 0
+        self.foreign_commands = 0       # arrived while more than one publisher was matched
+        self.non_finite_commands = 0
+        #: while more than one publisher is matched on pressure_command: the ERROR text
+        self.commander_error = ""
         self.late_commands = 0
         self.tick_overruns = 0
         self.samples_before_first_command = 0
         self.stats_from_ns = _NO_WINDOW
         self._sent_ns = array("q", bytes(8 * SENT_RING))
         self.latency = DurationHistogram()
+
+    def screen_command(self, pressure_pa: float, publishers: int) -> str:
+        """Judge a decoded command; return '' to obey it, else why it is refused (counted).
+
+        One commander: with more than one publisher matched on ``pressure_command``
+        no command can be trusted (rclpy 7.1 gives no publisher id per message), so
+        every one is refused (``'foreign'``) until one publisher is left; a NaN or
+        infinite pressure is refused (``'non_finite'``).  The caller applies the safe
+        pressure instead of a refused command.  Called only off the usual path (see
+        :meth:`needs_screening`).
+        """
+        if publishers > 1:
+            self.foreign_commands += 1
+            return "foreign"
+        if not math.isfinite(pressure_pa):
+            self.non_finite_commands += 1
+            return "non_finite"
+        return ""
+
+    def needs_screening(self, pressure_pa: float, publishers: int) -> bool:
+        """Return True unless the command is the usual one: one publisher, a finite value."""
+        return publishers > 1 or self.commander_error != "" or not math.isfinite(pressure_pa)
 
     def on_malformed_command(self) -> bool:
         """Count a ``pressure_command`` that does not decode; return True for the first."""
@@ -257,8 +319,18 @@ class PlantLoop:
         """Record when sample k's state went out (the latency's start)."""
         self._sent_ns[k % SENT_RING] = now_ns
 
+    def clock_ns(self, ros_now_ns: int) -> int:
+        """Return this plant's clock: the last published stamp; before sample 0 the start's.
+
+        Before sample 0: 0 in lockstep (the simulator's epoch), ``ros_now_ns`` in realtime.
+        """
+        if self.k >= 0:
+            return self.epoch_ns + self.k * self.dt_ns
+        return 0 if self.mode == "lockstep" else ros_now_ns
+
     def set_trial_end(self, end: TrialEnd) -> None:
         """Take t0 and t_end; the statistics window starts at t0 (counted again from there)."""
+        self.reference = (end.t0_ns, end.samples)
         if self.stats_from_ns != end.t0_ns:
             self.stats_from_ns = end.t0_ns
             self._reset_window()
@@ -283,11 +355,16 @@ class PlantLoop:
         """Fix the missing count at the trial's end (realtime only: lockstep misses none)."""
 
     def status_level(self) -> int:
-        """Return WARN when a command came late or never, else OK."""
-        return WARN if self.late_commands or self.missing_commands() else OK
+        """Return ERROR with a second commander; WARN for late, missing or refused commands."""
+        if self.commander_error:
+            return PLANT_FAULT_LEVEL
+        return WARN if (self.late_commands or self.missing_commands()
+                        or self.non_finite_commands) else OK
 
     def status_message(self, start: PlantStart) -> str:
-        """Return the status message: trial complete, waiting (for the gate) or running."""
+        """Return the status message: a second commander, trial complete, waiting or running."""
+        if self.commander_error:
+            return self.commander_error
         if self.complete:
             return "trial complete"
         return "running" if self.started else start.waiting_text()
@@ -298,6 +375,9 @@ class PlantLoop:
                 ("commands_received", self.commands_received),
                 ("stale_commands", self.stale_commands),
                 ("malformed_commands", self.malformed_commands),
+                ("foreign_commands", self.foreign_commands),
+                ("non_finite_commands", self.non_finite_commands),
+                ("references_refused", self.references_refused),
                 ("late_commands", self.late_commands),
                 ("missing_commands", self.missing_commands()), ("sim_time", sim_time),
                 ("trial_complete", "true" if self.complete else "false"),
@@ -341,9 +421,12 @@ class LockstepLoop(PlantLoop):
         self._stall_ns = int(stall_warning_s * 1e9)
         self._stall_k = -2
         self._stall_since = 0
+        self._resent_ns = 0
         self._stall_warned = False
         self._publishers_seen = 0
         self._resend_pending = False
+        #: why check_stall asked for a resend (for the log line)
+        self.resend_reason = ""
 
     def publishing(self, k: int) -> int:
         t = self.epoch_ns + k * self.dt_ns
@@ -381,6 +464,10 @@ class LockstepLoop(PlantLoop):
         during a stall of at least 1 s past sample 0 means a restart after a crash
         (the sample went out before it subscribed): resend.  Earlier, it is
         discovery finishing late (two hosts), and a resend would record a sample twice.
+        A stall past sample 0 is resent, too, every ``lockstep.stall_warning`` while
+        it lasts: the sample may have been lost in a flood on ``joint_states`` (the
+        controller reads it keep-last 1), or its answer in one on ``pressure_command``
+        (a lockstep controller answers the sample it answered last again).
         """
         k = self.k
         stalled = self.started and not self.complete and k > 0 and k == self._stall_k
@@ -391,14 +478,20 @@ class LockstepLoop(PlantLoop):
                 and now_ns - self._stall_since >= RESEND_AFTER_NS):
             self._resend_pending = False
             resend = True
+            self.resend_reason = f"a new {PRESSURE_COMMAND.name} publisher during a stall"
         if not stalled:
             self._resend_pending = False
         self._publishers_seen = command_publishers
         if k != self._stall_k:
             self._stall_k = k
-            self._stall_since = now_ns
+            self._stall_since = self._resent_ns = now_ns
             self._stall_warned = False
             return resend, 0.0
+        if stalled and not resend and now_ns - self._resent_ns >= self._stall_ns:
+            resend = True
+            self._resent_ns = now_ns
+            self.resend_reason = ("a stall as long as lockstep.stall_warning (the sample or "
+                                  "its answer lost in a flood?)")
         if self.complete or self._stall_warned or now_ns - self._stall_since < self._stall_ns:
             return resend, 0.0
         self._stall_warned = True
@@ -448,6 +541,19 @@ class RealtimeLoop(PlantLoop):
         self.period_jitter = DurationHistogram()
         self.late_in_window = 0
         self._previous_tick = 0
+        self._timeout_ns = 0              # 0: hold the last answer for ever (the rig's board
+        self._safe_value = 0.0            # has its own command timeout)
+        self._timed_out = False
+        self.command_timeouts = 0
+
+    def set_command_timeout(self, timeout_ns: int, safe_value: float) -> None:
+        """Hold ``safe_value`` once the newest answer is older than ``timeout_ns`` (0 = never).
+
+        What the rig's board does (its 50 ms command timeout): a controller that
+        stops answering leaves the valve at the safe pressure, not at its last command.
+        """
+        self._timeout_ns = timeout_ns
+        self._safe_value = safe_value
 
     def on_command(self, stamp_ns: int, pressure_pa: float, now_ns: int) -> int:
         """Hold the newest command; return the sample it answers, or -1 (stale).
@@ -502,6 +608,12 @@ class RealtimeLoop(PlantLoop):
         if latest[1] < 0:
             self.samples_before_first_command += 1
             return None
+        if self._timeout_ns and (k - latest[1]) * dt > self._timeout_ns:
+            if not self._timed_out:
+                self._timed_out = True
+                self.command_timeouts += 1
+            return self._safe_value
+        self._timed_out = False
         return latest[0]
 
     def samples_lost_at(self, first: int, count: int) -> None:
@@ -549,4 +661,5 @@ class RealtimeLoop(PlantLoop):
             ("tick_late_p50_us", f"{l50:.0f}"), ("tick_late_p99_us", f"{l99:.0f}"),
             ("tick_late_max_us", f"{lmax:.0f}"), ("period_jitter_p99_us", f"{j99:.0f}"),
             ("period_jitter_max_us", f"{jmax:.0f}"),
-            ("late_commands_in_window", self.late_in_window))
+            ("late_commands_in_window", self.late_in_window),
+            ("command_timeouts", self.command_timeouts))

@@ -15,6 +15,7 @@ from array import array
 from typing import Any, Callable
 
 from rclpy.clock import Clock, ClockType
+from rclpy.event_handler import SubscriptionEventCallbacks
 from rclpy.exceptions import InvalidParameterTypeException, InvalidParameterValueException
 from rclpy.node import Node
 
@@ -23,18 +24,16 @@ from pm_description.interface import (JOINT_NAME, PRESSURE, PRESSURE_COMMAND, PR
                                       REFERENCE_TRAJECTORY, SIM_STATUS, STATE, QosSpec,
                                       TopicSpec)
 from pm_description.scenario import ScenarioError
-from pm_description.trajectory import TrajectoryError
 from pm_ros_common.cdr import read_fluid_pressure
 from pm_ros_common.parameters import declare_extra
 from pm_ros_common.qos import msg_type, qos_profile
-from pm_ros_common.reference_codec import message_to_trajectory
-from pm_ros_common.serialization import cdr_template, deserialize_or_none
+from pm_ros_common.serialization import cdr_template, decode_reference, deserialize_or_none
 from pm_ros_common.stamps import stamp_ns
 
-from .plant_loop import PlantLoop, PlantStart, TrialEnd, TrialEndError, trial_end
+from .plant_loop import CLOCK_MODES, PlantLoop, PlantStart, TrialEndError, judge_reference
 
-__all__ = ["PlantTopics", "declare_plant_start", "trial_end_from_message", "read_command",
-           "wall_timers"]
+__all__ = ["PlantTopics", "declare_plant_start", "declare_sim_settings", "take_reference",
+           "read_command", "wall_timers"]
 
 _MARKER = 1.0e300          # a value no template field holds: finds the offsets to patch
 _START_POLL_S = 0.02       # wall period of the start-gate poll
@@ -47,11 +46,17 @@ class PlantTopics:
     ``state_cdr.pack(t, (x1, x2))`` and ``pressure_cdr.pack1(t, pa)`` are the
     contract's ``joint_states`` and ``pressure`` bytes, byte for byte, patched in
     place (:mod:`pm_ros_common.cdr`: rclpy's conversion was most of a publish).
-    ``pressure_command`` is taken raw (:meth:`command`: its stamp and pressure).
+    ``pressure_command`` is taken raw (:meth:`command`: its stamp and pressure) and
+    screened for one commander (:meth:`.plant_loop.PlantLoop.screen_command`): a
+    refused command becomes ``safe_pa`` (set by the node), and ``on_alarm`` (the
+    node's status publisher) is called when a second publisher appears or leaves.
     """
 
+    safe_pa = 0.0
+    on_alarm: Callable[[], None] | None = None
+
     def __init__(self, node: Node, on_command: Callable[[bytes], None],
-                 on_reference: Callable[[Any], None],
+                 on_reference: Callable[[bytes], None],
                  command_qos: QosSpec | TopicSpec) -> None:
         js_type = msg_type(STATE)
         state = js_type(name=[JOINT_NAME], position=array("d", [_MARKER]),
@@ -67,27 +72,102 @@ class PlantTopics:
                                                   qos_profile(PRESSURE))
         self.status_pub = node.create_publisher(DiagnosticArray, SIM_STATUS.name,
                                                 qos_profile(SIM_STATUS))
-        self.command_sub = node.create_subscription(self.command_type, PRESSURE_COMMAND.name,
-                                                    on_command, qos_profile(command_qos),
-                                                    raw=True)
-        node.create_subscription(msg_type(REFERENCE_TRAJECTORY), REFERENCE_TRAJECTORY.name,
-                                 on_reference, qos_profile(REFERENCE_TRAJECTORY))
+        self.command_sub = node.create_subscription(
+            self.command_type, PRESSURE_COMMAND.name, on_command, qos_profile(command_qos),
+            raw=True, event_callbacks=SubscriptionEventCallbacks(matched=self._on_matched))
+        self._commanders_of: tuple[int, int] | None = None   # (matched, distinct nodes)
+        self.reference_type = msg_type(REFERENCE_TRAJECTORY)
+        node.create_subscription(self.reference_type, REFERENCE_TRAJECTORY.name,   # any bytes
+                                 on_reference, qos_profile(REFERENCE_TRAJECTORY), raw=True)
 
     def command(self, data: bytes, loop: PlantLoop) -> tuple[int, float] | None:
         """Return ``(stamp_ns, pressure_pa)`` of a raw ``pressure_command``, or None.
 
         None for bytes that do not decode: dropped, never applied, counted by
-        ``loop`` (sim_status ``malformed_commands``); the first is logged.
+        ``loop`` (sim_status ``malformed_commands``); the first is logged.  A decoded
+        command is screened for one commander and a finite value (:meth:`_screened`).
         """
         command = read_fluid_pressure(data)   # the usual command: no Python frame more
         if command is None:
             command = read_command(data, self.command_type)
-            if command is None and loop.on_malformed_command():
-                self._node.get_logger().warn(
-                    f"dropped {len(data)} bytes on {PRESSURE_COMMAND.name} that do not decode "
-                    f"as {PRESSURE_COMMAND.type_name} (counted in {SIM_STATUS.name} "
-                    "malformed_commands)")
+            if command is None:
+                if loop.on_malformed_command():
+                    self._node.get_logger().warn(
+                        f"dropped {len(data)} bytes on {PRESSURE_COMMAND.name} that do not "
+                        f"decode as {PRESSURE_COMMAND.type_name} (counted in {SIM_STATUS.name} "
+                        "malformed_commands)")
+                return None
+        publishers = self.command_sub.get_publisher_count()   # one C call: no allocation
+        if publishers > 1:
+            publishers = self._commanders(publishers)
+        if loop.needs_screening(command[1], publishers):
+            return self._screened(command, publishers, loop)
         return command
+
+    def _screened(self, command: tuple[int, float], publishers: int, loop: PlantLoop
+                  ) -> tuple[int, float] | None:
+        """Return the command, its stamp with the safe pressure when it is refused, or None.
+
+        None (nothing applied) for a command refused in lockstep while a second
+        publisher is there: the simulated plant waits (its time stands still) rather
+        than step on an answer of unknown origin, so the controller never falls behind
+        it; once one publisher is left, the stall resend brings the loop back.
+        """
+        log = self._node.get_logger()
+        if publishers <= 1 and loop.commander_error:
+            log.info(f"one publisher on {PRESSURE_COMMAND.name} again ({self._publishers()}): "
+                     "its commands are obeyed")
+            loop.commander_error = ""
+            self._alarm()
+        refused = loop.screen_command(command[1], publishers)
+        if not refused:
+            return command
+        if refused == "foreign" and not loop.commander_error:
+            loop.commander_error = (
+                f"{publishers} nodes publish on {PRESSURE_COMMAND.name} ({self._publishers()}): a "
+                "second commander; every command refused, the valve held at the safe pressure "
+                f"{self.safe_pa:g} Pa until one is left")
+            log.error(loop.commander_error)
+            self._alarm()
+        elif refused == "non_finite" and loop.non_finite_commands == 1:
+            log.error(f"refused a non-finite {PRESSURE_COMMAND.name} ({command[1]!r} Pa at "
+                      f"{command[0]} ns): the safe pressure {self.safe_pa:g} Pa instead (counted "
+                      f"in {SIM_STATUS.name} non_finite_commands)")
+        if refused == "foreign" and loop.mode == "lockstep":
+            return None
+        return command[0], self.safe_pa
+
+    def _on_matched(self, _info: Any) -> None:
+        self._commanders_of = None       # a publisher came or went: look at the graph again
+
+    def _commanders(self, matched: int) -> int:
+        """Return how many nodes the ``matched`` publishers on pressure_command belong to.
+
+        rclpy 7.1 gives no publisher id per message, so a plant cannot tell whose
+        command it holds; it tells nodes apart.  Two writers of one node name are
+        one commander: a controller killed and started again leaves its old writer
+        matched until its participant's lease runs out (Fast DDS: 20 s).  Looked up
+        in the graph only when the matched publishers change (the count, or a matched
+        event), and again while the graph does not know a node's name yet.
+        """
+        cached = self._commanders_of
+        if cached is not None and cached[0] == matched:
+            return cached[1]
+        infos = self._node.get_publishers_info_by_topic(PRESSURE_COMMAND.name)
+        nodes = {(i.node_namespace, i.node_name) for i in infos}
+        known = not any(name.startswith("_NODE_NAME_UNKNOWN") for _ns, name in nodes)
+        self._commanders_of = (matched, len(nodes)) if known else None
+        return len(nodes)
+
+    def _publishers(self) -> str:
+        """Name the publishers on pressure_command (node and endpoint id), for a log line."""
+        infos = self._node.get_publishers_info_by_topic(PRESSURE_COMMAND.name)
+        return ", ".join(f"{i.node_namespace.rstrip('/')}/{i.node_name} "
+                         f"(gid {bytes(i.endpoint_gid[:8]).hex()})" for i in infos) or "none"
+
+    def _alarm(self) -> None:
+        if self.on_alarm is not None:
+            self.on_alarm()
 
     def gate_open(self, start: PlantStart) -> bool:
         """Return True when the start gate's readers and writers are matched."""
@@ -105,6 +185,40 @@ def wall_timers(node: Node, try_start: Callable[[], None],
     wall = Clock(clock_type=ClockType.STEADY_TIME)
     node.create_timer(_STATUS_PERIOD_S, publish_status, clock=wall)
     return node.create_timer(_START_POLL_S, try_start, clock=wall), wall
+
+
+def declare_sim_settings(node: Node, scenario: Any) -> tuple[str, float, float, float, float]:
+    """Declare pm_sim's own parameters (descriptors), and return their values.
+
+    ``clock_mode``, ``lockstep.stall_warning``, ``realtime.spin_window``,
+    ``safe_pressure``, ``realtime.command_timeout``, in that order; the safe
+    pressure is checked against the valve range here, the rest by
+    :func:`.plant_loop.check_sim_settings`.
+    """
+    mode = declare_extra(node, "clock_mode", "lockstep",
+                         "lockstep: step on each command, publish /clock; realtime: 1 kHz "
+                         "wall-clock loop with zero-order hold (one of: "
+                         + ", ".join(CLOCK_MODES) + ")")
+    stall_warning = declare_extra(
+        node, "lockstep.stall_warning", 5.0,
+        "wall seconds without the awaited command before a warning (once per stall) [s]")
+    spin_us = declare_extra(
+        node, "realtime.spin_window", 0.0,
+        "realtime: busy-wait (sleep(0)) this long before each tick instead of sleeping up to "
+        "it; 0 = sleep (default; a spin starves the command callback of the GIL) [us]")
+    valve = scenario.valve()
+    safe = float(declare_extra(
+        node, "safe_pressure", float(scenario.nominal_pressure),
+        "absolute pressure the simulated valve holds after a command timeout (realtime) and "
+        "instead of a refused command (a second commander, a non-finite value) [Pa]"))
+    timeout = float(declare_extra(
+        node, "realtime.command_timeout", 0.05,
+        "realtime: no new answer for this long -> the valve goes to safe_pressure, as the rig's "
+        "board does (0 = hold the last answer) [s]"))
+    if not valve.min_pressure <= safe <= valve.max_pressure:
+        raise ScenarioError(f"{node.get_name()}: safe_pressure = {safe!r} Pa must be within the "
+                            f"valve range [{valve.min_pressure:g}, {valve.max_pressure:g}] Pa")
+    return mode, stall_warning, spin_us, safe, timeout
 
 
 def declare_plant_start(node: Node, node_name: str) -> PlantStart:
@@ -127,21 +241,25 @@ def declare_plant_start(node: Node, node_name: str) -> PlantStart:
     return PlantStart.checked(node_name, values)
 
 
-def trial_end_from_message(node: Node, msg: Any, dt_ns: int, iterations: int
-                           ) -> TrialEnd | None:
-    """Return the trial end of a ``reference_trajectory`` message; None (logged) if unusable.
+def take_reference(node: Node, data: bytes, topics: PlantTopics, loop: PlantLoop, dt_ns: int,
+                   iterations: int, limits: tuple[float, float]) -> None:
+    """Give ``loop`` the trial end of raw ``reference_trajectory`` bytes, if they are valid.
 
-    Unusable: undecodable, or another sample period than this plant's.
+    Judged by :func:`.plant_loop.judge_reference` (``limits``: the constraints
+    ``k_s1``, ``k_s2``); a refused one is logged with the reason, counted
+    (``references_refused``) and changes nothing.
     """
     try:
-        _lead, reference, t0_ns, msg_dt_ns = message_to_trajectory(msg)
-        end = trial_end(t0_ns, reference.samples, msg_dt_ns, dt_ns, iterations)
-    except (TrajectoryError, TrialEndError) as exc:
-        node.get_logger().error(f"ignoring {REFERENCE_TRAJECTORY.name}: {exc}")
-        return None
-    if end.t_end_ns is not None:
+        end = judge_reference(decode_reference(data, topics.reference_type), loop, dt_ns,
+                              iterations, limits[0], limits[1],
+                              node.get_clock().now().nanoseconds)
+    except TrialEndError as exc:
+        loop.references_refused += 1
+        node.get_logger().error(f"refused {REFERENCE_TRAJECTORY.name}: {exc}")
+        return
+    if end.t_end_ns is not None and loop.reference is None:
         node.get_logger().info(end.describe(iterations))
-    return end
+    loop.set_trial_end(end)
 
 
 def read_command(data: bytes, command_type: Any) -> tuple[int, float] | None:
