@@ -10,6 +10,7 @@
   <exec_depend>pm_description</exec_depend>
   <exec_depend>pm_ros_common</exec_depend>
   <exec_depend>rclpy</exec_depend>
+  <exec_depend>rcl_interfaces</exec_depend>
   <exec_depend>rosgraph_msgs</exec_depend>
   <exec_depend>python3-yaml</exec_depend>
   <exec_depend>python3-mcap-pip</exec_depend>

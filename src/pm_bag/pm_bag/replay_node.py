@@ -43,13 +43,14 @@ from pathlib import Path
 from typing import Any, Callable
 
 from mcap.exceptions import McapError
+from rcl_interfaces.msg import ParameterDescriptor
 from rclpy.node import Node
 from rclpy.parameter import Parameter
 from rclpy.qos import DurabilityPolicy
 
 from pm_description import interface as api
 from pm_ros_common.node_runner import run_node
-from pm_ros_common.parameters import declare_extra, freeze_parameters
+from pm_ros_common.parameters import READ_ONLY_NOTE, declare_extra, freeze_parameters
 from pm_ros_common.qos import qos_profile
 from pm_ros_common.serialization import message_class
 from pm_description.scenario import ScenarioError
@@ -93,8 +94,12 @@ class ReplayNode(Node):
                                                 "seconds into the bag to start from [s]"))
         self.loop = bool(declare_extra(self, "loop", False, "start again at the end"))
         # Topics to replay (absolute names), unset = all: a string array without default
-        # (declare_extra infers the type from its default, and [] would be a byte array).
-        wanted = list(self.declare_parameter("topics", Parameter.Type.STRING_ARRAY).value or [])
+        # (declare_extra infers the type from its default, and [] would be a byte array),
+        # read-only from the start (freeze_parameters cannot redescribe an unset one).
+        topics = ParameterDescriptor(description="topics to replay (absolute names; unset: "
+                                     "all)" + READ_ONLY_NOTE, read_only=True)
+        wanted = list(self.declare_parameter("topics", Parameter.Type.STRING_ARRAY,
+                                             topics).value or [])
         publish_clock = bool(declare_extra(self, "publish_clock", False,
                                            "publish /clock from the log times"))
         self.min_subscribers = int(declare_extra(

@@ -62,7 +62,9 @@ def freeze_parameters(node: Node, keep: tuple[str, ...] = ("use_sim_time",)) -> 
     param set`` answers "successful" and nothing changes.  A read-only parameter is
     refused by rclpy itself ("Trying to set a read-only parameter") and ``ros2 param
     describe`` shows it; ``--ros-args -p`` and ``--params-file`` still set it at start.
-    Call it at the end of the node's ``__init__``, after every declaration.
+    Call it at the end of the node's ``__init__``, after every declaration.  rclpy
+    cannot redescribe a parameter declared without a value and not given one: declare
+    such a parameter read-only itself (it is then left as it is here).
     """
     for name in list(node.get_parameters_by_prefix("")):
         if name in keep:
