@@ -42,7 +42,10 @@ class Log:
 class ClosedLoop:
     """The supervisor answering the plant model, sample by sample, on a fake clock."""
 
-    def __init__(self, scenario: Any = SCENARIO, **safety: Any) -> None:
+    def __init__(self, scenario: Any = SCENARIO, velocity_measured: bool = True,
+                 **safety: Any) -> None:
+        """``velocity_measured = False``: a length-only rig, whose velocity field is 0."""
+        self.velocity_measured = velocity_measured
         values = {name: default for name, default, _ in safety_parameters(scenario)}
         values.update({name.replace("__", "."): v for name, v in safety.items()})
         self.log = Log()
@@ -65,13 +68,13 @@ class ClosedLoop:
         fault has latched (the 500 kPa one is beyond what any valve command can counter).
         """
         for _ in range(samples):
-            x1, x2 = self.sim.x1, self.sim.x2
+            x1, x2 = self.sim.x1, self.sim.x2 if self.velocity_measured else 0.0
             self.now += DT_NS
             pressure = self.sup.on_state(self.n * DT_NS, x1, x2, self.now)
             assert pressure is not None
             if self.sup.iteration_complete:
                 self.sup.close_iteration()
-            self.trace.append((self.n, self.sup.mode, x1, x2, pressure,
+            self.trace.append((self.n, self.sup.mode, self.sim.x1, self.sim.x2, pressure,
                                self.sup.law_values[0] if self.sup.law_sample_ready else -1.0))
             push = disturbance_kpa if self.sup.mode != "fault" else 0.0   # ends at the fault
             self.sim.step(self.valve.applied_command(pressure) + push)

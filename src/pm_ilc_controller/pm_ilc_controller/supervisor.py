@@ -356,13 +356,13 @@ class ControllerSupervisor:
             self._latch("barrier", f"sample at {t_ns} ns at or beyond a barrier: e1 = "
                         f"{out.e1!r} m (kb1 {self.limits.kb1:g}), gamma2 = {out.gamma2!r} m/s "
                         f"(kb2 {self.limits.kb2:g})")
-            pressure = self._held(x1, x2)
+            pressure = self._held(x1, x2, stepped=True)
         else:
             low, high = self._valve_range
             if not (low <= pressure <= high) and self._fault_on["valve_range"]:
                 self._latch("valve_range", f"command {pressure!r} Pa at {t_ns} ns outside the "
                             f"valve range [{low:g}, {high:g}] Pa")
-                pressure = self._held(x1, x2)
+                pressure = self._held(x1, x2, stepped=True)
         values[2] = out.u
         values[3] = out.u_ilc
         values[4] = out.u_r
@@ -573,16 +573,27 @@ class ControllerSupervisor:
         self._set_mode("fault", f"{kind}: {reason}")
         return True
 
-    def _held(self, x1: float, x2: float) -> float:
+    def _held(self, x1: float, x2: float, stepped: bool = False) -> float:
         """Return the answer to a sample in a fault: the hold's command, or the safe pressure.
 
         While the plant reports a fault it applies no command of ours (a board in fault
         holds its own safe pressure): the safe pressure then, the hold once it clears.
+        With a state estimator, the hold regulates on its estimate (a length-only rig
+        measures no velocity), and the estimator follows the muscle under the held
+        input, so the lead-in after a reset starts from a current estimate.
+        ``stepped``: the law already took this sample (a barrier or valve-range latch);
+        the estimate is then its prediction for the next one.
         """
+        law = self.law
+        estimator = law.estimator if law is not None else None
+        if estimator is not None:
+            x1, x2 = estimator.estimate if stepped else estimator.update(x1, x2, 0.0)
         hold = self._hold
-        if hold is None or self._plant_fault:
-            return self._safe_pressure
-        return hold.command(x1, x2)
+        pressure = (self._safe_pressure if hold is None or self._plant_fault
+                    else hold.command(x1, x2))
+        if estimator is not None and not stepped:
+            estimator.predict(pressure / api.PA_PER_KPA - self.p0_kpa)
+        return pressure
 
     def _abandon_iteration(self) -> None:
         """Drop the iteration in progress: learning goes on from the last finished buffers."""
@@ -590,6 +601,8 @@ class ControllerSupervisor:
         if law is not None and law.in_iteration:
             self.law = make_law(self.settings, self.samples, initial_buffers=law.finished,
                                 sample_period=law.sample_period)
+            if law.estimator is not None and self.law.estimator is not None:
+                self.law.estimator.carry_on(law.estimator)   # the same muscle, watched on
             self._iteration_index = None
             self.iteration_complete = False
 
