@@ -359,6 +359,13 @@ def test_make_law_picks_by_controller_law_and_refuses_an_unknown_one():
     assert describe_law(PD).startswith("PD feedback law (baseline, no learning)")
     assert "L=14 kPa s/m" in describe_law(PILC)
     assert describe_law(ControllerSettings()).startswith("BLF-ILC law: p=100")
+    # what runs in front of the law and after it is said when it is on, nothing when off
+    assert ";" not in describe_law(ControllerSettings())
+    filtered = ControllerSettings(estimator="kalman", estimator_sensing="length",
+                                  q_filter_cutoff_hz=20.0, forgetting=0.01)
+    assert describe_law(filtered).endswith(
+        "; state from a steady-state Kalman filter (length only); Q-filter 20 Hz, order 2; "
+        "forgetting 0.01")
 
 
 def test_scenario_refuses_an_unknown_law_naming_the_choices():

@@ -367,7 +367,25 @@ def make_law(settings: ControllerSettings, samples: int, batch_shape: tuple[int,
 
 
 def describe_law(settings: ControllerSettings) -> str:
-    """One line naming the law and its gains (the controller node logs it at start)."""
+    """One line naming the law and its gains (the controller node logs it at start).
+
+    It also says what is in front of the law and after it when they are on: the state
+    estimator (``estimator.kind``) and the Q-filter or forgetting (``learning.*``).
+    """
+    extras = []
+    if settings.estimator == "kalman":
+        sensing = ("length only" if settings.estimator_sensing == "length"
+                   else "length and velocity")
+        extras.append(f"state from a steady-state Kalman filter ({sensing})")
+    if float(settings.q_filter_cutoff_hz) > 0.0:
+        extras.append(f"Q-filter {float(settings.q_filter_cutoff_hz):g} Hz, order "
+                      f"{settings.q_filter_order}")
+    if float(settings.forgetting) > 0.0:
+        extras.append(f"forgetting {float(settings.forgetting):g}")
+    return _describe_law(settings) + "".join(f"; {extra}" for extra in extras)
+
+
+def _describe_law(settings: ControllerSettings) -> str:
     s = settings
     report = f"sigma/gamma2 reported with k1={s.k1:g} kb1={s.kb1:g} m kb2={s.kb2:g} m/s"
     if s.law == BlfIlcLaw.name:
