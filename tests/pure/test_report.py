@@ -210,3 +210,23 @@ def test_several_bags_give_one_page_with_a_section_each(bag, tmp_path, capsys):
 def test_no_report_without_a_trial():
     with pytest.raises(ValueError, match="at least one trial"):
         render_report([], None)
+
+
+def test_a_bring_up_bag_in_its_trial_s_namespace_gives_the_same_page(tmp_path):
+    """pm_bringup records /<trial>/joint_states, ...: the page finds every topic there."""
+    from pm_ilc_tools.analyze_cli import main
+
+    scenario = load_scenario(paper_scenario_path("paper_case1"))
+    bag = write_offline_bag(tmp_path / "bags" / "spaced", scenario, ITERATIONS,
+                            trial="spaced", statuses=STATUSES, namespace="/spaced")
+    assert main([str(bag), "--out", str(tmp_path / "out"), "--no-figures"]) == 0
+    page = parse((tmp_path / "out" / "report.html").read_text())
+    topics = page.tables[section_id("spaced", "topics")]
+    assert {row[0] for row in topics[1:]} == {"/spaced/joint_states", "/spaced/reference",
+                                              "/spaced/controller_state",
+                                              "/spaced/controller_status",
+                                              "/spaced/sim_status"}
+    assert ["non_finite", "3"] in page.tables[section_id("spaced", "rejected")]
+    assert ["faults_latched", "1"] in page.tables[section_id("spaced", "counts")]
+    rows = page.tables[section_id("spaced", "iterations")]
+    assert len(rows) == 1 + ITERATIONS

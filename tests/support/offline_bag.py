@@ -64,10 +64,12 @@ def diagnostic_array(stamp_ns: int, level: int, name: str, message: str,
 
 
 def write_offline_bag(folder: Path, scenario: Scenario, iterations: int, trial: str = "offline",
-                      statuses: Sequence[tuple[str, int, bytes]] = ()) -> Path:
+                      statuses: Sequence[tuple[str, int, bytes]] = (),
+                      namespace: str = "") -> Path:
     """Simulate ``scenario`` and write it as ``pm_recorder`` would; return the bag folder.
 
-    ``statuses``: (topic, sample index, CDR bytes) of extra status messages.
+    ``statuses``: (topic, sample index, CDR bytes) of extra status messages;
+    ``namespace``: the trial's (``/<trial>``, as pm_bringup runs one), '' for none.
     """
     record = simulate(scenario, iterations)
     dt_ns = int(round(1e9 / scenario.sample_rate))
@@ -79,7 +81,7 @@ def write_offline_bag(folder: Path, scenario: Scenario, iterations: int, trial: 
         writer.add_metadata(SCENARIO_METADATA, {"path": "", "yaml": scenario.to_yaml()})
         writer.add_metadata(TRIAL_METADATA, {"trial": trial, "started_unix_ns": str(T0_NS),
                                              "use_sim_time": "false"})
-        channel = {spec.name: writer.add_topic("/" + spec.name, spec.type_name,
+        channel = {spec.name: writer.add_topic(f"{namespace}/{spec.name}", spec.type_name,
                                                QosProfile(depth=spec.qos.depth))
                    for spec in (api.STATE, api.REFERENCE, api.CONTROLLER_STATE,
                                 api.CONTROLLER_STATUS, api.SIM_STATUS)}
