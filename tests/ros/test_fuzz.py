@@ -16,11 +16,16 @@ attacked from this test process, as another participant on the DDS domain would:
    with a pressure of its own and with NaN);
 3. the hostile publishers leave; ``reset_fault`` and the loop learns on.
 
+It runs twice: on paper case 1 as measured, and on the shipped length-sensor
+scenario, where every sample goes through the state estimator (issue 12) and the
+fault hold regulates on its estimate: no hostile byte may reach the filter.
+
 Asserted: every process stays alive; the pressure the plant applies (``pressure``)
 stays finite and inside the valve range and is never the hostile commander's;
 every command not sent by this test is finite and inside the valve range;
 ``sim_status`` is ERROR naming the second commander while it is there; the
-trial recovers (running again, two more iterations closed).
+trial recovers (the hold keeps the muscle at rest through the faults, so after
+the reset it runs again and closes two more iterations with no new fault).
 """
 
 from __future__ import annotations
@@ -42,7 +47,7 @@ from rclpy.serialization import serialize_message  # noqa: E402
 from std_srvs.srv import Trigger  # noqa: E402
 
 from pm_description import interface as api  # noqa: E402
-from pm_description.scenario import SIM_NODE, load_scenario  # noqa: E402
+from pm_description.scenario import SIM_NODE, load_scenario, paper_scenario_path  # noqa: E402
 from pm_ros_common.qos import msg_type, qos_profile, with_liveliness  # noqa: E402
 from pm_ros_common.reference_codec import trajectory_to_message  # noqa: E402
 from pm_ros_common.serialization import (decode_reference, deserialize_or_none,  # noqa: E402
@@ -55,7 +60,11 @@ from support.node_processes import DT_NS, PARAMS, Process  # noqa: E402
 pytestmark = pytest.mark.ros
 
 SCENARIO = load_scenario(PARAMS)
+#: the same loop with the length-only estimator (issue 12): every sample through the filter
+LENGTH_SENSOR = paper_scenario_path("paper_case1_length_sensor")
 LOW, HIGH = SCENARIO.valve().min_pressure, SCENARIO.valve().max_pressure
+assert (LOW, HIGH) == (load_scenario(LENGTH_SENSOR).valve().min_pressure,
+                       load_scenario(LENGTH_SENSOR).valve().max_pressure)
 HOSTILE_PA = HIGH - 1234.5          # inside the valve range: only its origin is wrong
 SEED = 13
 RANDOM_PER_TOPIC = 500              # random and mutated messages per topic (plus the crafted)
@@ -282,14 +291,15 @@ def hostile_status(level: int, text: str) -> DiagnosticArray:
     return msg
 
 
-@pytest.fixture
-def loop(context, tmp_path):
-    """start(module, *-p overrides) -> Process; the attacker; all torn down (by PID) after."""
+@pytest.fixture(params=[PARAMS, LENGTH_SENSOR], ids=["as_measured", "length_estimator"])
+def loop(request, context, tmp_path):
+    """start(module, *-p overrides) -> Process; the attacker; the scenario; torn down by PID."""
     attacker = Attacker(context)
     procs: list[Process] = []
+    params = request.param
 
     def start(module: str, *overrides: str) -> Process:
-        args = ["--ros-args", "--params-file", str(PARAMS)]
+        args = ["--ros-args", "--params-file", str(params)]
         for o in overrides:
             args += ["-p", o]
         folder = tmp_path / f"logs{len(procs)}"
@@ -298,7 +308,7 @@ def loop(context, tmp_path):
         procs.append(proc)
         return proc
 
-    yield start, attacker
+    yield start, attacker, load_scenario(params)
     for p in procs:
         p.stop()
     attacker.close()
@@ -306,7 +316,7 @@ def loop(context, tmp_path):
 
 def test_hostile_input_on_every_topic_crashes_nothing_moves_nothing_and_the_trial_recovers(
         loop, tmp_path):
-    start, attacker = loop
+    start, attacker, scenario = loop
     rng = random.Random(SEED)
     began = time.monotonic()
 
@@ -337,7 +347,7 @@ def test_hostile_input_on_every_topic_crashes_nothing_moves_nothing_and_the_tria
     # (rclpy's serialize_message can leave stale bytes after the message, so a prefix may
     # still decode: the real reference, which must not come from here; only bytes that do
     # not decode are sent before the real one)
-    real = serialize_message(trajectory_to_message(None, SCENARIO.reference(), 0))
+    real = serialize_message(trajectory_to_message(None, scenario.reference(), 0))
     reference_type = msg_type(api.REFERENCE_TRAJECTORY)
     undecodable = [p for p in raw_payloads(real, rng, 100, mutate=False)
                    if isinstance(decode_reference(p, reference_type), str)]
@@ -419,15 +429,20 @@ def test_hostile_input_on_every_topic_crashes_nothing_moves_nothing_and_the_tria
             assert time.monotonic() < deadline, attacker.controller
             attacker.spin(0.5, procs)
     # resuming, then at the next iteration boundary a lead-in from the measured state and
-    # the law again; the loop goes on.  (How far the plant drifted under the safe pressure
-    # meanwhile is the safe hold's business, issue 12: a constraint fault may follow, and is
-    # the right answer then.)
+    # the law again.  The hold (issue 12) kept the muscle at rest through the faults, so
+    # the lead-in starts from rest and the loop learns on: two more iterations, no new fault.
     modes_before = len(attacker.modes)
+    summaries_before = len(attacker.summaries)
     attacker.spin_until(lambda: "running" in attacker.modes[modes_before:], 20.0,
                         "running again", procs)
     applied = len(attacker.applied)
     attacker.spin_until(lambda: len(attacker.applied) >= applied + 1000, 30.0,
                         "1000 more samples", procs)
+    attacker.spin_until(lambda: len(attacker.summaries) >= summaries_before + 2, 30.0,
+                        "two more iterations closed", procs)
+    assert "fault" not in attacker.modes[modes_before:], attacker.modes
+    if scenario.controller().estimator == "kalman":
+        assert "state from a steady-state Kalman filter (length only)" in ctl.output()
 
     phase("recovered")
     assert attacker.applied and all(math.isfinite(p) and LOW <= p <= HIGH
