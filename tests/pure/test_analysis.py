@@ -84,12 +84,15 @@ def test_docs_analysis_table_is_the_offline_table_of_its_scenario():
                                scenario.velocity_limit))
     header = {name: f"{name}_{unit.replace('/', 'p')}" if unit else name
               for name, _, unit, _ in COLUMNS}
-    # The file was made before rms_e1_true existed; a bag holds no true state, so the
-    # analysis would write NaN there.  Every column the file has is compared.
-    made_with = [name for name, *_ in COLUMNS if header[name] in rows[0]]
-    assert set(header) - set(made_with) <= {"rms_e1_true"}
-    stored = [{name: float(row[header[name]]) for name in made_with} for row in rows]
+    # A bag holds no true state: the analysis writes rms_e1_true as NaN (the offline run's
+    # own is the plant's true error).  Every other column is the offline run's.
+    assert set(header.values()) <= set(rows[0])
+    assert all(row[header["rms_e1_true"]] == "nan" for row in rows)
+    compared = [name for name, *_ in COLUMNS if name != "rms_e1_true"]
+    stored = [{name: float(row[header[name]]) for name in compared} for row in rows]
     for row in stored:
         row["iteration"] = int(row["iteration"])
     assert len(rows) == 20
-    assert_rows_close(stored, fresh, columns=made_with[1:])
+    assert_rows_close(stored, fresh, columns=compared[1:])
+    # and the count column: no sample reached a barrier, as offline
+    assert [int(row["barrier_samples"]) for row in rows] == [r["barrier_samples"] for r in fresh]
