@@ -299,3 +299,43 @@ def test_the_recorder_drains_what_dds_holds_for_it_when_it_closes(tmp_path: Path
         publisher_node.destroy_node()
         rclpy.try_shutdown(context=context)
     assert bag_info(bag)["topics"]["/joint_states"]["message_count"] == 300
+
+
+def test_a_learning_buffer_save_on_a_full_disk_is_a_fault_and_bring_up_exits_1_naming_it(
+        tmp_path: Path):
+    """The loop's buffer_save fault (issue 13) meets bring-up's exit code and the hold.
+
+    The controller's buffers.directory is a tmpfs too small for one save: the save fails,
+    the controller latches ``buffer_save`` (in lockstep nothing is commanded from the wall
+    clock; the hold answers the next samples), bring-up prints the fault with its reason,
+    finishes the trial and exits 1 naming the loss.
+    """
+    disk = tmp_path / "disk"
+    disk.mkdir()
+    mounted = subprocess.run(["mount", "-t", "tmpfs", "-o", "size=8k", "pm_buffers", str(disk)],
+                             capture_output=True, text=True)
+    if mounted.returncode != 0:
+        pytest.skip(f"cannot mount a small tmpfs here: {mounted.stderr.strip()}")
+    try:
+        proc = subprocess.Popen(
+            [sys.executable, "-m", "pm_bringup.bringup", "--case", "paper_case1", "--bags",
+             str(tmp_path), "--trial", "nosave", "--iterations", "3",
+             "--param", f"pm_ilc_controller:buffers.directory={disk}"],
+            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, env=child_env())
+        ((code, out, err),) = _finish([proc], 240.0)
+    finally:
+        subprocess.run(["umount", str(disk)], capture_output=True)
+    assert code == 1, out[-2000:] + err[-3000:]
+    text = out + err
+    assert "controller: fault (buffer_save)" in text, text[-3000:]
+    assert "No space left on device" in text, text[-3000:]
+    assert "pm_bringup: lost: the controller could not save its learning buffers" in err, err
+    assert "Traceback" not in text, text[-3000:]
+    log = (tmp_path / "nosave" / "logs" / "pm_ilc_controller.log").read_text()
+    assert "FAULT (buffer_save)" in log and "holding the muscle" in log, log[-3000:]
+    # the trial ran to its end under the hold: every state inside the constraints
+    scenario = load_scenario(paper_scenario_path("paper_case1"))
+    states = decode(tmp_path / "nosave")["/" + api.STATE.name]
+    assert len(states) >= 3 * 1000
+    assert all(abs(s.position[0]) < scenario.position_limit
+               and abs(s.velocity[0]) < scenario.velocity_limit for s in states)
