@@ -290,3 +290,26 @@ def test_the_docs_results_table_is_what_the_bench_computes_at_iteration_20():
                                                      else "length_velocity")
         _, table = _table(sc, 20, check=False)
         assert f"{table[19]['rms_e1_true']:.3e}" == at20, (case, kind, noise)
+
+
+def test_the_law_and_its_estimator_step_one_sample_period():
+    """The Q-filter's dt and the estimator's model step are one sample period.
+
+    They come from two places: ``sample_period`` given to the law (issue 12's learning
+    branch) and ``settings.sample_period``, filled from ``sample_rate`` (the estimation
+    branch).
+    """
+    sc = load_scenario(paper_scenario_path("paper_case1_length_sensor"))
+    s = replace(sc.controller(), q_filter_cutoff_hz=20.0)
+    BlfIlcLaw(s, 1000, sample_period=sc.dt)
+    BlfIlcLaw(s, 1000, sample_period=1_000_000 * 1e-9)     # the supervisor's dt_ns * 1e-9
+    with pytest.raises(ScenarioError, match=r"the law runs at sample_period = 0.002 s but the "
+                                            r"estimator's model steps settings.sample_period "
+                                            r"= 0.001 s"):
+        BlfIlcLaw(s, 1000, sample_period=0.002)
+    law = BlfIlcLaw(s, 1000, sample_period=sc.dt)
+    with pytest.raises(ScenarioError, match="sample_period = 0.002 s"):
+        law.update_settings(replace(s, sample_period=0.002))
+    assert law.estimator is not None and law.settings.sample_period == sc.dt
+    # without the estimator settings.sample_period is not used: nothing to agree on
+    BlfIlcLaw(replace(s, estimator="none"), 500, sample_period=0.002)

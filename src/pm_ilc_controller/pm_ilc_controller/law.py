@@ -263,11 +263,12 @@ class IterativeLaw:
         if len(batch_shape) > 1:
             raise ValueError(f"batch_shape = {batch_shape} must be () or (S,)")
         self._check(settings)
+        self.sample_period = sample_period
         self._estimator = self._make_estimator(settings, None)
+        self._check_sample_period(settings)
         self.settings = settings
         self.samples = int(samples_per_iteration)
         self.batch_shape = tuple(batch_shape)
-        self.sample_period = sample_period
         self._ops: Ops = SCALAR if self.batch_shape == () else ARRAY
         self._learning_filter = LearningFilter(settings, self.samples, sample_period,
                                                self.batch_shape)
@@ -326,6 +327,22 @@ class IterativeLaw:
             estimator.carry_on(running)
         return estimator
 
+    def _check_sample_period(self, settings: ControllerSettings) -> None:
+        """Refuse two sample periods: the law's (the Q-filter's) and the estimator's model step.
+
+        ``sample_period`` (given to the law) and ``settings.sample_period`` (filled from
+        the scenario's ``sample_rate``) come from two places; with the estimator on, both
+        are used and must be the same period.
+        """
+        dt = self.sample_period
+        if settings.estimator != "kalman" or dt is None:
+            return
+        if not math.isclose(float(dt), float(settings.sample_period), rel_tol=1e-9):
+            raise ScenarioError(
+                f"the law runs at sample_period = {float(dt)!r} s but the estimator's model "
+                f"steps settings.sample_period = {float(settings.sample_period)!r} s: both must "
+                "be the scenario's 1 / sample_rate")
+
     @property
     def estimator(self) -> SteadyStateKalman | None:
         """The state estimator in front of the law (None: the samples as measured)."""
@@ -363,7 +380,9 @@ class IterativeLaw:
         self._check(settings)
         learning_filter = LearningFilter(settings, self.samples, self.sample_period,
                                          self.batch_shape)
-        self._estimator = self._make_estimator(settings, self._estimator)
+        estimator = self._make_estimator(settings, self._estimator)
+        self._check_sample_period(settings)
+        self._estimator = estimator
         self.settings = settings
         self._learning_filter = learning_filter
         self._load_settings(settings)
