@@ -65,7 +65,7 @@ class ScriptedPlant:
         node.create_subscription(msg_type(api.PRESSURE_COMMAND), api.PRESSURE_COMMAND.name,
                                  self._on_command, qos_profile(api.PRESSURE_COMMAND))
         node.create_subscription(DiagnosticArray, api.CONTROLLER_STATUS.name, self._on_status,
-                                 qos_profile(api.CONTROLLER_STATUS))
+                                 qos_profile(api.CONTROLLER_STATUS), raw=True)
         self.reset_client = node.create_client(Trigger, api.RESET_FAULT.name)
         self.param_client = node.create_client(SetParameters,
                                                f"/{CONTROLLER_NODE}/set_parameters")
@@ -76,7 +76,12 @@ class ScriptedPlant:
         self.commands.setdefault(t, []).append(msg.fluid_pressure)
         self.command_log.append((t, msg.fluid_pressure))
 
-    def _on_status(self, msg: Any) -> None:
+    def _on_status(self, data: bytes) -> None:
+        from pm_ros_common.serialization import deserialize_or_none
+
+        msg = deserialize_or_none(data, DiagnosticArray)   # raw: a test below sends garbage
+        if msg is None or len(msg.status) != 1 or msg.status[0].name == "hostile":
+            return
         (status,) = msg.status
         self.status = {kv.key: kv.value for kv in status.values}
         if not self.modes or self.modes[-1] != self.status["mode"]:
@@ -419,3 +424,40 @@ def test_pm_ilc_ctl_shows_the_status_resets_and_sets_parameters_from_a_terminal(
     assert again.returncode == 1 and "no latched fault" in again.stdout
     bad = ctl("set", "gains.k2")
     assert bad.returncode == 2 and "NAME=VALUE" in bad.stderr
+
+
+def test_pm_ilc_ctl_status_survives_hostile_bytes_on_controller_status(rig):
+    """Bytes that are no DiagnosticArray, and an array of two statuses, are skipped.
+
+    pm_ilc_ctl starts first, while only the hostile messages are on the topic; it must
+    wait for the controller's status instead of dying on them.
+    """
+    import subprocess
+    import sys
+    import threading
+
+    from support.node_processes import child_env
+
+    plant, start = rig
+    hostile = plant.node.create_publisher(DiagnosticArray, api.CONTROLLER_STATUS.name,
+                                          qos_profile(api.CONTROLLER_STATUS))
+    two = DiagnosticArray(status=[DiagnosticStatus(name="hostile"),
+                                  DiagnosticStatus(name="hostile")])
+    payloads = [b"\x00\x01\x00\x00", b"\x00\x01\x00\x00\xff\xff\xff\x7f", two]
+    timer = plant.node.create_timer(0.005, lambda: hostile.publish(payloads[
+        int(time.monotonic() * 1000) % len(payloads)]))
+    box: list[subprocess.CompletedProcess[str]] = []
+    thread = threading.Thread(target=lambda: box.append(subprocess.run(
+        [sys.executable, "-m", "pm_bringup.ctl_cli", "--timeout", "30", "status"],
+        capture_output=True, text=True, env=child_env(), timeout=60)))
+    thread.start()
+    until = time.monotonic() + 1.5                    # only hostile messages so far
+    plant.spin_until(lambda: time.monotonic() > until or not thread.is_alive(), 10.0,
+                     "pm_ilc_ctl reading the hostile messages")
+    assert thread.is_alive(), box[0].stdout + box[0].stderr
+    start("watchdog.timeout:=30.0")
+    plant.spin_until(lambda: not thread.is_alive(), 60.0, "pm_ilc_ctl status")
+    plant.node.destroy_timer(timer)
+    (status,) = box
+    assert status.returncode == 0, status.stdout + status.stderr
+    assert "mode: " in status.stdout and "Traceback" not in status.stderr
