@@ -358,3 +358,45 @@ def test_soak_100_iterations_lose_no_sample_and_no_node_grows(tmp_path):
         assert at100 - at10 <= 4 * 1024, report[-1]
     print("\n".join(report))
     assert "resident memory (MiB)" in err
+
+
+def test_the_recorder_drains_what_dds_holds_for_it_when_it_closes(tmp_path: Path):
+    """In-process and never spun: every sample is still in the subscriptions at close().
+
+    What a stop on a loaded machine meets: the plant's final status delivered to the
+    recorder's reader, and the executor stopped before taking it.
+    """
+    from rclpy.context import Context
+    from rclpy.duration import Duration
+
+    from pm_bag.recorder_node import RecorderNode
+    from pm_ros_common.stamps import set_stamp
+
+    bag = tmp_path / "undrained"
+    context = Context()
+    rclpy.init(context=context, args=["--ros-args", "-p", f"bag.folder:={bag}"])
+    source = Node("pm_state_source", context=context)
+    try:
+        recorder = RecorderNode(context=context)
+        pub = source.create_publisher(msg_type(api.STATE), api.STATE.name,
+                                      qos_profile(api.STATE))
+        deadline = time.monotonic() + 30.0
+        while pub.get_subscription_count() < 1:
+            assert time.monotonic() < deadline, "the recorder's reader never matched"
+            time.sleep(0.02)
+        msg = msg_type(api.STATE)()
+        msg.name = [api.JOINT_NAME]
+        for k in range(300):
+            set_stamp(msg.header.stamp, k * DT_NS)
+            msg.position = [1e-5 * k]
+            msg.velocity = [0.0]
+            pub.publish(msg)
+        assert pub.wait_for_all_acked(Duration(seconds=30))
+        recorder.close()
+        recorder.destroy_node()
+    finally:
+        source.destroy_node()
+        rclpy.try_shutdown(context=context)
+    assert bag_info(bag)["topics"]["/joint_states"]["message_count"] == 300
+    assert [m.log_time_ns for m in read_bag(bag, "/joint_states")] == \
+        [k * DT_NS for k in range(300)]

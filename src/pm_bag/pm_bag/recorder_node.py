@@ -15,7 +15,8 @@ or latched messages (``reference_trajectory``, summaries, status) get the
 newest sample time seen.  ``publish_time`` is the recorder's receive time
 (system clock).
 
-The bag is closed on every stop (SIGINT, SIGTERM, shutdown); a recorder killed
+The bag is closed on every stop (SIGINT, SIGTERM, shutdown), after the recorder
+has taken every message its subscriptions still hold; a recorder killed
 with SIGKILL leaves a file readable up to its last complete chunk, and
 ``python -m pm_bag recover <bag>`` rebuilds it.
 
@@ -30,7 +31,7 @@ from __future__ import annotations
 import sys
 import time
 from pathlib import Path
-from typing import Callable
+from typing import Any, Callable
 
 from rclpy.node import Node
 
@@ -59,8 +60,8 @@ def _absolute(name: str, namespace: str) -> str:
 class RecorderNode(Node):
     """Writes every contract topic to one bag; see the module docstring."""
 
-    def __init__(self) -> None:
-        super().__init__("pm_recorder")
+    def __init__(self, context: Any = None) -> None:
+        super().__init__("pm_recorder", context=context)
         folder = str(declare_extra(self, "bag.folder", "", "bag folder to create (required)"))
         trial = str(declare_extra(self, "bag.trial", "", "trial name stored in the bag"))
         scenario_file = str(declare_extra(self, "scenario_file", "",
@@ -81,14 +82,15 @@ class RecorderNode(Node):
         self.writer.set_custom_data("pm_ilc.scenario_path", scenario_file)
         self._latest_stamp = 0
         namespace = self.get_namespace()
+        self._recorded: list[tuple[Any, Callable[[bytes], None]]] = []
         for spec in api.TOPICS:
             if spec is api.CLOCK and not record_clock:
                 continue
             topic = _absolute(spec.name, namespace)
             channel = self.writer.add_topic(topic, spec.type_name, qos_profile(spec))
-            self.create_subscription(msg_type(spec), spec.name,
-                                     self._writer_for(channel, spec.name in _STAMPED_TOPICS),
-                                     qos_profile(spec), raw=True)
+            record = self._writer_for(channel, spec.name in _STAMPED_TOPICS)
+            self._recorded.append((self.create_subscription(msg_type(spec), spec.name, record,
+                                                            qos_profile(spec), raw=True), record))
         self.get_logger().info(f"recording {len(self.writer.topic_message_counts())} topics to "
                                f"{folder}")
 
@@ -110,11 +112,32 @@ class RecorderNode(Node):
             write(channel, data, self._latest_stamp, now())
         return record_other
 
+    def drain(self) -> int:
+        """Write every message the subscriptions still hold; return how many there were.
+
+        At a stop the executor no longer runs, but DDS may hold messages delivered
+        to this reader and not yet taken (a loaded machine: the plant's final status).
+        """
+        drained = 0
+        for subscription, record in self._recorded:
+            while True:
+                try:
+                    with subscription.handle:
+                        taken = subscription.handle.take_message(subscription.msg_type, True)
+                except Exception:  # noqa: BLE001 -- a destroyed handle: nothing left to take
+                    break
+                if taken is None:
+                    break
+                record(taken[0])
+                drained += 1
+        return drained
+
     def close(self) -> None:
-        """Finish the bag (summary, footer, metadata.yaml)."""
+        """Drain, then finish the bag (summary, footer, metadata.yaml)."""
+        drained = self.drain()
         self.writer.close()
         print(f"[pm_recorder] bag closed: {self.writer.message_count} messages in "
-              f"{self.writer.folder}", file=sys.stderr, flush=True)
+              f"{self.writer.folder} ({drained} taken at the stop)", file=sys.stderr, flush=True)
 
 
 def main(args: list[str] | None = None) -> None:
