@@ -136,3 +136,31 @@ def test_qos_from_rclpy_profile_and_storage_config_lz4(tmp_path):
     with Reader(folder) as reader:
         assert reader.message_count == 200
         assert len(list(reader.messages())) == 200
+
+
+def test_unacknowledged_waits_on_every_publisher_within_one_deadline_and_names_the_laggards(
+        monkeypatch: pytest.MonkeyPatch):
+    """The replay's wait for the tail (pm_ros_common.qos.unacknowledged), with stand-ins.
+
+    Each stand-in takes 1.5 s of a fake clock to answer: with one shared deadline of
+    2 s the second gets what is left (0.5 s) and the third none.
+    """
+    from pm_ros_common import qos
+
+    clock = [100.0]
+    monkeypatch.setattr(qos.time, "monotonic", lambda: clock[0])
+
+    class Writer:
+        def __init__(self, acked: bool) -> None:
+            self.acked, self.timeouts = acked, []
+
+        def wait_for_all_acked(self, timeout) -> bool:
+            self.timeouts.append(timeout.nanoseconds)
+            clock[0] += 1.5
+            return self.acked
+
+    writers = {"/joint_states": Writer(True), "/pressure_command": Writer(False),
+               "/controller_state": Writer(False)}
+    assert qos.unacknowledged(writers, 2.0) == ["/pressure_command", "/controller_state"]
+    assert [w.timeouts for w in writers.values()] == [[2_000_000_000], [500_000_000], [0]]
+    assert qos.unacknowledged({}, 2.0) == []

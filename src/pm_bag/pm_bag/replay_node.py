@@ -2,19 +2,16 @@
 
 What it publishes, and how:
 
-* the recorded CDR bytes as they are (``Publisher.publish`` takes serialized
-  ``bytes``), never decoded and re-encoded;
-* on each topic with the QoS the recorder stored (the channel's
-  ``offered_qos_profiles``), so latched topics (``reference_trajectory``,
-  ``iteration_summary``) are transient_local again and a late subscriber still
-  gets them;
+* the recorded CDR bytes as they are (``Publisher.publish`` takes ``bytes``);
+* on each topic with the QoS the recorder stored (``offered_qos_profiles``), so
+  latched topics (``reference_trajectory``, ``iteration_summary``) are
+  transient_local again and a late subscriber still gets them;
 * at ``start + (log_time - first log_time) / rate`` on the monotonic clock:
   every deadline is absolute, so a late message never delays the ones after it
   (no drift).  ``log_time`` is the header stamp (the sample time) in a pm-ilc
   bag, so a lockstep trial replays at its simulated 1 kHz;
 * optionally ``/clock`` (``publish_clock``) with each message group's log time,
-  for tools on ``use_sim_time``; a ``/clock`` recorded in the bag is then not
-  replayed as well.
+  for tools on ``use_sim_time`` (a recorded ``/clock`` is then not replayed).
 
 Parameters: ``bag`` (folder or .mcap, required), ``rate`` (1.0 = original
 speed), ``start_offset`` (s into the bag; the newest message of each latched
@@ -23,12 +20,12 @@ array, empty = all), ``publish_clock`` (bool), ``start.min_subscribers``
 (wait until every replayed topic has that many matched subscribers before the
 first message, default 0) and ``start.timeout`` (s to wait for them, 0 = for ever).
 
-The whole selected range is read and scheduled at start-up (bytes, publisher
-and deadline per message group), so the replay loop does nothing per message
-but wait and publish; memory is about the size of the replayed part of the
-bag.  The loop runs in its own thread; when it has replayed everything (not
-looping) it logs the count and the time taken and shuts the context down, so
-the node exits by itself with code 0.  SIGINT/SIGTERM stop it at any time.
+The selected range is read and scheduled at start-up (bytes, publisher and deadline
+per message group): the loop, in its own thread, only waits and publishes; memory
+is about the replayed part of the bag.  When everything is replayed (not looping)
+it waits for reliable subscribers to acknowledge the tail, logs the count and the
+time taken, and shuts the context down: the node exits with code 0.
+SIGINT/SIGTERM stop it at any time.
 
 Replay a trial and watch it (with a full ROS 2 install for ``ros2``)::
 
@@ -54,7 +51,7 @@ from rclpy.qos import DurabilityPolicy, QoSProfile
 from pm_description import interface as api
 from pm_ros_common.node_runner import run_node
 from pm_ros_common.parameters import declare_extra
-from pm_ros_common.qos import qos_profile
+from pm_ros_common.qos import qos_profile, unacknowledged
 from pm_ros_common.serialization import message_class
 from pm_description.scenario import ScenarioError
 
@@ -69,6 +66,7 @@ CLOCK_TYPE = "rosgraph_msgs/msg/Clock"
 _CLOCK_CDR = struct.Struct("<4siI")
 _CDR_LITTLE_ENDIAN_HEADER = b"\x00\x01\x00\x00"
 _DEFAULT_DEPTH = 10  # for a recorded keep_last depth of 0 (some rmw report it so)
+ACK_TIMEOUT_S = 10.0  # for slow subscribers to acknowledge the last messages
 
 
 def _clock_cdr(log_time_ns: int) -> bytes:
@@ -264,6 +262,8 @@ class ReplayNode(Node):
                     break
                 base += pass_ns
             elapsed = (now() - started) * 1e-9
+            for name in unacknowledged(self._replay_publishers, ACK_TIMEOUT_S):
+                self.get_logger().warning(f"{name}: not all acknowledged in {ACK_TIMEOUT_S:g} s")
             self.get_logger().info(
                 f"replay done: {self.message_count * passes} messages in {elapsed:.3f} s "
                 f"(expected {self.span_ns * 1e-9 / self.rate:.3f} s; at most "

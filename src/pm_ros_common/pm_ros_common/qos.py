@@ -7,6 +7,7 @@ rosidl type name into its Python class.
 
 from __future__ import annotations
 
+import time
 from typing import Any
 
 from pm_description.interface import QosSpec, ServiceSpec, TopicSpec
@@ -16,7 +17,7 @@ from rclpy.qos import DurabilityPolicy, HistoryPolicy, LivelinessPolicy, QoSProf
 
 from .serialization import message_class
 
-__all__ = ["qos_profile", "with_liveliness", "msg_type", "srv_type"]
+__all__ = ["qos_profile", "with_liveliness", "msg_type", "srv_type", "unacknowledged"]
 
 _RELIABILITY = {"reliable": ReliabilityPolicy.RELIABLE,
                 "best_effort": ReliabilityPolicy.BEST_EFFORT}
@@ -52,3 +53,18 @@ def msg_type(spec: TopicSpec) -> Any:
 def srv_type(spec: ServiceSpec) -> Any:
     """Return the Python service class of a contract service, imported from its rosidl name."""
     return message_class(spec.type_name)
+
+
+def unacknowledged(publishers: dict[str, Any], timeout_s: float) -> list[str]:
+    """Wait until every reliable reader acknowledged what was published; return the laggards.
+
+    A process that ends right after its last publish destroys its writers with
+    samples a slow reader has not acknowledged yet, and those are lost (seen: a
+    replay that lost its last messages on a loaded machine).  Best-effort writers
+    return at once.  The names of the publishers still unacknowledged after
+    ``timeout_s`` (shared by all) are returned.
+    """
+    deadline = time.monotonic() + timeout_s
+    return [name for name, publisher in publishers.items()
+            if not publisher.wait_for_all_acked(
+                Duration(nanoseconds=int(max(0.0, deadline - time.monotonic()) * 1e9)))]
