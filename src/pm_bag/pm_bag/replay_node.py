@@ -24,8 +24,9 @@ subscribers before the first message, default 0), ``start.timeout`` (s, 0 = for 
 The whole selected range is read and scheduled at start-up (bytes, publisher and
 deadline per message group), so the replay loop does nothing per message but wait and
 publish; memory is about the size of the replayed part of the bag.  The loop runs in its
-own thread; when it has replayed everything (not looping) it logs the count and the time
-taken and shuts the context down: the node exits by itself with code 0 (SIGINT/SIGTERM: now).
+own thread; when it has replayed everything (not looping) it waits for reliable
+subscribers to acknowledge the tail, logs the count and the time taken and shuts the
+context down: the node exits by itself with code 0 (SIGINT/SIGTERM: now).
 
 Replay a trial and watch it (with a full ROS 2 install for ``ros2``)::
 
@@ -51,7 +52,7 @@ from rclpy.qos import DurabilityPolicy
 from pm_description import interface as api
 from pm_ros_common.node_runner import run_node
 from pm_ros_common.parameters import READ_ONLY_NOTE, declare_extra, freeze_parameters
-from pm_ros_common.qos import qos_profile
+from pm_ros_common.qos import qos_profile, unacknowledged
 from pm_ros_common.serialization import message_class
 from pm_description.scenario import ScenarioError
 
@@ -66,6 +67,7 @@ CLOCK_TYPE = "rosgraph_msgs/msg/Clock"
 #: CDR of rosgraph_msgs/Clock: little-endian encapsulation header, int32 sec, uint32 nanosec.
 _CLOCK_CDR = struct.Struct("<4siI")
 _CDR_LITTLE_ENDIAN_HEADER = b"\x00\x01\x00\x00"
+ACK_TIMEOUT_S = 10.0  # for slow subscribers to acknowledge the last messages
 
 
 def _clock_cdr(log_time_ns: int) -> bytes:
@@ -251,6 +253,8 @@ class ReplayNode(Node):
                     break
                 base += pass_ns
             elapsed = (now() - started) * 1e-9
+            for name in unacknowledged(self._replay_publishers, ACK_TIMEOUT_S):
+                self.get_logger().warning(f"{name}: not all acknowledged in {ACK_TIMEOUT_S:g} s")
             self.get_logger().info(
                 f"replay done: {self.message_count * passes} messages in {elapsed:.3f} s "
                 f"(expected {self.span_ns * 1e-9 / self.rate:.3f} s; at most "
