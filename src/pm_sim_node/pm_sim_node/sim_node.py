@@ -34,7 +34,6 @@ Start it alone::
 
 from __future__ import annotations
 
-import functools
 import sys
 import threading
 import time
@@ -119,7 +118,7 @@ class PmSimNode(Node):
         self._clock_pub = (None if self._realtime else
                            self.create_publisher(msg_type(CLOCK), CLOCK.name, qos_profile(CLOCK)))
         # bound once: the command callbacks run per sample
-        self._command = functools.partial(topics.command, loop=self._loop)
+        self._command = topics.command
         self._loop_on_command, self._pressure_pub = self._loop.on_command, topics.pressure_pub
         self._publish_state = topics.state_pub.publish
         self._publish_pressure = topics.pressure_pub.publish
@@ -178,7 +177,7 @@ class PmSimNode(Node):
 
     def _on_command_lockstep(self, data: bytes) -> None:
         """Step the plant on the answer to the awaited stamp and publish the next sample."""
-        command = self._command(data)   # None: undecodable, counted
+        command = self._command(data, self._loop)   # None: undecodable, counted
         u = None if command is None else self._loop_on_command(command[0], command[1],
                                                                time.monotonic_ns())
         if u is None:
@@ -211,7 +210,7 @@ class PmSimNode(Node):
 
     def _on_command_realtime(self, data: bytes) -> None:
         """Hold the newest command (the loop thread applies it at the next tick)."""
-        command = self._command(data)   # None: undecodable, counted
+        command = self._command(data, self._loop)   # None: undecodable, counted
         if command is not None:
             self._loop_on_command(command[0], command[1], time.monotonic_ns())
 
