@@ -138,3 +138,24 @@ def test_an_unreadable_bag_gives_no_summaries_and_says_why(
     assert bringup.recorded_summaries(tmp_path / "no_bag_here") == {}
     err = capsys.readouterr().err
     assert "could not read the iteration summaries" in err and "no_bag_here" in err
+
+
+def test_a_hostile_iteration_summary_is_skipped_not_raised():
+    """The listener's parser on what any publisher could send on iteration_summary."""
+    from types import SimpleNamespace as NS
+
+    from pm_ilc_controller.metrics import COLUMNS
+
+    def status(**values: str) -> Any:
+        return NS(values=[NS(key=k, value=v) for k, v in values.items()])
+
+    complete = {name: "0.5" for name, *_ in COLUMNS}
+    statuses = [status(**{**complete, "iteration": "3", "barrier_samples": "2"}),
+                status(**{**complete, "iteration": "nan"}),           # no iteration number
+                status(**{**complete, "iteration": "4", "rms_e1": "x"}),   # not a number
+                status(**{**complete, "iteration": "5", "barrier_samples": "inf"}),
+                status(iteration="6", rms_e1="1e-5"),                 # not every column
+                status(level="ERROR")]                                # no iteration at all
+    rows = list(bringup.summary_rows(NS(status=statuses)))
+    assert [r["iteration"] for r in rows] == [3] and rows[0]["barrier_samples"] == 2
+    assert rows[0]["rms_e1"] == 0.5

@@ -39,7 +39,8 @@ from pm_description.scenario import PAPER_CASES, Scenario, ScenarioError, load_s
 from pm_description.trajectory import TrajectoryError
 
 from pm_ilc_controller.preconditions import check_preconditions
-from pm_ilc_controller.metrics import COLUMNS, Limits, format_table, write_csv
+from pm_ilc_controller.metrics import COLUMNS, Limits, format_table, write_csv, \
+    summary_rows as metric_summary_rows
 from pm_ros_common.realtime import PRIORITY_ENV
 
 __all__ = ["main", "TrialProcesses", "NodeProcess", "node_command", "trial_environment",
@@ -209,16 +210,15 @@ class TrialProcesses:
 
 
 def summary_rows(msg: Any) -> Iterator[dict[str, Any]]:
-    """Yield the per-iteration rows of one ``iteration_summary`` DiagnosticArray."""
-    for status in msg.status:
-        values = {kv.key: kv.value for kv in status.values}
-        if "iteration" not in values:
-            continue
-        row: dict[str, Any] = {"iteration": int(values["iteration"])}
-        for name, *_ in COLUMNS[1:]:
-            row[name] = float(values[name])
-        row["barrier_samples"] = int(values.get("barrier_samples", "0"))
-        yield row
+    """Yield the complete per-iteration rows of one ``iteration_summary`` DiagnosticArray.
+
+    Parsed by :func:`pm_ilc_controller.metrics.summary_rows` (anything unreadable
+    skipped); a row lacking a column of the table is skipped too.
+    """
+    for row in metric_summary_rows(msg.status):
+        if all(name in row for name, *_ in COLUMNS):
+            yield {**row, "iteration": int(row["iteration"]),
+                   "barrier_samples": int(row.get("barrier_samples", 0.0))}
 
 
 def recorded_summaries(folder: Path) -> dict[int, dict[str, Any]]:

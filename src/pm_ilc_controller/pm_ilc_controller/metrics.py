@@ -10,12 +10,12 @@ import csv
 import io
 import math
 from dataclasses import dataclass
-from typing import Any, Iterable, Mapping, Sequence
+from typing import Any, Iterable, Iterator, Mapping, Sequence
 
 import numpy as np
 
 __all__ = ["Limits", "COLUMNS", "iteration_metrics", "trial_table", "format_table",
-           "write_csv"]
+           "write_csv", "summary_rows"]
 
 
 @dataclass(frozen=True)
@@ -134,3 +134,24 @@ def write_csv(rows: Sequence[Mapping[str, Any]], path: Any = None,
         Path(path).parent.mkdir(parents=True, exist_ok=True)
         Path(path).write_text(text)
     return text
+
+
+def summary_rows(statuses: Iterable[Any]) -> Iterator[dict[str, float]]:
+    """Yield the rows of an ``iteration_summary``'s statuses (key/value pairs of COLUMNS).
+
+    Each row holds the columns the status carries, and ``barrier_samples`` if it
+    does.  A status without a finite ``iteration``, or with a value that is no
+    number, is skipped: the topic is open to any publisher, and neither bring-up's
+    listener nor the analysis may fail on what it carries.
+    """
+    for status in statuses:
+        values = {kv.key: kv.value for kv in status.values}
+        try:
+            row = {name: float(values[name]) for name, *_ in COLUMNS if name in values}
+            if "barrier_samples" in values:
+                row["barrier_samples"] = float(values["barrier_samples"])
+        except (TypeError, ValueError):
+            continue
+        if math.isfinite(row.get("iteration", math.nan)) and \
+                math.isfinite(row.get("barrier_samples", 0.0)):
+            yield row

@@ -48,7 +48,7 @@ import math
 import struct
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any, Iterable, Mapping, Sequence
+from typing import Any, Mapping, Sequence
 
 import numpy as np
 from mcap.exceptions import McapError
@@ -59,7 +59,8 @@ from pm_description.trajectory import TrajectoryError
 
 from pm_ilc_controller.baselines import make_law
 from pm_ilc_controller.preconditions import desired_input_profile
-from pm_ilc_controller.metrics import COLUMNS, Limits, iteration_metrics, write_csv
+from pm_ilc_controller.metrics import COLUMNS, Limits, iteration_metrics, summary_rows, \
+    write_csv
 from pm_bag import bag_info, iter_decoded
 
 __all__ = ["BagAnalysisError", "RecordedTrial", "RerunReport", "load_trial", "rerun",
@@ -315,19 +316,6 @@ class _Decoded:
     problems: list[str] = field(default_factory=list)
 
 
-def _summary_rows(message: Any) -> Iterable[dict[str, float]]:
-    """Rows of an ``iteration_summary`` DiagnosticArray (key/value pairs of COLUMNS)."""
-    for status in message.status:
-        values = {kv.key: kv.value for kv in status.values}
-        if ITERATION_LABEL not in values:
-            continue
-        try:
-            row = {name: float(values[name]) for name, *_ in COLUMNS if name in values}
-        except ValueError:
-            continue
-        yield row
-
-
 def _decode(bag: Path, topics: Mapping[str, str]) -> _Decoded:
     decoded = _Decoded()
     wanted = {bag_topic: contract for contract, bag_topic in topics.items()}
@@ -356,7 +344,7 @@ def _decode(bag: Path, topics: Mapping[str, str]) -> _Decoded:
                                                float(point.velocities[0]),
                                                float(point.accelerations[0]))
         elif contract == SUMMARY_TOPIC:
-            for row in _summary_rows(msg):
+            for row in summary_rows(msg.status):
                 decoded.summaries[int(row[ITERATION_LABEL])] = row
     if bad_joint:
         decoded.problems.append(f"{bad_joint} {STATE_TOPIC} messages have no joint "
