@@ -21,12 +21,12 @@ import csv
 import io
 import math
 from dataclasses import dataclass
-from typing import Any, Iterable, Mapping, Sequence
+from typing import Any, Iterable, Iterator, Mapping, Sequence
 
 import numpy as np
 
 __all__ = ["Limits", "COLUMNS", "COUNTS", "iteration_metrics", "trial_table", "format_table",
-           "write_csv", "table_columns"]
+           "write_csv", "table_columns", "summary_rows"]
 
 
 @dataclass(frozen=True)
@@ -168,3 +168,23 @@ def write_csv(rows: Sequence[Mapping[str, Any]], path: Any = None,
         Path(path).parent.mkdir(parents=True, exist_ok=True)
         Path(path).write_text(text)
     return text
+
+
+def summary_rows(statuses: Iterable[Any]) -> Iterator[dict[str, float]]:
+    """Yield the rows of an ``iteration_summary``'s statuses (key/value pairs of COLUMNS).
+
+    Each row holds the :data:`COLUMNS` and :data:`COUNTS` the status carries.  A
+    status without a finite ``iteration``, with a count that is not finite, or with
+    a value that is no number, is skipped: the topic is open to any publisher, and
+    neither bring-up's listener nor the analysis may fail on what it carries.
+    """
+    for status in statuses:
+        values = {kv.key: kv.value for kv in status.values}
+        try:
+            row = {name: float(values[name]) for name, *_ in COLUMNS + COUNTS
+                   if name in values}
+        except (TypeError, ValueError):
+            continue
+        if math.isfinite(row.get("iteration", math.nan)) and \
+                all(math.isfinite(row.get(name, 0.0)) for name, *_ in COUNTS):
+            yield row
