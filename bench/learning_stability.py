@@ -4,9 +4,11 @@
     .venv/bin/python bench/learning_stability.py [--iterations 300] [--cutoff 20.0]
                                                  [--forgetting 0.0] [--quick]
 
-For each paper case, at the shipped gains (p = q = 100) and at high gains
-(p = q = 2000 and 5000, with ``barrier.clamp_ratio = 0.8`` as the clamp
-precondition asks for them), the offline run
+For each paper case, at the shipped gains (p = q = 100), at p = q = 2000 and at
+the best gains ``pm_ilc_sweep`` finds (the smallest RMS e1 after 20 iterations
+with no barrier sample, over the grid :data:`SWEEP_GRID`; both with
+``barrier.clamp_ratio = 0.8`` as the clamp precondition asks for high gains),
+the offline run
 (:func:`pm_ilc_controller.simulation.simulate`) with the learning filters off
 (the paper's law) and with the Q-filter (``learning.q_filter_cutoff_hz``,
 docs/learning.md).  The targets (issue 12): RMS e1 never rises more than 10 %
@@ -25,10 +27,36 @@ from dataclasses import replace
 import common  # noqa: F401 - sets up the import path
 from common import Section, load_average, markdown_table, print_sections
 
-#: (label, overrides of the shipped controller settings)
+#: (label, overrides of the shipped controller settings); the sweep's best is added per case
 GAINS = (("shipped p=q=100", {}),
-         ("p=q=2000", {"p": 2000.0, "q": 2000.0, "barrier_clamp_ratio": 0.8}),
-         ("p=q=5000", {"p": 5000.0, "q": 5000.0, "barrier_clamp_ratio": 0.8}))
+         ("p=q=2000", {"p": 2000.0, "q": 2000.0, "barrier_clamp_ratio": 0.8}))
+
+#: The gain grid the sweep searches (pm_ilc_sweep --grid syntax), at clamp 0.8.
+SWEEP_GRID = ("p=100,300,1000,2000,5000", "q=100,300,1000,2000,5000")
+SWEEP_CLAMP = 0.8
+
+
+def sweep_best(case: str, iterations: int = 20) -> tuple[str, dict]:
+    """Return the label and settings of the grid point pm_ilc_sweep finds best.
+
+    Best: the smallest final RMS e1 among the sets with no barrier sample and a
+    positive barrier margin over every iteration (as ``pm_ilc_sweep`` reports it).
+    """
+    from pm_description.scenario import load_scenario, paper_scenario_path, parse_overrides
+    from pm_ilc_tools.sweep_cli import parse_axis, run_sweep
+
+    scenario = load_scenario(paper_scenario_path(case)).with_values(
+        **parse_overrides([f"barrier.clamp_ratio={SWEEP_CLAMP}"]))
+    axes = [parse_axis(text) for text in SWEEP_GRID]
+    rows, _wall = run_sweep(scenario, axes, iterations, log=None)
+    inside = [r for r in rows if r["barrier_samples"] == 0 and r["min_margin"] > 0.0]
+    if not inside:
+        raise SystemExit(f"{case}: no set of the sweep {' x '.join(SWEEP_GRID)} stays inside "
+                         "the barriers")
+    best = min(inside, key=lambda r: r["final_rms_e1"])
+    label = f"sweep best p={best['p']:g} q={best['q']:g}"
+    return label, {"p": float(best["p"]), "q": float(best["q"]),
+                   "barrier_clamp_ratio": SWEEP_CLAMP}
 
 
 def history(scenario, settings, iterations):
@@ -49,7 +77,7 @@ def history(scenario, settings, iterations):
 
 def run(iterations: int = 300, cutoff: float = 20.0, forgetting: float = 0.0,
         cases: tuple[str, ...] = ("paper_case1", "paper_case2"),
-        gains: tuple = GAINS) -> list[Section]:
+        gains: tuple = GAINS, sweep: bool = True) -> list[Section]:
     import numpy as np
     from pm_description.scenario import load_scenario, paper_scenario_path
     from pm_ilc_controller.buffers import LearningBuffers
@@ -61,7 +89,7 @@ def run(iterations: int = 300, cutoff: float = 20.0, forgetting: float = 0.0,
     for case in cases:
         scenario = load_scenario(paper_scenario_path(case))
         base = scenario.controller()
-        for label, overrides in gains:
+        for label, overrides in gains + ((sweep_best(case),) if sweep else ()):
             for filt_label, learning in (("off (paper)", {}),
                                          (f"Q {cutoff:g} Hz, lambda {forgetting:g}",
                                           {"q_filter_cutoff_hz": cutoff,
@@ -83,8 +111,12 @@ def run(iterations: int = 300, cutoff: float = 20.0, forgetting: float = 0.0,
          "barrier samples", "targets met"], rows)
     first = Section(f"Learning over {iterations} iterations (load {load_average()})", table, [
         "Targets: rise over the running minimum of RMS e1 <= 10 %, max|u| within 10 % of "
-        "iteration 20's. The clamp is 0.8 at p = q >= 2000 (the clamp precondition refuses "
-        "0.97 there)."], {"all_met_with_filter": all(verdicts[1::2])})
+        "iteration 20's. The clamp is 0.8 at p = q >= 2000 and at the sweep's best (the clamp "
+        "precondition refuses 0.97 there). The sweep's best: `pm_ilc_sweep --case CASE "
+        f"--set barrier.clamp_ratio={SWEEP_CLAMP:g} "
+        + " ".join(f"--grid {g}" for g in SWEEP_GRID)
+        + "` (20 iterations), the smallest final RMS e1 with no barrier sample."],
+        {"all_met_with_filter": all(verdicts[1::2])})
 
     # The filter's cost: one rfft/irfft of the N-sample buffer at each iteration boundary.
     samples = 1000
@@ -112,10 +144,10 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--forgetting", type=float, default=0.0,
                         help="learning.forgetting of the filtered runs (0.0)")
     parser.add_argument("--quick", action="store_true",
-                        help="a smoke run: 30 iterations, case 1, shipped and p=q=5000")
+                        help="a smoke run: 30 iterations, case 1, shipped and p=q=2000, no sweep")
     args = parser.parse_args(argv)
     if args.quick:
-        sections = run(30, args.cutoff, args.forgetting, ("paper_case1",), (GAINS[0], GAINS[2]))
+        sections = run(30, args.cutoff, args.forgetting, ("paper_case1",), GAINS, sweep=False)
     else:
         sections = run(args.iterations, args.cutoff, args.forgetting)
     print_sections(sections)
