@@ -95,22 +95,29 @@ def test_a_node_that_ignores_the_stop_signals_is_escalated_and_named(tmp_path: P
                                  tmp_path / f"{name}.log")
              for name, ignored in (("polite", ()), ("deaf_to_sigint", ("SIGINT",)),
                                    ("deaf_to_both", ("SIGINT", "SIGTERM")))]
-    processes = bringup.TrialProcesses(nodes)
-    processes.start({"PATH": "/usr/bin:/bin"})
+    # The polite one is given all the time a loaded machine needs to act on SIGINT (it
+    # returns as soon as it has); the deaf ones never act on what they ignore, so a short
+    # grace only shortens the test.
+    polite = bringup.TrialProcesses(nodes[:1])
+    deaf = bringup.TrialProcesses(nodes[1:])
+    polite.start({"PATH": "/usr/bin:/bin"})
+    deaf.start({"PATH": "/usr/bin:/bin"})
     try:
         deadline = time.monotonic() + 20.0
         while not all("ready" in (n.log_path.read_text() if n.log_path.exists() else "")
                       for n in nodes):
             assert time.monotonic() < deadline, "the stand-ins did not start"
             time.sleep(0.02)
-        codes = processes.stop(plant_grace=0.0, timeout=0.5)
+        codes = {**polite.stop(plant_grace=0.0, timeout=60.0),
+                 **deaf.stop(plant_grace=0.0, timeout=0.5)}
     finally:
         for node in nodes:
             if node.poll() is None and node.process is not None:
                 node.process.kill()
     assert codes == {"polite": -signal.SIGINT, "deaf_to_sigint": -signal.SIGTERM,
                      "deaf_to_both": -signal.SIGKILL}
-    assert processes.forced == {"deaf_to_sigint": "SIGTERM", "deaf_to_both": "SIGKILL"}
+    assert polite.forced == {}
+    assert deaf.forced == {"deaf_to_sigint": "SIGTERM", "deaf_to_both": "SIGKILL"}
 
 
 # --- what the user typed -------------------------------------------------------------

@@ -61,7 +61,7 @@ SUMMARY_GRACE_S = 10.0
 #: how often bring-up looks for a second publisher of the loop's topics in its namespace [s]
 GRAPH_CHECK_PERIOD_S = 0.5
 #: before starting its nodes, how long bring-up listens for nodes already in its namespace [s]
-NAMESPACE_CHECK_S = 1.0
+NAMESPACE_CHECK_S = 1.5
 #: controller modes whose start and end bring-up prints with the reason (controller_status)
 NOTABLE_MODES = ("watchdog", "fault", "resuming")
 #: the controller's fault_kind for a learning-buffer save that failed
@@ -455,11 +455,26 @@ class _SummaryListener:
                 return f"{len(infos)} publishers on {topic}: {names}"
         return ""
 
-    def nodes_in_namespace(self, listen_s: float) -> list[str]:
-        """Return the other nodes of this namespace seen within ``listen_s`` of discovery."""
-        deadline = time.monotonic() + listen_s
-        while time.monotonic() < deadline:
+    def nodes_in_namespace(self, listen_s: float, settle_s: float = 1.0,
+                           longest_s: float = 3.0 * NAMESPACE_CHECK_S) -> list[str]:
+        """Return the other nodes of this namespace seen within ``listen_s`` of discovery.
+
+        While the graph still grows, listening goes on until it has been still for
+        ``settle_s``, at most ``longest_s`` in all: on a loaded machine discovery
+        names a running trial's nodes one by one, over seconds.
+        """
+        started = time.monotonic()
+        deadline = started + listen_s
+        seen = 0
+        while True:
+            now = time.monotonic()
+            if now >= deadline:
+                break
             self._rclpy.spin_once(self.node, timeout_sec=0.05)
+            known = len(self.node.get_node_names_and_namespaces())
+            if known != seen:
+                seen = known
+                deadline = min(max(deadline, time.monotonic() + settle_s), started + longest_s)
         mine = self.node.get_namespace()
         found = sorted(f"{ns.rstrip('/')}/{name}"
                        for name, ns in self.node.get_node_names_and_namespaces() if ns == mine)
