@@ -14,14 +14,18 @@ from typing import Any
 import pytest
 
 from pm_description import interface as api
+from pm_description.scenario import load_scenario, paper_scenario_path
 from pm_description.trajectory import plan_lead_in
 from pm_ilc_controller.baselines import make_law
 from pm_ilc_controller.buffers import LearningBuffers
+from pm_ilc_controller.metrics import Limits, trial_table
 from pm_ilc_controller.safety import SafetyConfig, safety_parameters
+from pm_ilc_controller.simulation import simulate
 from pm_ilc_controller.supervisor import ControllerSupervisor, IterationSummary
 
 from support.fault_script import (HOSTILE_REFERENCES, N, P0_KPA, REFERENCE, SAFE_PA, SCENARIO,
                                   WATCHDOG_S, ExpectedLaw, hostile_references, state_of)
+from support.hold_loop import ClosedLoop
 from support.scenarios import case
 
 DT_NS = api.sample_period_ns(SCENARIO.sample_rate)
@@ -316,6 +320,31 @@ def test_with_faults_barrier_off_a_barrier_crossing_is_answered_by_the_law():
     x1, x2 = float(REFERENCE.x1[10]) + SCENARIO.controller().kb1 * 1.02, float(REFERENCE.x2[10])
     assert rig.step(10, x1, x2) == expected.pressure(10, x1, x2)
     assert rig.sup.mode == "running"
+
+
+@pytest.mark.parametrize("name, clamp_ratio", [("paper_case2", 0.95), ("paper_case1", 0.92)])
+def test_barrier_samples_count_the_clamp_per_iteration_as_the_offline_run_does(name, clamp_ratio):
+    """A clamp below the first iteration's excursion: clamped samples, none past the barrier.
+
+    The node's iteration_summary and the offline table count the same samples (the
+    clamp, metrics' module docstring), and no barrier fault latches.
+    """
+    scenario = load_scenario(paper_scenario_path(name)).with_values(
+        barrier__clamp_ratio=clamp_ratio)
+    iterations = 2
+    offline = simulate(scenario, iterations)
+    s = scenario.controller()
+    limits = Limits(float(s.kb1), float(s.kb2), scenario.position_limit,
+                    scenario.velocity_limit)
+    expected = [row["barrier_samples"] for row in trial_table(offline.signals, limits)]
+    assert expected[0] > 0 and not offline.signals["barrier_reached"].any()
+    loop = ClosedLoop(scenario)
+    loop.run(iterations * scenario.reference().samples)
+    assert loop.sup.mode == "running" and loop.sup.faults_latched == 0
+    counted = [int(dict(summary.values)["barrier_samples"]) for summary in loop.summaries]
+    assert counted == expected
+    assert [summary.level for summary in loop.summaries] == [
+        api.LEVEL_WARN if count else api.LEVEL_OK for count in expected]
 
 
 def test_a_command_outside_the_valve_range_latches_a_fault():

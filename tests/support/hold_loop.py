@@ -15,7 +15,7 @@ from pm_description import interface as api
 from pm_description.plant import PlantSimulator
 from pm_description.scenario import load_scenario, paper_scenario_path
 from pm_ilc_controller.safety import SafetyConfig, safety_parameters
-from pm_ilc_controller.supervisor import ControllerSupervisor
+from pm_ilc_controller.supervisor import ControllerSupervisor, IterationSummary
 
 __all__ = ["SCENARIO", "REFERENCE", "N", "DT", "P0", "LIMIT1", "LIMIT2", "FAULTS",
            "ClosedLoop", "provoke", "reset_and_learn"]
@@ -49,8 +49,9 @@ class ClosedLoop:
         values = {name: default for name, default, _ in safety_parameters(scenario)}
         values.update({name.replace("__", "."): v for name, v in safety.items()})
         self.log = Log()
+        self.summaries: list[IterationSummary] = []
         self.sup = ControllerSupervisor(scenario, SafetyConfig.from_values(scenario, values),
-                                        self.log, lambda: None, lambda summary: None)
+                                        self.log, lambda: None, self.summaries.append)
         reference = scenario.reference()
         self.sup.set_reference(None, reference, 0, DT_NS)
         self.sup.start()

@@ -161,7 +161,8 @@ ITERATION_SUMMARY = TopicSpec(
     "iteration_summary", "diagnostic_msgs/msg/DiagnosticArray",
     QosSpec("reliable", "transient_local", "keep_last", 10), "pm_ilc_controller",
     "per iteration", "SI (see metrics.COLUMNS)",
-    "RMS and max errors, barrier and constraint margins of each finished iteration")
+    "RMS and max errors, barrier and constraint margins of each finished iteration, and "
+    "barrier_samples: its samples at the barrier's clamp (metrics.COUNTS)")
 
 CONTROLLER_STATUS = TopicSpec(
     "controller_status", "diagnostic_msgs/msg/DiagnosticArray",
@@ -218,7 +219,7 @@ CONTROLLER_STATE_FIELDS: tuple[tuple[str, str, str], ...] = (
     ("theta_hat_2_per_s", "1/s", "theta_hat_2, estimate of -B, (6)"),
     ("margin_e1", "", "1 - |e1|/kb1 (> 0 inside the barrier)"),
     ("margin_gamma2", "", "1 - |gamma2|/kb2 (> 0 inside the barrier)"),
-    ("barrier_reached", "", "1 if this sample is at or past a barrier"),
+    ("barrier_reached", "", "1 if this sample is at or past a barrier (the barrier fault)"),
 )
 
 

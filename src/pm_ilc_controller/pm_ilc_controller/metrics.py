@@ -12,7 +12,9 @@ bag).  ``barrier_samples`` counts the samples whose ``|e1|/kb1`` or
 the barrier terms no longer held their own value; a sample past the barrier is
 one of them); where only ``barrier_reached`` is recorded (a bag's
 controller_state) it counts those.  It is not in :data:`COLUMNS`: the
-controller's iteration_summary reports its own count under that name.
+controller's iteration_summary reports its own count under that name, of the
+same samples (the law's ``barrier_clamped``; its barrier fault latches on
+``barrier_reached``).
 """
 
 from __future__ import annotations

@@ -346,7 +346,7 @@ class ControllerSupervisor:
             te2[k] = out.e2
             tg2[k] = out.gamma2
             tu[k] = out.u
-            if out.barrier_reached:
+            if out.barrier_clamped:   # the offline run's count (metrics); the fault: reached
                 self._barrier_samples += 1
             values[0] = float(law.completed_iterations + 1)
             values[1] = float(k)
