@@ -143,3 +143,30 @@ def test_with_a_length_only_sensor_the_hold_regulates_on_the_estimate(kind):
     loop.run(N)
     assert loop.sup.mode == "running" and loop.sup.faults_latched == 1
     assert loop.sup.law.completed_iterations >= learned + 1
+
+
+def test_a_length_only_supervisor_judges_the_velocity_constraint_on_the_estimate():
+    """The velocity field reads 0.0: |x2| < k_s2 is judged on the filter's x2_hat.
+
+    Pushed off its orbit (500 kPa, more than the valve can counter), the muscle moves past
+    k_s2 while still inside k_s1: the constraint latches on the estimate the law uses,
+    before the position reaches its limit, and a reset is refused while the estimated
+    velocity is still past the constraint.  The filter is told what this loop is: a
+    length all but exact (1e-8 m; no noise is drawn here) and a model that may be off
+    by 2 m/s^2, so its estimate follows the push within a few samples.  (The shipped
+    0.015 m/s^2 trusts its model: its estimate lags such a push by far more than the
+    50 ms the muscle takes to reach k_s1, and the measured position latches first.)
+    """
+    scenario = LENGTH_ONLY.with_values(estimator__position_std=1e-8,
+                                       estimator__process_std=2.0)
+    loop = ClosedLoop(scenario, velocity_measured=False, faults__barrier=False,
+                      faults__valve_range=False)
+    loop.run(N + N // 2)
+    assert loop.sup.mode == "running"
+    loop.run_until_fault(N, 500.0)
+    _n, _mode, x1, x2, _pressure, _iteration = loop.trace[-1]   # the sample that latched
+    assert loop.sup.fault_kind == "constraint"
+    assert abs(x2) >= LIMIT2 and abs(x1) < LIMIT1       # the true muscle: past k_s2 only
+    assert "estimated" in loop.sup.reason
+    accepted, message = loop.sup.reset_fault(loop.now)
+    assert not accepted and "estimated" in message, message

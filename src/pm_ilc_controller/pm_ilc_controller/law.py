@@ -265,6 +265,7 @@ class IterativeLaw:
         self._check(settings)
         self.sample_period = sample_period
         self._estimator = self._make_estimator(settings, None)
+        self._given_estimate: tuple[Any, Any] | None = None
         self._check_sample_period(settings)
         self.settings = settings
         self.samples = int(samples_per_iteration)
@@ -348,12 +349,25 @@ class IterativeLaw:
         """The state estimator in front of the law (None: the samples as measured)."""
         return self._estimator
 
+    @property
+    def given_estimate(self) -> tuple[Any, Any] | None:
+        """Return the ``(x1_hat, x2_hat)`` the law was given at its last (alignment) step.
+
+        The filter's corrected estimate of that sample, the state (4)-(6) ran on (the
+        filter's own :attr:`~.estimator.SteadyStateKalman.estimate` is by then its
+        prediction for the next sample).  None without an estimator (the law is given
+        the samples as measured) or before the first step.  The tuple the filter
+        returned, kept as it is: reading it allocates nothing.
+        """
+        return self._given_estimate
+
     def _estimate(self, x1: Any, x2: Any, x1r: Any, x2r: Any, x2r_dot: Any) -> tuple[Any, Any]:
         estimator = self._estimator
         assert estimator is not None
         if not self._ops.all_finite(x1, x2, x1r, x2r, x2r_dot):
             require_finite(self._ops, x1, x2, x1r, x2r, x2r_dot)  # never into the filter
-        return estimator.update(x1, x2, x2r)
+        given = self._given_estimate = estimator.update(x1, x2, x2r)
+        return given
 
     def alignment_step(self, x1: Any, x2: Any, x1r: Any, x2r: Any, x2r_dot: Any) -> LawSample:
         """Run the law's lead-in step (its ``alignment_step``) on the state it is given."""

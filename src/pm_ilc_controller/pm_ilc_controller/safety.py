@@ -12,7 +12,9 @@ The rules (docs/faults.md):
   has no position/velocity, a value is not finite, or a value is outside the
   physical range of the sensor (``input.position_range`` /
   ``input.velocity_range``);
-* a valid sample at or beyond a constraint (``|x1| >= k_s1``, ``|x2| >= k_s2``),
+* a valid sample at or beyond a constraint (``|x1| >= k_s1``, ``|x2| >= k_s2``;
+  length-only sensing: x2 the estimate the law was given, the velocity field is
+  only checked as a reading by :func:`check_values`),
   at or beyond a barrier (``|e1| >= kb1``, ``|gamma2| >= kb2``), or whose
   command ``P0 + u`` is outside the valve's range **latches a fault**.
 """

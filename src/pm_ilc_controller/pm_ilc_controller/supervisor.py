@@ -123,6 +123,9 @@ class ControllerSupervisor:
         self.dt_ns = api.sample_period_ns(scenario.sample_rate)
 
         self.law: IterativeLaw | None = None
+        self._velocity_estimated = False     # bound by _bind_constraints with each law
+        self._measured_velocity_limit = safety.limits.velocity_limit
+        self._judge_estimated_velocity = False
         self.reference: Any = None
         self._hold: SafeHold | None = None   # the fault hold (hold.mode = regulate)
         #: controller_state's values of the newest sample answered by the law
@@ -228,6 +231,7 @@ class ControllerSupervisor:
             initial = LearningBuffers.zeros(reference.samples, scenario_yaml=self._scenario_yaml)
         self.law = make_law(self.settings, reference.samples, initial_buffers=initial,
                             sample_period=self.dt_ns * 1e-9)
+        self._bind_constraints()
         if self.safety.hold.regulates:
             valve = self.scenario.valve()
             self._hold = SafeHold(self.safety.hold, self.scenario.plant(),
@@ -247,6 +251,36 @@ class ControllerSupervisor:
             f"reference: {n} samples per period, lead-in {self._align_samples} samples, "
             f"learning from t0 = {t0_ns * 1e-9:.3f} s"
             + (f", resuming after iteration {initial.iteration}" if initial.iteration else ""))
+
+    def _bind_constraints(self) -> None:
+        """Bind what the per-sample path judges the constraint |x2| < k_s2 on, for this law.
+
+        The constraints protect the true muscle.  A measured value is a direct reading
+        of it: the position always, and the velocity when the rig senses it, are judged
+        as measured, before the law steps.  Length-only (``estimator.sensing =
+        length``) the velocity field carries nothing (docs/estimation.md): |x2| is
+        judged on the filter's estimate the law was given (its ``given_estimate``),
+        after the step, and the field not at all.  The position stays measured there
+        too: 10 um of sensor noise is nothing against k_s1, while the estimate lags a
+        push the filter's model does not know.  Bound here (a new law, new settings),
+        so that without a length-only filter the per-sample path is what it was.
+        """
+        law = self.law
+        estimator = law.estimator if law is not None else None
+        self._velocity_estimated = estimator is not None and estimator.length_only
+        limit = self._input_limits.velocity_limit
+        self._measured_velocity_limit = float("inf") if self._velocity_estimated else limit
+        self._judge_estimated_velocity = self._velocity_estimated and self._fault_on["constraint"]
+
+    def _velocity(self, measured: float) -> tuple[float, str]:
+        """Return the velocity the constraint and a re-entry take now, and how it is known.
+
+        Length-only: the filter's current estimate (off the per-sample path).
+        """
+        law = self.law
+        if self._velocity_estimated and law is not None and law.estimator is not None:
+            return float(law.estimator.estimate[1]), "estimated"
+        return measured, "measured"
 
     def _set_alignment(self, lead: Any, start_n: int) -> None:
         """Run ``lead`` (a lead-in, or None) as the alignment phase from sample ``start_n``."""
@@ -312,9 +346,10 @@ class ControllerSupervisor:
                 return self._safe_pressure
         limits = self._input_limits
         if self._fault_on["constraint"] and (abs(x1) >= limits.position_limit
-                                             or abs(x2) >= limits.velocity_limit):
-            self._latch("constraint", f"state ({x1!r} m, {x2!r} m/s) at {t_ns} ns reaches a "
-                        f"constraint |x1| < {limits.position_limit:g} m, "
+                                             or abs(x2) >= self._measured_velocity_limit):
+            velocity, known = self._velocity(x2)
+            self._latch("constraint", f"state ({x1!r} m, {velocity!r} m/s {known}) at {t_ns} ns "
+                        f"reaches a constraint |x1| < {limits.position_limit:g} m, "
                         f"|x2| < {limits.velocity_limit:g} m/s")
             return self._held(x1, x2)
         law = self.law
@@ -352,7 +387,13 @@ class ControllerSupervisor:
             values[1] = float(k)
             self.iteration_complete = law.visited == self.samples
         pressure = (self.p0_kpa + out.u) * api.PA_PER_KPA
-        if out.barrier_reached and self._fault_on["barrier"]:
+        if self._judge_estimated_velocity and \
+                abs(law.given_estimate[1]) >= limits.velocity_limit:   # type: ignore[index]
+            self._latch("constraint", f"estimated velocity {law.given_estimate[1]!r} m/s "
+                        f"(length-only sensing) at {t_ns} ns reaches the constraint "
+                        f"|x2| < {limits.velocity_limit:g} m/s (x1 = {x1!r} m measured)")
+            pressure = self._held(x1, x2, stepped=True)
+        elif out.barrier_reached and self._fault_on["barrier"]:
             self._latch("barrier", f"sample at {t_ns} ns at or beyond a barrier: e1 = "
                         f"{out.e1!r} m (kb1 {self.limits.kb1:g}), gamma2 = {out.gamma2!r} m/s "
                         f"(kb2 {self.limits.kb2:g})")
@@ -497,6 +538,7 @@ class ControllerSupervisor:
         self._set_scenario(scenario)
         law.update_settings(self.settings)
         law.finished = law.finished.with_scenario(self._scenario_yaml)
+        self._bind_constraints()   # the estimator may have changed with the settings
         self._log.info(f"new settings from iteration {law.completed_iterations + 1}: "
                        f"{describe_law(self.settings)}")
 
@@ -603,6 +645,7 @@ class ControllerSupervisor:
                                 sample_period=law.sample_period)
             if law.estimator is not None and self.law.estimator is not None:
                 self.law.estimator.carry_on(law.estimator)   # the same muscle, watched on
+            self._bind_constraints()
             self._iteration_index = None
             self.iteration_complete = False
 
@@ -630,6 +673,7 @@ class ControllerSupervisor:
         """
         s = self.scenario
         hold = self._hold
+        x2, _known = self._velocity(x2)    # length-only: from the filter's estimate
         try:
             if hold is not None:
                 lead = plan_lead_in(self.reference, x1, x2, hold.settings.reentry_duration,
@@ -674,10 +718,10 @@ class ControllerSupervisor:
         if self._last_valid_ns is None or now_ns - self._last_valid_ns >= self._watchdog_ns:
             return f"no valid state for {self.safety.watchdog_timeout_s:g} s"
         limits = self._input_limits
-        if abs(self._last_x1) >= limits.position_limit or \
-                abs(self._last_x2) >= limits.velocity_limit:
-            return (f"the state ({self._last_x1!r} m, {self._last_x2!r} m/s) is still at or "
-                    f"past a constraint (|x1| < {limits.position_limit:g} m, "
+        x2, known = self._velocity(self._last_x2)
+        if abs(self._last_x1) >= limits.position_limit or abs(x2) >= limits.velocity_limit:
+            return (f"the state ({self._last_x1!r} m measured, {x2!r} m/s {known}) is still at "
+                    f"or past a constraint (|x1| < {limits.position_limit:g} m, "
                     f"|x2| < {limits.velocity_limit:g} m/s)")
         return ""
 
