@@ -10,6 +10,8 @@ Who publishes what (names are relative, so a namespace or remap moves them all):
         pub  pressure             sensor_msgs/FluidPressure 1 kHz  measured P [Pa]
         pub  /clock               rosgraph_msgs/Clock      1 kHz  lockstep only
         pub  sim_status           diagnostic_msgs/DiagnosticArray 1 Hz
+        pub  pm_sim/true_joint_states  sensor_msgs/JointState  1 kHz  pm_sim with
+                                  sensor noise only: the plant's own x1, x2
         sub  pressure_command     sensor_msgs/FluidPressure        commanded P [Pa]
         sub  reference_trajectory (to learn when the trial ends)
     pm_reference
@@ -52,7 +54,8 @@ from .rig import JOINT_NAME
 
 __all__ = [
     "JOINT_NAME", "QosSpec", "TopicSpec", "STATE", "PRESSURE", "PRESSURE_COMMAND", "CLOCK",
-    "SIM_STATUS", "REFERENCE_TRAJECTORY", "REFERENCE", "CONTROLLER_STATE",
+    "SIM_STATUS", "TRUE_STATE", "true_state_spec", "REFERENCE_TRAJECTORY", "REFERENCE",
+    "CONTROLLER_STATE",
     "ITERATION_SUMMARY", "CONTROLLER_STATUS", "ServiceSpec", "RESET_FAULT", "SERVICES",
     "CONTROLLER_MODES", "LEVEL_OK", "LEVEL_WARN", "LEVEL_ERROR", "PLANT_FAULT_LEVEL",
     "REFERENCE_LIVELINESS_LEASE", "TOPICS",
@@ -135,6 +138,18 @@ CLOCK = TopicSpec(
     "pm_sim (lockstep only)", "sample rate", "s",
     "simulated time, for tools that run on sim time; the stack's own nodes run on the "
     "sample stamps and need no use_sim_time")
+#: The simulated plant's true state, where ``joint_states`` is not it: pm_sim publishes it
+#: only while its sensor noise (``plant.noise.*``) is on.  A name under the node's
+#: (``~/true_joint_states`` of ``pm_sim``): no other plant has it, and a recorder or tool in
+#: the trial's namespace finds it without knowing the simulator's node handle.
+TRUE_STATE = TopicSpec(
+    "pm_sim/true_joint_states", "sensor_msgs/msg/JointState", _LOOP_QOS,
+    "pm_sim (sensor noise on only)", "sample rate, while plant.noise is on",
+    "position m, velocity m/s",
+    f"the simulated plant's true x1, x2 at the sample time (joint_states is them plus the "
+    f"sensor noise): one joint '{JOINT_NAME}', as joint_states, with the stamp of the "
+    "joint_states sample it belongs to; not published without noise (joint_states is then the "
+    "true state) nor by a rig driver (no true state is known)")
 SIM_STATUS = TopicSpec(
     "sim_status", "diagnostic_msgs/msg/DiagnosticArray", QosSpec(depth=10),
     "plant (pm_sim or driver)",
@@ -196,7 +211,7 @@ RESET_FAULT = ServiceSpec(
     "persists; then mode resuming")
 
 TOPICS: tuple[TopicSpec, ...] = (STATE, PRESSURE, PRESSURE_COMMAND, CLOCK, SIM_STATUS,
-                                 REFERENCE_TRAJECTORY, REFERENCE, CONTROLLER_STATE,
+                                 TRUE_STATE, REFERENCE_TRAJECTORY, REFERENCE, CONTROLLER_STATE,
                                  ITERATION_SUMMARY, CONTROLLER_STATUS)
 SERVICES: tuple[ServiceSpec, ...] = (RESET_FAULT,)
 #: The per-sample topics of the loop (one message per state sample each).
@@ -220,6 +235,18 @@ CONTROLLER_STATE_FIELDS: tuple[tuple[str, str, str], ...] = (
     ("margin_gamma2", "", "1 - |gamma2|/kb2 (> 0 inside the barrier)"),
     ("barrier_reached", "", "1 if this sample is at or past a barrier"),
 )
+
+
+def true_state_spec(simulated: bool, noise_enabled: bool) -> TopicSpec | None:
+    """Return the topic that carries a trial's true plant state, or None where none is known.
+
+    A simulated plant's (pm_sim): :data:`TRUE_STATE` while its sensor noise is on,
+    else :data:`STATE` (its samples are then the plant's state exactly).  A rig
+    (driver, emulated board or not): None.
+    """
+    if not simulated:
+        return None
+    return TRUE_STATE if noise_enabled else STATE
 
 
 def sample_period_ns(sample_rate: float) -> int:
@@ -271,6 +298,11 @@ def markdown() -> str:
         f"The loop's consumers (the controller on `{STATE.name}`, a realtime plant on "
         f"`{PRESSURE_COMMAND.name}`) subscribe with {_qos_text(LOOP_CONSUMER_QOS)}: only the "
         "newest sample. Recorders and tools subscribe with the publisher's QoS.",
+        "",
+        f"`{TRUE_STATE.name}` is the simulator's alone (a driver has no true state): "
+        "published only while `plant.noise` is on, so that the tables can report the true "
+        "error `rms_e1_true` besides the error of the state the law used; without noise "
+        f"`{STATE.name}` is the true state.",
         "",
         "## What a plant (simulator or driver) must do",
         "",

@@ -21,10 +21,10 @@ from rclpy.node import Node
 
 from diagnostic_msgs.msg import DiagnosticArray
 from pm_description.interface import (JOINT_NAME, PRESSURE, PRESSURE_COMMAND, PRESSURE_FRAME,
-                                      REFERENCE_TRAJECTORY, SIM_STATUS, STATE, QosSpec,
-                                      TopicSpec)
+                                      REFERENCE_TRAJECTORY, SIM_STATUS, STATE, TRUE_STATE,
+                                      QosSpec, TopicSpec)
 from pm_description.scenario import ScenarioError
-from pm_ros_common.cdr import read_fluid_pressure
+from pm_ros_common.cdr import CdrTemplate, read_fluid_pressure
 from pm_ros_common.parameters import declare_extra
 from pm_ros_common.qos import msg_type, qos_profile
 from pm_ros_common.serialization import cdr_template, decode_reference, deserialize_or_none
@@ -32,12 +32,34 @@ from pm_ros_common.stamps import stamp_ns
 
 from .plant_loop import CLOCK_MODES, PlantLoop, PlantStart, TrialEndError, judge_reference
 
-__all__ = ["PlantTopics", "declare_plant_start", "declare_sim_settings", "take_reference",
-           "read_command", "wall_timers"]
+__all__ = ["PlantTopics", "true_state_topic", "declare_plant_start", "declare_sim_settings",
+           "take_reference", "read_command", "wall_timers"]
 
 _MARKER = 1.0e300          # a value no template field holds: finds the offsets to patch
 _START_POLL_S = 0.02       # wall period of the start-gate poll
 _STATUS_PERIOD_S = 1.0     # sim_status period (wall)
+
+
+def _joint_state_template() -> CdrTemplate:
+    """Return a one-joint JointState template of the contract's layout: ``pack(t, (x1, x2))``."""
+    state = msg_type(STATE)(name=[JOINT_NAME], position=array("d", [_MARKER]),
+                            velocity=array("d", [_MARKER * 1.1]))
+    return cdr_template(state, (_MARKER, _MARKER * 1.1))
+
+
+def true_state_topic(node: Node, noise_enabled: bool
+                     ) -> tuple[CdrTemplate | None, Callable[[bytes], None] | None]:
+    """Create the simulator's ``TRUE_STATE`` publisher and its CDR template, when it informs.
+
+    Only while the sensor noise is on (``noise_enabled``): otherwise ``joint_states``
+    is the true state, and a second 1 kHz topic would cost a publish per sample for
+    nothing.  Returns ``(template, publish)``, or ``(None, None)``.
+    """
+    if not noise_enabled:
+        return None, None
+    publisher = node.create_publisher(msg_type(TRUE_STATE), TRUE_STATE.name,
+                                      qos_profile(TRUE_STATE))
+    return _joint_state_template(), publisher.publish
 
 
 class PlantTopics:
@@ -59,9 +81,7 @@ class PlantTopics:
                  on_reference: Callable[[bytes], None],
                  command_qos: QosSpec | TopicSpec) -> None:
         js_type = msg_type(STATE)
-        state = js_type(name=[JOINT_NAME], position=array("d", [_MARKER]),
-                        velocity=array("d", [_MARKER * 1.1]))
-        self.state_cdr = cdr_template(state, (_MARKER, _MARKER * 1.1))
+        self.state_cdr = _joint_state_template()
         pressure = msg_type(PRESSURE)(fluid_pressure=_MARKER, variance=0.0)
         pressure.header.frame_id = PRESSURE_FRAME
         self.pressure_cdr = cdr_template(pressure, (_MARKER,))

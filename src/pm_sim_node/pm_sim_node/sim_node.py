@@ -4,7 +4,8 @@ Topics (:mod:`pm_description.interface`): pub ``joint_states`` (sample k, stamp
 ``epoch + k dt``: measured x1 [m], x2 [m/s], plant state plus the scenario's
 noise), ``pressure`` (the held absolute pressure [Pa] ``P0 + u`` over the
 interval that ended at sample k, P0 before the first command; same stamp),
-``/clock`` (lockstep only: ``t_k``, before the sample's pressure and state) and
+``/clock`` (lockstep only: ``t_k``, before the sample's pressure and state),
+``pm_sim/true_joint_states`` (noise on only: the plant state itself, same stamp) and
 ``sim_status`` (1 Hz, at the trial end and on close); sub ``pressure_command``
 (absolute [Pa], stamped with the state it answers) and ``reference_trajectory``
 (latched: t0 and the period give the trial end).
@@ -31,10 +32,8 @@ from the command callback) and the wall time at start rounded up to the dt grid
 in realtime (a thread ticks on absolute monotonic deadlines and holds the
 newest command).
 
-Start it alone::
-
-    python -m pm_sim_node.sim_node --ros-args \
-        --params-file src/pm_description/config/paper_case1.yaml -p clock_mode:=realtime
+Start it alone: ``python -m pm_sim_node.sim_node --ros-args --params-file
+src/pm_description/config/paper_case1.yaml -p clock_mode:=realtime``.
 """
 
 from __future__ import annotations
@@ -64,7 +63,7 @@ from pm_ros_common.realtime import set_thread_timer_slack
 
 from .plant_loop import CLOCK_MODES, LockstepLoop, RealtimeLoop, check_sim_settings
 from .plant_side import (PlantTopics, declare_plant_start, declare_sim_settings, take_reference,
-                         wall_timers)
+                         true_state_topic, wall_timers)
 
 __all__ = ["PmSimNode", "main", "CLOCK_MODES"]
 
@@ -112,6 +111,7 @@ class PmSimNode(Node):
             # command is in flight, and a deeper queue lets stale ones be counted.
             LOOP_CONSUMER_QOS if self._realtime else PRESSURE_COMMAND)
         self._state_cdr, self._pressure_cdr = topics.state_cdr, topics.pressure_cdr
+        self._true_cdr, self._publish_true = true_state_topic(self, noise.enabled)
         topics.safe_pa, topics.on_alarm = safe_pa, self._publish_status
         self._clock_cdr = cdr_template(msg_type(CLOCK)(), ())
         self._sent = (b"", b"", b"")      # the last sample's (clock, pressure, state) bytes
@@ -165,12 +165,14 @@ class PmSimNode(Node):
             clock = self._clock_cdr.pack(t, ())
             self._publish_clock(clock)
         n1, n2 = self._noise()
-        sim = self._sim
-        state = self._state_cdr.pack(t, (sim.x1 + n1, sim.x2 + n2))
+        x1, x2 = self._sim.x1, self._sim.x2
+        state = self._state_cdr.pack(t, (x1 + n1, x2 + n2))
         pressure = b""
         if self._pressure_pub.get_subscription_count():
             pressure = self._pressure_cdr.pack1(t, self._held_pa)
             self._publish_pressure(pressure)
+        if self._true_cdr is not None:    # noise on: joint_states is not the plant's state
+            self._publish_true(self._true_cdr.pack(t, (x1, x2)))
         self._sent = (clock, pressure, state)
         loop.mark_sent(k, time.monotonic_ns())
         self._publish_state(state)
