@@ -24,6 +24,7 @@ from __future__ import annotations
 
 import argparse
 import ctypes
+import math
 import os
 import signal
 import subprocess
@@ -40,8 +41,8 @@ from pm_description.scenario import PAPER_CASES, Scenario, ScenarioError, load_s
 from pm_description.trajectory import TrajectoryError
 
 from pm_ilc_controller.preconditions import check_preconditions
-from pm_ilc_controller.metrics import COLUMNS, Limits, format_table, write_csv, \
-    summary_rows as metric_summary_rows
+from pm_ilc_controller.metrics import COLUMNS, Limits, format_table, true_error_rms, \
+    write_csv, summary_rows as metric_summary_rows
 from pm_ros_common.realtime import PRIORITY_ENV
 
 from .checks import check_iterations, check_node_params, check_trial_name, trial_namespace, \
@@ -353,6 +354,47 @@ def recorded_summaries(folder: Path, namespace: str = "/") -> dict[int, dict[str
         print(f"[pm_bringup] could not read the iteration summaries from the bag {folder}: "
               f"{type(exc).__name__}: {exc}", file=sys.stderr)
     return rows
+
+
+def recorded_true_errors(folder: Path, scenario: Scenario, simulated: bool,
+                         namespace: str = "/") -> dict[int, float]:
+    """Return ``rms_e1_true`` per iteration from the trial's bag (iteration -> m).
+
+    The true state is the topic :func:`pm_description.interface.true_state_spec`
+    names (``pm_sim/true_joint_states`` with sensor noise, else ``joint_states``;
+    none for a rig: ``{}``), on the grid of the first ``reference_trajectory``'s
+    t0, by :func:`pm_ilc_controller.metrics.true_error_rms` (the analysis' too).
+    A bag that cannot be read gives none (said on stderr).
+    """
+    from pm_bag.decode import iter_decoded
+    from pm_description import interface as api
+
+    spec = api.true_state_spec(simulated, scenario.noise().enabled)
+    if spec is None:
+        return {}
+    prefix = namespace.rstrip("/")
+    true_topic = f"{prefix}/{spec.name}"
+    trajectory_topic = f"{prefix}/{api.REFERENCE_TRAJECTORY.name}"
+    stamps: list[int] = []
+    x1: list[float] = []
+    t0: int | None = None
+    try:
+        for item in iter_decoded(folder, [true_topic, trajectory_topic]):
+            stamp = item.message.header.stamp
+            t = int(stamp.sec) * api.NANOSECONDS_PER_SECOND + int(stamp.nanosec)
+            if item.topic == trajectory_topic:
+                t0 = t if t0 is None else t0
+            elif list(item.message.name) == [api.JOINT_NAME] and len(item.message.position):
+                stamps.append(t)
+                x1.append(float(item.message.position[0]))
+        if t0 is None or not stamps:
+            return {}
+        return true_error_rms(stamps, x1, t0, api.sample_period_ns(scenario.sample_rate),
+                              scenario.reference().x1)
+    except Exception as exc:  # noqa: BLE001 -- any unreadable bag is reported, never raised
+        print(f"[pm_bringup] could not read the true state from the bag {folder}: "
+              f"{type(exc).__name__}: {exc}", file=sys.stderr)
+        return {}
 
 
 class _SummaryListener:
@@ -732,7 +774,12 @@ def run_trial(scenario: Scenario, scenario_path: Path, iterations: int, clock_mo
                      if added else "")
                   + (f"; the trial has {len(live)} of {iterations}" if len(live) < iterations
                      else ""), file=log)
-        rows = [live[i] for i in sorted(live)]
+        rows = [dict(live[i]) for i in sorted(live)]
+        if rows and record and plant == "sim":
+            # The controller cannot know the plant's true state; the simulator's is in the bag.
+            true = recorded_true_errors(folder, scenario, True, namespace)
+            for row in rows:
+                row["rms_e1_true"] = true.get(row["iteration"], math.nan)
         lost = losses if losses is not None else []
         outputs: list[tuple[Path, Callable[[Path], None]]] = []
         if rows:

@@ -6,8 +6,11 @@ same function serves the offline simulation and recorded bags.
 ``e1``, ``e2`` and ``gamma2`` are the law's: the errors of the state it was given
 (the samples as measured, or the estimator's x_hat, :mod:`.estimator`).  Where the
 plant is simulated the offline run also records ``e1_true = x1 - x1r`` of the
-plant's own state: ``rms_e1_true`` (NaN where no true state is known: a node, a
-bag).  ``barrier_samples`` counts the samples whose ``|e1|/kb1`` or
+plant's own state: ``rms_e1_true``.  A node trial's controller does not know it
+(NaN in ``iteration_summary``); bring-up's ``summary.csv`` and the analysis of a
+bag fill it from the simulator's recorded true state (:func:`true_error_rms`,
+:func:`pm_description.interface.true_state_spec`); NaN where none is known (a rig).
+``barrier_samples`` counts the samples whose ``|e1|/kb1`` or
 ``|gamma2|/kb2`` reached ``barrier.clamp_ratio`` (signal ``barrier_clamped``:
 the barrier terms no longer held their own value; a sample past the barrier is
 one of them); where only ``barrier_reached`` is recorded (a bag's
@@ -26,7 +29,7 @@ from typing import Any, Iterable, Iterator, Mapping, Sequence
 import numpy as np
 
 __all__ = ["Limits", "COLUMNS", "COUNTS", "iteration_metrics", "trial_table", "format_table",
-           "write_csv", "table_columns", "summary_rows"]
+           "write_csv", "table_columns", "summary_rows", "true_error_rms"]
 
 
 @dataclass(frozen=True)
@@ -56,7 +59,8 @@ COLUMNS: tuple[tuple[str, str, str, str], ...] = (
     ("margin_ks1", "ks1-|x1|", "m", "smallest constraint margin ks1 - |x1|"),
     ("margin_ks2", "ks2-|x2|", "m/s", "smallest constraint margin ks2 - |x2|"),
     ("rms_e1_true", "rms e1 true", "m",
-     "RMS of the plant's true x1 - x1r (offline; NaN where no true state is known)"),
+     "RMS of the plant's true x1 - x1r (offline; a simulated trial's bag; NaN where no true "
+     "state is known)"),
 )
 
 #: Counts a row may carry besides :data:`COLUMNS` (module docstring), printed and written
@@ -188,3 +192,36 @@ def summary_rows(statuses: Iterable[Any]) -> Iterator[dict[str, float]]:
         if math.isfinite(row.get("iteration", math.nan)) and \
                 all(math.isfinite(row.get(name, 0.0)) for name, *_ in COUNTS):
             yield row
+
+
+def true_error_rms(stamps_ns: Sequence[int], x1_true: Sequence[float], t0_ns: int, dt_ns: int,
+                   x1r_period: Sequence[float]) -> dict[int, float]:
+    """Return ``rms_e1_true`` per learning iteration from true positions at sample stamps.
+
+    ``x1_true[j]`` is the plant's x1 at ``stamps_ns[j]``.  A stamp t is learning
+    sample ``n = (t - t0) / dt``: iteration ``n // N + 1``, phase ``k = n % N``
+    (the controller's grid, :mod:`pm_description.interface`), and its true error is
+    ``x1_true - x1r_period[k]``; ``N = len(x1r_period)``.  The lead-in (n < 0) and
+    stamps off the grid are left out.  An iteration gets its RMS over its N phase
+    samples only when every one is there and finite (a stamp recorded twice counts
+    once, with its first value); otherwise it has none (the caller's NaN).
+    """
+    x1r = np.asarray(x1r_period, dtype=float)
+    samples = int(x1r.size)
+    stamps = np.asarray(stamps_ns, dtype=np.int64)
+    x1 = np.asarray(x1_true, dtype=float)
+    if stamps.shape != x1.shape or stamps.ndim != 1:
+        raise ValueError(f"stamps ({stamps.shape}) and x1_true ({x1.shape}) must be 1-D arrays "
+                         "of one length")
+    if samples == 0 or dt_ns <= 0:
+        raise ValueError(f"true_error_rms needs a period of samples (N = {samples}) and a "
+                         f"positive dt (dt_ns = {dt_ns})")
+    n, off_grid = np.divmod(stamps - int(t0_ns), int(dt_ns))
+    keep = (off_grid == 0) & (n >= 0)
+    n, x1 = n[keep], x1[keep]
+    n, first = np.unique(n, return_index=True)
+    x1 = x1[first]
+    iteration, phase = np.divmod(n, samples)
+    errors = np.full((int(iteration.max()) + 1 if iteration.size else 0, samples), np.nan)
+    errors[iteration, phase] = x1 - x1r[phase]
+    return {i + 1: float(_rms(row)) for i, row in enumerate(errors) if np.isfinite(row).all()}

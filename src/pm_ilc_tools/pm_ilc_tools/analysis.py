@@ -6,6 +6,12 @@ and the trial's name (``pm_ilc.trial``).  :func:`load_trial` turns it back
 into arrays, one row per learning iteration, without simulating anything:
 
 * ``x1, x2`` from ``joint_states``; ``x1r, x2r, x2r_dot`` from ``reference``;
+* ``rms_e1_true`` (the plant's true error) from the true state where the plant was
+  simulated (:func:`pm_description.interface.true_state_spec`: ``pm_sim``'s
+  ``true_joint_states`` while its noise was on, else ``joint_states``; the plant was
+  the simulator when its ``sim_status`` says ``pm_sim``), on the grid of
+  ``reference_trajectory``'s t0 (:func:`pm_ilc_controller.metrics.true_error_rms`,
+  the function bring-up's ``summary.csv`` uses too); NaN for a rig's bag;
 * ``u, u_ilc, u_r, e1, e2, gamma2, sigma, theta_hat_1, theta_hat_2,
   margin_e1, margin_gamma2, barrier_reached`` and the iteration/phase labels
   from ``controller_state``, always by label name
@@ -54,13 +60,13 @@ import numpy as np
 from mcap.exceptions import McapError
 
 from pm_description import interface as api
-from pm_description.scenario import Scenario, ScenarioError, parse_scenario
+from pm_description.scenario import SIM_NODE, Scenario, ScenarioError, parse_scenario
 from pm_description.trajectory import TrajectoryError
 
 from pm_ilc_controller.baselines import make_law
 from pm_ilc_controller.preconditions import desired_input_profile
 from pm_ilc_controller.metrics import COLUMNS, Limits, iteration_metrics, summary_rows, \
-    write_csv
+    true_error_rms, write_csv
 from pm_bag import bag_info, iter_decoded
 
 __all__ = ["BagAnalysisError", "RecordedTrial", "RerunReport", "load_trial", "rerun",
@@ -90,6 +96,11 @@ CONTROLLER_STATE_TOPIC = _topic(api.CONTROLLER_STATE)
 SUMMARY_TOPIC = _topic(api.ITERATION_SUMMARY)
 #: The topics the analysis reads (a pm-ilc trial bag has all of them).
 REQUIRED_TOPICS = (CONTROLLER_STATE_TOPIC, STATE_TOPIC, REFERENCE_TOPIC, SUMMARY_TOPIC)
+TRUE_STATE_TOPIC = _topic(api.TRUE_STATE)
+TRAJECTORY_TOPIC = _topic(api.REFERENCE_TRAJECTORY)
+SIM_STATUS_TOPIC = _topic(api.SIM_STATUS)
+#: What the true error needs besides (rms_e1_true is NaN without them).
+TRUE_ERROR_TOPICS = (TRUE_STATE_TOPIC, TRAJECTORY_TOPIC, SIM_STATUS_TOPIC)
 
 #: ``controller_state`` label -> signal name (the names of :data:`simulation.RECORDED_SIGNALS`).
 SIGNAL_OF_LABEL: dict[str, str] = {
@@ -156,6 +167,8 @@ class RecordedTrial:
     notes: list[str] = field(default_factory=list)
     incomplete_iteration: tuple[int, int] | None = None
     recorded_summary: dict[int, dict[str, float]] = field(default_factory=dict)
+    #: rms_e1_true per iteration (:func:`pm_ilc_controller.metrics.true_error_rms`)
+    true_errors: dict[int, float] = field(default_factory=dict)
 
     @property
     def iteration_count(self) -> int:
@@ -177,9 +190,16 @@ class RecordedTrial:
         return {name: values[index][keep] for name, values in self.signals.items()}
 
     def table(self) -> list[dict[str, Any]]:
-        """Return one :func:`metrics.iteration_metrics` row per complete iteration."""
-        return [iteration_metrics(self.iteration_signals(i), self.limits, int(label))
+        """Return one :func:`metrics.iteration_metrics` row per complete iteration.
+
+        ``rms_e1_true`` is :attr:`true_errors`' (NaN where the plant's true state is
+        unknown).
+        """
+        rows = [iteration_metrics(self.iteration_signals(i), self.limits, int(label))
                 for i, label in enumerate(self.iterations)]
+        for row in rows:
+            row["rms_e1_true"] = self.true_errors.get(row["iteration"], math.nan)
+        return rows
 
     def energy(self) -> Any:
         """E_i(T) of (9) per complete iteration (:func:`pm_ilc_tools.energy.trial_energy`)."""
@@ -196,6 +216,7 @@ class RecordedTrial:
 
         Only iterations without missing samples compare: over a sample it never
         answered, the controller's summary keeps the previous iteration's values.
+        ``rms_e1_true`` does not: the controller never knows the plant's true state.
         """
         rows = self.table() if rows is None else rows
         worst, compared = 0.0, 0
@@ -205,9 +226,11 @@ class RecordedTrial:
                 continue
             compared += 1
             for name, *_ in COLUMNS[1:]:
+                if name == "rms_e1_true":
+                    continue
                 a, b = float(row[name]), recorded.get(name, math.nan)
                 if math.isnan(a) and math.isnan(b):
-                    continue   # neither knows it (rms_e1_true: no true state in a trial)
+                    continue
                 scale = max(abs(a), abs(b), 1e-300)
                 worst = max(worst, abs(a - b) / scale if math.isfinite(a - b) else math.inf)
         return (worst, compared) if compared else None
@@ -256,7 +279,7 @@ def _resolve_topics(info: Mapping[str, Any]) -> dict[str, str]:
     """Contract topic -> the bag's topic: exact name, else one namespaced ``/<ns>/<name>``."""
     found: dict[str, str] = {}
     names = list(info["topics"])
-    for wanted in REQUIRED_TOPICS:
+    for wanted in REQUIRED_TOPICS + TRUE_ERROR_TOPICS:
         if wanted in info["topics"]:
             found[wanted] = wanted
             continue
@@ -321,6 +344,9 @@ class _Decoded:
     # controller_state: stamp -> (label layout, values)
     law: dict[int, tuple[tuple[str, ...], np.ndarray]] = field(default_factory=dict)
     summaries: dict[int, dict[str, float]] = field(default_factory=dict)
+    true_states: dict[int, float] = field(default_factory=dict)   # stamp -> true x1
+    t0_ns: int | None = None          # the first reference_trajectory's stamp
+    simulated: bool = False           # a sim_status of pm_sim was recorded
     problems: list[str] = field(default_factory=list)
     #: topic -> stamps (iterations, for the summaries) that came twice with different
     #: contents: two publishers' worth of samples, a second trial's (a resend is identical)
@@ -391,12 +417,46 @@ def _decode(bag: Path, topics: Mapping[str, str]) -> _Decoded:
         elif contract == SUMMARY_TOPIC:
             for row in summary_rows(msg.status):
                 _put(decoded, decoded.summaries, int(row[ITERATION_LABEL]), row, item.topic)
+        elif contract == TRUE_STATE_TOPIC:
+            if list(msg.name) == [api.JOINT_NAME] and len(msg.position) == 1:
+                _put(decoded, decoded.true_states, _stamp(msg), float(msg.position[0]),
+                     item.topic)
+        elif contract == TRAJECTORY_TOPIC:
+            if decoded.t0_ns is None:
+                decoded.t0_ns = _stamp(msg)
+        elif contract == SIM_STATUS_TOPIC:
+            decoded.simulated |= any(status.name == SIM_NODE for status in msg.status)
     if decoded.repeated_states > REPEATED_STATES_FRACTION * max(1, len(decoded.states)):
         decoded.repeated_topic = topics.get(STATE_TOPIC, STATE_TOPIC)
     if bad_joint:
         decoded.problems.append(f"{bad_joint} {STATE_TOPIC} messages have no joint "
                                 f"{api.JOINT_NAME!r} with position and velocity: ignored")
     return decoded
+
+
+def _true_errors(decoded: _Decoded, scenario: Scenario, samples: int) -> tuple[dict[int, float],
+                                                                               str]:
+    """Return rms_e1_true per iteration from the bag's true state, and a note if it has none.
+
+    The true state is the one :func:`pm_description.interface.true_state_spec` names
+    for the trial's plant (simulated: a ``pm_sim`` ``sim_status`` in the bag) and
+    its stored scenario's noise.
+    """
+    spec = api.true_state_spec(decoded.simulated, scenario.noise().enabled)
+    if spec is None:
+        return {}, ("rms_e1_true is NaN: the plant was no simulator (no pm_sim "
+                    f"{SIM_STATUS_TOPIC}), its true state is unknown")
+    if decoded.t0_ns is None:
+        return {}, f"rms_e1_true is NaN: no {TRAJECTORY_TOPIC} in the bag (t0 unknown)"
+    true = (decoded.true_states if spec is api.TRUE_STATE
+            else {stamp: x[0] for stamp, x in decoded.states.items()})
+    if not true:
+        return {}, f"rms_e1_true is NaN: no {_topic(spec)} in the bag"
+    stamps = np.fromiter(true, dtype=np.int64, count=len(true))
+    x1 = np.fromiter(true.values(), dtype=float, count=len(true))
+    dt_ns = api.sample_period_ns(scenario.sample_rate)
+    x1r = scenario.reference().x1[:samples]
+    return true_error_rms(stamps, x1, decoded.t0_ns, dt_ns, x1r), ""
 
 
 @dataclass
@@ -629,6 +689,8 @@ def load_trial(bag: Path | str) -> RecordedTrial:
     if law.malformed:
         notes.append(f"{law.malformed} {CONTROLLER_STATE_TOPIC} messages with a different "
                      "number of names and values: ignored")
+    true_errors, true_note = _true_errors(decoded, scenario, samples)
+    notes += [true_note] if true_note else []
     data = _per_stamp(decoded, law)
     lead = data.signals["iteration"] == 0
     lead_in = {name: data.signals[name][lead] for name in SIGNALS}
@@ -654,7 +716,8 @@ def load_trial(bag: Path | str) -> RecordedTrial:
         scenario_path=scenario_path,
         topic_counts={name: t["message_count"] for name, t in info["topics"].items()},
         truncated=not info["complete"], notes=notes,
-        incomplete_iteration=iterations.incomplete, recorded_summary=decoded.summaries)
+        incomplete_iteration=iterations.incomplete, recorded_summary=decoded.summaries,
+        true_errors=true_errors)
 
 
 # --------------------------------------------------------------------------------------
