@@ -13,10 +13,15 @@
   paper_case1_length_sensor, from rest), the node's commands and the law's errors
   are the offline run's sample for sample: the simulator draws the same noise and
   the law carries the same estimator through the lead-in and the iterations.
+  Its true state (``pm_sim/true_joint_states``) is the offline x1, and the true
+  error ``rms_e1_true`` of ``summary.csv`` and of the bag's analysis is the
+  offline run's (not the estimate's ``rms_e1``).
 """
 
 from __future__ import annotations
 
+import csv
+import math
 import re
 
 import numpy as np
@@ -28,7 +33,9 @@ from pm_description.scenario import load_scenario, paper_scenario_path
 from support.trials import by_stamp, t0_of
 from pm_bag import bag_info
 from pm_bringup.checks import trial_namespace
+from pm_ilc_controller.metrics import Limits, summary_rows, trial_table
 from pm_ilc_controller.simulation import simulate
+from pm_ilc_tools.analysis import load_trial
 from support.trials import check_against_offline, decode, run_bringup
 
 pytestmark = pytest.mark.ros
@@ -100,6 +107,29 @@ def test_lockstep_trial_with_noise_and_the_length_estimator_is_the_offline_run(t
     assert 5e-6 < np.std(x1 - true_x1) < 2e-5
     assert np.max(np.abs(e1 - (x1 - np.concatenate([offline.lead_in["x1r"],
                                                    s["x1r"].ravel()])))) > 1e-6
+    # The simulator publishes its true state (noise on), stamp for stamp with joint_states:
+    # the offline run's x1 exactly.
+    true_states = by_stamp(topics["/" + api.TRUE_STATE.name.rsplit("/", 1)[-1]])
+    assert sorted(true_states) == sorted(states) == stamps
+    assert [true_states[t].name for t in stamps[:1]] == [[api.JOINT_NAME]]
+    assert np.array_equal([true_states[t].position[0] for t in stamps], true_x1)
+    # ... so summary.csv and the analysis of the bag report the offline run's true error, not
+    # the error of the estimate the law used (the controller's own summary has NaN there).
+    offline_rows = trial_table(s, Limits(scenario.controller().kb1, scenario.controller().kb2,
+                                         scenario.position_limit, scenario.velocity_limit))
+    expected = [row["rms_e1_true"] for row in offline_rows]
+    with (tmp_path / "noisy" / "summary.csv").open() as f:
+        summary = list(csv.DictReader(f))
+    assert [int(r["iteration"]) for r in summary] == list(range(1, iterations + 1))
+    assert [float(r["rms_e1_true_m"]) for r in summary] == pytest.approx(expected, rel=1e-9)
+    for r in summary:
+        assert abs(float(r["rms_e1_true_m"]) - float(r["rms_e1_m"])) > 1e-3 * float(r["rms_e1_m"])
+    assert all(math.isnan(r["rms_e1_true"])
+               for r in by_stamp_summaries(topics["/" + api.ITERATION_SUMMARY.name]))
+    analysed = load_trial(tmp_path / "noisy").table()
+    assert [r["rms_e1_true"] for r in analysed] == pytest.approx(expected, rel=1e-9)
+    assert [r["rms_e1"] for r in analysed] == pytest.approx(
+        [float(r["rms_e1_m"]) for r in summary], rel=1e-9)
 
 
 def test_bag_reads_back_with_rosbags_and_matches_metadata(lockstep_trial):
@@ -159,3 +189,8 @@ def test_realtime_trial_completes_and_reports_late_commands(tmp_path):
     assert values["clock_mode"] == "realtime"
     assert int(values["late_commands"]) == int(match.group(1))
     assert len(topics["/" + api.ITERATION_SUMMARY.name]) == 2
+
+
+def by_stamp_summaries(messages: list) -> list[dict]:
+    """Every row the controller's iteration_summary messages carry."""
+    return [row for msg in messages for row in summary_rows(msg.status)]

@@ -4,7 +4,11 @@ The messages are built and serialised with rosbags' Jazzy type store and
 written with :class:`pm_bag.Rosbag2Writer` under the contract's topics, QoS
 and metadata records, so ``pm_ilc_tools.analysis.load_trial`` reads it as a
 recorded trial.  ``statuses`` adds ``controller_status`` / ``sim_status``
-messages (faults, rejected samples) at chosen sample indices.
+messages (faults, rejected samples) at chosen sample indices.  ``plant="sim"``
+records what pm_sim adds: a ``sim_status`` of ``pm_sim``, the latched
+``reference_trajectory`` (stamp t0) and, with the scenario's sensor noise on,
+``pm_sim/true_joint_states`` (the offline run's x1, x2) beside ``joint_states``,
+which then holds x1 + (-1)^k ``MEASUREMENT_OFFSET`` (a stand-in for the noise).
 """
 
 from __future__ import annotations
@@ -17,12 +21,13 @@ from rosbags.typesys import Stores, get_typestore
 
 from pm_bag import QosProfile, Rosbag2Writer
 from pm_description import interface as api
-from pm_description.scenario import Scenario
+from pm_description.scenario import SIM_NODE, Scenario
 from pm_ilc_controller.simulation import simulate
 from pm_ilc_tools.analysis import SCENARIO_METADATA, SIGNAL_OF_LABEL, TRIAL_METADATA
 
 STORE = get_typestore(Stores.ROS2_JAZZY)
 T0_NS = 1_700_000_000_000_000_000  # the stamps' epoch: a plausible trial start
+MEASUREMENT_OFFSET = 1e-5          # m: joint_states - true x1 of a noisy plant="sim" bag
 
 
 def _new(type_name: str, **fields: Any) -> Any:
@@ -65,11 +70,12 @@ def diagnostic_array(stamp_ns: int, level: int, name: str, message: str,
 
 def write_offline_bag(folder: Path, scenario: Scenario, iterations: int, trial: str = "offline",
                       statuses: Sequence[tuple[str, int, bytes]] = (),
-                      namespace: str = "") -> Path:
+                      namespace: str = "", plant: str = "") -> Path:
     """Simulate ``scenario`` and write it as ``pm_recorder`` would; return the bag folder.
 
     ``statuses``: (topic, sample index, CDR bytes) of extra status messages;
-    ``namespace``: the trial's (``/<trial>``, as pm_bringup runs one), '' for none.
+    ``namespace``: the trial's (``/<trial>``, as pm_bringup runs one), '' for none;
+    ``plant``: "sim" for pm_sim's extra topics (module docstring), '' for none.
     """
     record = simulate(scenario, iterations)
     dt_ns = int(round(1e9 / scenario.sample_rate))
@@ -84,7 +90,15 @@ def write_offline_bag(folder: Path, scenario: Scenario, iterations: int, trial: 
         channel = {spec.name: writer.add_topic(f"{namespace}/{spec.name}", spec.type_name,
                                                QosProfile(depth=spec.qos.depth))
                    for spec in (api.STATE, api.REFERENCE, api.CONTROLLER_STATE,
-                                api.CONTROLLER_STATUS, api.SIM_STATUS)}
+                                api.CONTROLLER_STATUS, api.SIM_STATUS, api.TRUE_STATE,
+                                api.REFERENCE_TRAJECTORY)}
+        noisy = plant == "sim" and scenario.noise().enabled
+        if plant == "sim":
+            writer.write_channel(channel[api.SIM_STATUS.name], diagnostic_array(
+                T0_NS, api.LEVEL_OK, SIM_NODE, "running", {"clock_mode": "lockstep"}), T0_NS)
+            writer.write_channel(channel[api.REFERENCE_TRAJECTORY.name], _cdr(_new(
+                "trajectory_msgs/msg/JointTrajectory", header=_header(T0_NS),
+                joint_names=[api.JOINT_NAME], points=[])), T0_NS)
         extra = {}
         for topic, index, data in statuses:
             extra.setdefault(index, []).append((topic, data))
@@ -94,8 +108,12 @@ def write_offline_bag(folder: Path, scenario: Scenario, iterations: int, trial: 
                 stamp = T0_NS + index * dt_ns
                 for topic, data in extra.get(index, ()):
                     writer.write_channel(channel[topic], data, stamp)
+                measured = s["x1"][i, k] + (MEASUREMENT_OFFSET * (-1) ** k if noisy else 0.0)
                 writer.write_channel(channel[api.STATE.name], _joint_state(
-                    stamp, [api.JOINT_NAME], [s["x1"][i, k]], [s["x2"][i, k]]), stamp)
+                    stamp, [api.JOINT_NAME], [measured], [s["x2"][i, k]]), stamp)
+                if noisy:
+                    writer.write_channel(channel[api.TRUE_STATE.name], _joint_state(
+                        stamp, [api.JOINT_NAME], [s["x1"][i, k]], [s["x2"][i, k]]), stamp)
                 point = _new("trajectory_msgs/msg/JointTrajectoryPoint",
                              positions=np.array([s["x1r"][i, k]]),
                              velocities=np.array([s["x2r"][i, k]]),
