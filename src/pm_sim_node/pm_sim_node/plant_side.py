@@ -47,19 +47,21 @@ def _joint_state_template() -> CdrTemplate:
     return cdr_template(state, (_MARKER, _MARKER * 1.1))
 
 
-def true_state_topic(node: Node, noise_enabled: bool
+def true_state_topic(node: Node, topics: PlantTopics, noise_enabled: bool
                      ) -> tuple[CdrTemplate | None, Callable[[bytes], None] | None]:
     """Create the simulator's ``TRUE_STATE`` publisher and its CDR template, when it informs.
 
     Only while the sensor noise is on (``noise_enabled``): otherwise ``joint_states``
     is the true state, and a second 1 kHz topic would cost a publish per sample for
-    nothing.  Returns ``(template, publish)``, or ``(None, None)``.
+    nothing.  Returns ``(template, publish)``, or ``(None, None)``.  The start gate
+    then waits for ``start.min_pressure_subscribers`` (the recorder) on it too, so
+    that sample 0's true state is not lost (:meth:`PlantTopics.gate_open`).
     """
     if not noise_enabled:
         return None, None
-    publisher = node.create_publisher(msg_type(TRUE_STATE), TRUE_STATE.name,
-                                      qos_profile(TRUE_STATE))
-    return _joint_state_template(), publisher.publish
+    topics.true_state_pub = node.create_publisher(msg_type(TRUE_STATE), TRUE_STATE.name,
+                                                  qos_profile(TRUE_STATE))
+    return _joint_state_template(), topics.true_state_pub.publish
 
 
 class PlantTopics:
@@ -76,6 +78,7 @@ class PlantTopics:
 
     safe_pa = 0.0
     on_alarm: Callable[[], None] | None = None
+    true_state_pub: Any = None       # pm_sim with noise: :func:`true_state_topic`
 
     def __init__(self, node: Node, on_command: Callable[[bytes], None],
                  on_reference: Callable[[bytes], None],
@@ -190,9 +193,14 @@ class PlantTopics:
             self.on_alarm()
 
     def gate_open(self, start: PlantStart) -> bool:
-        """Return True when the start gate's readers and writers are matched."""
-        return start.gate_open(self.state_pub.get_subscription_count(),
-                               self.pressure_pub.get_subscription_count(),
+        """Return True when the start gate's readers and writers are matched.
+
+        The recorder counted on ``pressure`` must be on the true state too, if published.
+        """
+        recorders = self.pressure_pub.get_subscription_count()
+        if self.true_state_pub is not None:
+            recorders = min(recorders, self.true_state_pub.get_subscription_count())
+        return start.gate_open(self.state_pub.get_subscription_count(), recorders,
                                self.command_sub.get_publisher_count())
 
 
@@ -248,7 +256,8 @@ def declare_plant_start(node: Node, node_name: str) -> PlantStart:
             declare_extra(node, "start.min_subscribers", 1,
                           "subscribers on joint_states to wait for before publishing sample 0"),
             declare_extra(node, "start.min_pressure_subscribers", 0,
-                          "subscribers on pressure (the recorder) to wait for before sample 0"),
+                          "subscribers on pressure (the recorder) to wait for before sample 0 "
+                          "(and on pm_sim/true_joint_states, when published)"),
             declare_extra(node, "start.min_command_publishers", 0,
                           "publishers on pressure_command (the controller) matched before "
                           "sample 0, so that the first answer cannot be lost and the plant is "

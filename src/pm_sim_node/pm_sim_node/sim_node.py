@@ -111,7 +111,7 @@ class PmSimNode(Node):
             # command is in flight, and a deeper queue lets stale ones be counted.
             LOOP_CONSUMER_QOS if self._realtime else PRESSURE_COMMAND)
         self._state_cdr, self._pressure_cdr = topics.state_cdr, topics.pressure_cdr
-        self._true_cdr, self._publish_true = true_state_topic(self, noise.enabled)
+        self._true_cdr, self._publish_true = true_state_topic(self, topics, noise.enabled)
         topics.safe_pa, topics.on_alarm = safe_pa, self._publish_status
         self._clock_cdr = cdr_template(msg_type(CLOCK)(), ())
         self._sent = (b"", b"", b"")      # the last sample's (clock, pressure, state) bytes
