@@ -84,11 +84,10 @@ def test_docs_analysis_table_is_the_offline_table_of_its_scenario():
                                scenario.velocity_limit))
     header = {name: f"{name}_{unit.replace('/', 'p')}" if unit else name
               for name, _, unit, _ in COLUMNS}
-    # A bag holds no true state: the analysis writes rms_e1_true as NaN (the offline run's
-    # own is the plant's true error).  Every other column is the offline run's.
+    # Every column is the offline run's, rms_e1_true too: the bag's plant was pm_sim without
+    # noise, so its joint_states are the true state.
     assert set(header.values()) <= set(rows[0])
-    assert all(row[header["rms_e1_true"]] == "nan" for row in rows)
-    compared = [name for name, *_ in COLUMNS if name != "rms_e1_true"]
+    compared = [name for name, *_ in COLUMNS]
     stored = [{name: float(row[header[name]]) for name in compared} for row in rows]
     for row in stored:
         row["iteration"] = int(row["iteration"])

@@ -120,7 +120,8 @@ def test_the_table_is_the_analysis_table_to_the_last_bit(report, bag):
     page = report.read_text()
     rows = parse(page).tables[section_id("faulty", "iterations")]
     expected = load_trial(bag).table()
-    # A bag has no true state: rms_e1_true is NaN in every row, so the page leaves the
+    # This bag has no simulator's status (a rig's, as the analysis sees it), so no true
+    # state: rms_e1_true is NaN in every row, so the page leaves the
     # column out and says so; the counts (barrier_samples) are a column of their own.
     assert all(math.isnan(r["rms_e1_true"]) for r in expected)
     names = [name for name, *_ in table_columns(expected) if name != "rms_e1_true"]

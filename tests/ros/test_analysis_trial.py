@@ -104,10 +104,10 @@ def test_table_from_the_bag_is_the_offline_table(recorded, offline_table):
     assert recorded.notes == []
     assert recorded.present.all()
     table = recorded.table()
-    # A bag holds the state the controller was sent, not the plant's own: no true error.
-    assert all(math.isnan(row["rms_e1_true"]) for row in table)
-    assert_rows_close(table, expected,
-                      columns=[name for name, *_ in COLUMNS[1:] if name != "rms_e1_true"])
+    # The plant was pm_sim without noise: joint_states is its true state, so the true error
+    # is the offline run's too (every column, rms_e1_true included).
+    assert_rows_close(table, expected, columns=[name for name, *_ in COLUMNS[1:]])
+    assert all(math.isfinite(row["rms_e1_true"]) for row in table)
     assert [row["barrier_samples"] for row in table] == [0] * ITERATIONS \
         == [row["barrier_samples"] for row in expected]
     for name in ("x1", "x2", "x1r", "x2r", "u", "u_ilc", "u_r", "e1", "gamma2"):

@@ -90,8 +90,8 @@ def write_offline_bag(folder: Path, scenario: Scenario, iterations: int, trial: 
         channel = {spec.name: writer.add_topic(f"{namespace}/{spec.name}", spec.type_name,
                                                QosProfile(depth=spec.qos.depth))
                    for spec in (api.STATE, api.REFERENCE, api.CONTROLLER_STATE,
-                                api.CONTROLLER_STATUS, api.SIM_STATUS, api.TRUE_STATE,
-                                api.REFERENCE_TRAJECTORY)}
+                                api.CONTROLLER_STATUS, api.SIM_STATUS)
+                   + ((api.TRUE_STATE, api.REFERENCE_TRAJECTORY) if plant == "sim" else ())}
         noisy = plant == "sim" and scenario.noise().enabled
         if plant == "sim":
             writer.write_channel(channel[api.SIM_STATUS.name], diagnostic_array(

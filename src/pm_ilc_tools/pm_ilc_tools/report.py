@@ -226,8 +226,8 @@ def iteration_table(label: str, rows: Sequence[Mapping[str, Any]]) -> str:
 
     The columns are the analysis' own (:func:`metrics.table_columns`, counts included).
 
-    A column no row knows (``rms_e1_true`` of a bag: the plant's true state is not
-    recorded) is left out and said, rather than shown as a column of ``nan``.
+    A column no row knows (``rms_e1_true`` of a rig's bag: the plant's true state is
+    unknown) is left out and said, rather than shown as a column of ``nan``.
     """
     columns = [c for c in table_columns(rows)
                if not (rows and all(isinstance(r[c[0]], float) and math.isnan(r[c[0]])
