@@ -21,10 +21,10 @@ from rclpy.node import Node
 
 from diagnostic_msgs.msg import DiagnosticArray
 from pm_description.interface import (JOINT_NAME, PRESSURE, PRESSURE_COMMAND, PRESSURE_FRAME,
-                                      REFERENCE_TRAJECTORY, SIM_STATUS, STATE, QosSpec,
-                                      TopicSpec)
+                                      REFERENCE_TRAJECTORY, SIM_STATUS, STATE, TRUE_STATE,
+                                      QosSpec, TopicSpec)
 from pm_description.scenario import ScenarioError
-from pm_ros_common.cdr import read_fluid_pressure
+from pm_ros_common.cdr import CdrTemplate, read_fluid_pressure
 from pm_ros_common.parameters import declare_extra
 from pm_ros_common.qos import msg_type, qos_profile
 from pm_ros_common.serialization import cdr_template, decode_reference, deserialize_or_none
@@ -32,12 +32,36 @@ from pm_ros_common.stamps import stamp_ns
 
 from .plant_loop import CLOCK_MODES, PlantLoop, PlantStart, TrialEndError, judge_reference
 
-__all__ = ["PlantTopics", "declare_plant_start", "declare_sim_settings", "take_reference",
-           "read_command", "wall_timers"]
+__all__ = ["PlantTopics", "true_state_topic", "declare_plant_start", "declare_sim_settings",
+           "take_reference", "read_command", "wall_timers"]
 
 _MARKER = 1.0e300          # a value no template field holds: finds the offsets to patch
 _START_POLL_S = 0.02       # wall period of the start-gate poll
 _STATUS_PERIOD_S = 1.0     # sim_status period (wall)
+
+
+def _joint_state_template() -> CdrTemplate:
+    """Return a one-joint JointState template of the contract's layout: ``pack(t, (x1, x2))``."""
+    state = msg_type(STATE)(name=[JOINT_NAME], position=array("d", [_MARKER]),
+                            velocity=array("d", [_MARKER * 1.1]))
+    return cdr_template(state, (_MARKER, _MARKER * 1.1))
+
+
+def true_state_topic(node: Node, topics: PlantTopics, noise_enabled: bool
+                     ) -> tuple[CdrTemplate | None, Callable[[bytes], None] | None]:
+    """Create the simulator's ``TRUE_STATE`` publisher and its CDR template, when it informs.
+
+    Only while the sensor noise is on (``noise_enabled``): otherwise ``joint_states``
+    is the true state, and a second 1 kHz topic would cost a publish per sample for
+    nothing.  Returns ``(template, publish)``, or ``(None, None)``.  The start gate
+    then waits for ``start.min_pressure_subscribers`` (the recorder) on it too, so
+    that sample 0's true state is not lost (:meth:`PlantTopics.gate_open`).
+    """
+    if not noise_enabled:
+        return None, None
+    topics.true_state_pub = node.create_publisher(msg_type(TRUE_STATE), TRUE_STATE.name,
+                                                  qos_profile(TRUE_STATE))
+    return _joint_state_template(), topics.true_state_pub.publish
 
 
 class PlantTopics:
@@ -54,14 +78,13 @@ class PlantTopics:
 
     safe_pa = 0.0
     on_alarm: Callable[[], None] | None = None
+    true_state_pub: Any = None       # pm_sim with noise: :func:`true_state_topic`
 
     def __init__(self, node: Node, on_command: Callable[[bytes], None],
                  on_reference: Callable[[bytes], None],
                  command_qos: QosSpec | TopicSpec) -> None:
         js_type = msg_type(STATE)
-        state = js_type(name=[JOINT_NAME], position=array("d", [_MARKER]),
-                        velocity=array("d", [_MARKER * 1.1]))
-        self.state_cdr = cdr_template(state, (_MARKER, _MARKER * 1.1))
+        self.state_cdr = _joint_state_template()
         pressure = msg_type(PRESSURE)(fluid_pressure=_MARKER, variance=0.0)
         pressure.header.frame_id = PRESSURE_FRAME
         self.pressure_cdr = cdr_template(pressure, (_MARKER,))
@@ -170,9 +193,14 @@ class PlantTopics:
             self.on_alarm()
 
     def gate_open(self, start: PlantStart) -> bool:
-        """Return True when the start gate's readers and writers are matched."""
-        return start.gate_open(self.state_pub.get_subscription_count(),
-                               self.pressure_pub.get_subscription_count(),
+        """Return True when the start gate's readers and writers are matched.
+
+        The recorder counted on ``pressure`` must be on the true state too, if published.
+        """
+        recorders = self.pressure_pub.get_subscription_count()
+        if self.true_state_pub is not None:
+            recorders = min(recorders, self.true_state_pub.get_subscription_count())
+        return start.gate_open(self.state_pub.get_subscription_count(), recorders,
                                self.command_sub.get_publisher_count())
 
 
@@ -228,7 +256,8 @@ def declare_plant_start(node: Node, node_name: str) -> PlantStart:
             declare_extra(node, "start.min_subscribers", 1,
                           "subscribers on joint_states to wait for before publishing sample 0"),
             declare_extra(node, "start.min_pressure_subscribers", 0,
-                          "subscribers on pressure (the recorder) to wait for before sample 0"),
+                          "subscribers on pressure (the recorder) to wait for before sample 0 "
+                          "(and on pm_sim/true_joint_states, when published)"),
             declare_extra(node, "start.min_command_publishers", 0,
                           "publishers on pressure_command (the controller) matched before "
                           "sample 0, so that the first answer cannot be lost and the plant is "
