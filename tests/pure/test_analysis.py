@@ -95,3 +95,65 @@ def test_docs_analysis_table_is_the_offline_table_of_its_scenario():
     assert_rows_close(stored, fresh, columns=compared[1:])
     # and the count column: no sample reached a barrier, as offline
     assert [int(row["barrier_samples"]) for row in rows] == [r["barrier_samples"] for r in fresh]
+
+
+# --- barrier_samples from a bag: the clamp, as the node and the offline run count it ---------
+
+def _clamped_case() -> tuple:
+    """paper_case2 at a clamp below its first excursion: clamped samples, none past kb2."""
+    scenario = load_scenario(paper_scenario_path("paper_case2")).with_values(
+        barrier__clamp_ratio=0.95)
+    offline = simulate(scenario, 2)
+    s = scenario.controller()
+    limits = Limits(float(s.kb1), float(s.kb2), scenario.position_limit,
+                    scenario.velocity_limit)
+    return scenario, offline, [row["barrier_samples"] for row in trial_table(offline.signals,
+                                                                             limits)]
+
+
+def test_a_bag_s_barrier_samples_count_the_clamp_as_the_offline_run_does(tmp_path: Path):
+    from support.offline_bag import write_offline_bag
+
+    scenario, offline, expected = _clamped_case()
+    assert expected[0] > 0 and not offline.signals["barrier_reached"].any()
+    trial = load_trial(write_offline_bag(tmp_path / "clamped", scenario, 2))
+    assert [row["barrier_samples"] for row in trial.table()] == expected
+    assert not any("barrier_clamped" in note for note in trial.notes)
+
+
+def test_a_bag_recorded_before_the_clamp_label_counts_past_the_barrier_and_says_so(
+        tmp_path: Path, monkeypatch: pytest.MonkeyPatch):
+    from support.offline_bag import write_offline_bag
+
+    scenario, _offline, expected = _clamped_case()
+    old_layout = tuple(f for f in api.CONTROLLER_STATE_FIELDS if f[0] != "barrier_clamped")
+    monkeypatch.setattr(api, "CONTROLLER_STATE_FIELDS", old_layout)
+    bag = write_offline_bag(tmp_path / "old", scenario, 2)
+    monkeypatch.undo()
+    trial = load_trial(bag)
+    assert [row["barrier_samples"] for row in trial.table()] == [0, 0] != expected
+    assert any("no barrier_clamped label" in note for note in trial.notes), trial.notes
+    assert not any("lacks the labels" in note for note in trial.notes), trial.notes
+
+
+def test_a_summary_that_disagrees_with_the_bag_s_samples_fails_the_analysis(tmp_path: Path,
+                                                                            capsys):
+    """The controller's iteration_summary against the table of the same samples."""
+    from support.offline_bag import write_offline_bag
+
+    scenario = load_scenario(paper_scenario_path("paper_case1"))
+    s = scenario.controller()
+    rows = trial_table(simulate(scenario, 2).signals, Limits(
+        float(s.kb1), float(s.kb2), scenario.position_limit, scenario.velocity_limit))
+    agreeing = write_offline_bag(tmp_path / "agreeing", scenario, 2, summaries=rows)
+    code, out, err = run_cli(capsys, agreeing, "--no-figures", "--no-report",
+                             "--out", tmp_path / "a")
+    assert code == 0 and "iteration_summary agrees on 2 iterations" in out, err
+    wrong = [dict(rows[0]), {**rows[1], "rms_e1": rows[1]["rms_e1"] * 1.75}]
+    disagreeing = write_offline_bag(tmp_path / "wrong", scenario, 2, summaries=wrong)
+    code, out, err = run_cli(capsys, disagreeing, "--no-figures", "--no-report",
+                             "--out", tmp_path / "b")
+    assert code == 1, out + err
+    assert "iteration_summary agrees" not in out
+    assert "iteration_summary disagrees with the bag's samples: a relative difference of " \
+           "4.3e-01 over 2 iterations" in err

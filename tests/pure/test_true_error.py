@@ -114,3 +114,18 @@ def test_a_bag_without_the_simulators_status_has_no_true_error(tmp_path):
     trial = load_trial(bag)
     assert math.isnan(trial.table()[0]["rms_e1_true"]) and not trial.true_errors
     assert any("rms_e1_true is NaN: the plant was no simulator" in n for n in trial.notes)
+
+
+def test_the_trial_s_metadata_names_the_plant_when_no_sim_status_was_recorded(tmp_path):
+    """A bag cut before pm_sim's first sim_status: the recorder's metadata says "sim"."""
+    scenario = load_scenario(paper_scenario_path("paper_case1_length_sensor"))
+    expected = [row["rms_e1_true"] for row in _offline_rows(scenario, 1)]
+    bag = write_offline_bag(tmp_path / "named", scenario, 1, plant="sim", sim_status=False)
+    assert [row["rms_e1_true"] for row in load_trial(bag).table()] == expected
+    # without the metadata's word nothing says the plant was simulated
+    unnamed = write_offline_bag(tmp_path / "unnamed", scenario, 1, plant="sim",
+                                plant_metadata="", sim_status=False)
+    assert math.isnan(load_trial(unnamed).table()[0]["rms_e1_true"])
+    # and a rig named there has no true state, whatever the bag holds
+    rig = write_offline_bag(tmp_path / "rig", scenario, 1, plant="sim", plant_metadata="rig")
+    assert math.isnan(load_trial(rig).table()[0]["rms_e1_true"])

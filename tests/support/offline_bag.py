@@ -70,12 +70,18 @@ def diagnostic_array(stamp_ns: int, level: int, name: str, message: str,
 
 def write_offline_bag(folder: Path, scenario: Scenario, iterations: int, trial: str = "offline",
                       statuses: Sequence[tuple[str, int, bytes]] = (),
-                      namespace: str = "", plant: str = "") -> Path:
+                      namespace: str = "", plant: str = "", plant_metadata: str | None = None,
+                      sim_status: bool = True,
+                      summaries: Sequence[Mapping[str, float]] = ()) -> Path:
     """Simulate ``scenario`` and write it as ``pm_recorder`` would; return the bag folder.
 
     ``statuses``: (topic, sample index, CDR bytes) of extra status messages;
     ``namespace``: the trial's (``/<trial>``, as pm_bringup runs one), '' for none;
-    ``plant``: "sim" for pm_sim's extra topics (module docstring), '' for none.
+    ``plant``: "sim" for pm_sim's extra topics (module docstring), '' for none;
+    ``plant_metadata``: the plant the trial's metadata names (``plant`` unless given);
+    ``sim_status``: False leaves pm_sim's ``sim_status`` out (a bag cut before its first);
+    ``summaries``: rows written as the controller's ``iteration_summary``, row i at the end
+    of iteration i + 1.
     """
     record = simulate(scenario, iterations)
     dt_ns = int(round(1e9 / scenario.sample_rate))
@@ -85,17 +91,21 @@ def write_offline_bag(folder: Path, scenario: Scenario, iterations: int, trial: 
     n = record.samples
     with Rosbag2Writer(folder) as writer:
         writer.add_metadata(SCENARIO_METADATA, {"path": "", "yaml": scenario.to_yaml()})
-        writer.add_metadata(TRIAL_METADATA, {"trial": trial, "started_unix_ns": str(T0_NS),
+        writer.add_metadata(TRIAL_METADATA, {"trial": trial, "plant": plant if plant_metadata
+                                             is None else plant_metadata,
+                                             "started_unix_ns": str(T0_NS),
                                              "use_sim_time": "false"})
         channel = {spec.name: writer.add_topic(f"{namespace}/{spec.name}", spec.type_name,
                                                QosProfile(depth=spec.qos.depth))
                    for spec in (api.STATE, api.REFERENCE, api.CONTROLLER_STATE,
                                 api.CONTROLLER_STATUS, api.SIM_STATUS)
+                   + ((api.ITERATION_SUMMARY,) if summaries else ())
                    + ((api.TRUE_STATE, api.REFERENCE_TRAJECTORY) if plant == "sim" else ())}
         noisy = plant == "sim" and scenario.noise().enabled
-        if plant == "sim":
+        if plant == "sim" and sim_status:
             writer.write_channel(channel[api.SIM_STATUS.name], diagnostic_array(
                 T0_NS, api.LEVEL_OK, SIM_NODE, "running", {"clock_mode": "lockstep"}), T0_NS)
+        if plant == "sim":
             writer.write_channel(channel[api.REFERENCE_TRAJECTORY.name], _cdr(_new(
                 "trajectory_msgs/msg/JointTrajectory", header=_header(T0_NS),
                 joint_names=[api.JOINT_NAME], points=[])), T0_NS)
@@ -128,4 +138,8 @@ def write_offline_bag(folder: Path, scenario: Scenario, iterations: int, trial: 
                           for label in labels]
                 writer.write_channel(channel[api.CONTROLLER_STATE.name],
                                      _joint_state(stamp, labels, values), stamp)
+            if i < len(summaries):
+                writer.write_channel(channel[api.ITERATION_SUMMARY.name], diagnostic_array(
+                    stamp, api.LEVEL_OK, "pm_ilc_controller", f"iteration {i + 1}",
+                    summaries[i]), stamp)
     return folder

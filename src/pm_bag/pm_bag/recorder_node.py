@@ -72,6 +72,8 @@ class RecorderNode(Node):
         super().__init__("pm_recorder", context=context)
         folder = str(declare_extra(self, "bag.folder", "", "bag folder to create (required)"))
         trial = str(declare_extra(self, "bag.trial", "", "trial name stored in the bag"))
+        plant = str(declare_extra(self, "bag.plant", "", "the trial's plant stored in the bag: "
+                                  "sim or rig ('' unknown): whether a true state is known"))
         scenario_file = str(declare_extra(self, "scenario_file", "",
                                           "scenario YAML to store in the bag"))
         record_clock = bool(declare_extra(self, "record.clock", False,
@@ -97,7 +99,7 @@ class RecorderNode(Node):
             raise ScenarioError(f"pm_recorder cannot create its bag: {_describe(exc)}") from None
         self.writer.add_metadata(SCENARIO_METADATA, {"path": scenario_file, "yaml": scenario_text})
         self.writer.add_metadata(TRIAL_METADATA, {
-            "trial": trial, "started_unix_ns": str(time.time_ns()),
+            "trial": trial, "plant": plant, "started_unix_ns": str(time.time_ns()),
             "use_sim_time": str(self.get_parameter("use_sim_time").value).lower()})
         self.writer.set_custom_data("pm_ilc.trial", trial)
         self.writer.set_custom_data("pm_ilc.scenario_path", scenario_file)

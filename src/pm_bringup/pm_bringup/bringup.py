@@ -664,7 +664,8 @@ def run_trial(scenario: Scenario, scenario_path: Path, iterations: int, clock_mo
     nodes: list[NodeProcess] = []
     if record:
         nodes.append(NodeProcess("pm_recorder", node_command("pm_recorder", params, {
-            "bag.folder": str(folder), "bag.trial": trial, "scenario_file": str(scenario_file),
+            "bag.folder": str(folder), "bag.trial": trial, "bag.plant": plant,
+            "scenario_file": str(scenario_file),
             "clock_mode": clock_mode, **extra.get("pm_recorder", {})}, namespace),
             folder / "logs" / "pm_recorder.log"))
     nodes.append(NodeProcess("pm_ilc_controller", node_command("pm_ilc_controller", params, {

@@ -37,7 +37,8 @@ def _own(*items: tuple[str, Any]) -> dict[str, Any]:
 #: what ``--param`` may set.  tests/pure/test_bringup_checks.py holds it against the
 #: ``declare_extra`` calls of the nodes' sources.
 NODE_OWN_PARAMETERS: dict[str, dict[str, Any]] = {
-    "pm_recorder": _own(("bag.folder", ""), ("bag.trial", ""), ("scenario_file", ""),
+    "pm_recorder": _own(("bag.folder", ""), ("bag.trial", ""), ("bag.plant", ""),
+                        ("scenario_file", ""),
                         ("record.clock", False), ("bag.chunk_size", 0), ("clock_mode", "")),
     "pm_ilc_controller": _own(("trial.iterations", 0), ("buffers.directory", ""),
                               ("buffers.resume", False), ("start.min_command_subscribers", 0),

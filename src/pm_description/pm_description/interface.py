@@ -235,6 +235,8 @@ CONTROLLER_STATE_FIELDS: tuple[tuple[str, str, str], ...] = (
     ("margin_e1", "", "1 - |e1|/kb1 (> 0 inside the barrier)"),
     ("margin_gamma2", "", "1 - |gamma2|/kb2 (> 0 inside the barrier)"),
     ("barrier_reached", "", "1 if this sample is at or past a barrier (the barrier fault)"),
+    ("barrier_clamped", "", "1 if |e1|/kb1 or |gamma2|/kb2 reached barrier.clamp_ratio "
+     "(counted in barrier_samples)"),
 )
 
 

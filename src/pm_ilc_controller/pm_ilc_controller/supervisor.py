@@ -416,6 +416,7 @@ class ControllerSupervisor:
         values[11] = out.margin_e1
         values[12] = out.margin_gamma2
         values[13] = 1.0 if out.barrier_reached else 0.0
+        values[14] = 1.0 if out.barrier_clamped else 0.0
         self.law_sample_ready = True
         return pressure
 

@@ -116,6 +116,7 @@ SIGNAL_OF_LABEL: dict[str, str] = {
     "margin_e1": "margin_e1",
     "margin_gamma2": "margin_gamma2",
     "barrier_reached": "barrier_reached",
+    "barrier_clamped": "barrier_clamped",
 }
 ITERATION_LABEL = "iteration"
 SAMPLE_LABEL = "sample"
@@ -439,7 +440,8 @@ def _true_errors(decoded: _Decoded, scenario: Scenario, samples: int) -> tuple[d
     """Return rms_e1_true per iteration from the bag's true state, and a note if it has none.
 
     The true state is the one :func:`pm_description.interface.true_state_spec` names
-    for the trial's plant (simulated: a ``pm_sim`` ``sim_status`` in the bag) and
+    for the trial's plant (simulated: ``plant: sim`` in the trial's metadata, or without
+    it a ``pm_sim`` ``sim_status`` in the bag) and
     its stored scenario's noise.
     """
     spec = api.true_state_spec(decoded.simulated, scenario.noise().enabled)
@@ -684,11 +686,23 @@ def load_trial(bag: Path | str) -> RecordedTrial:
     if lacking:
         raise BagAnalysisError(f"{bag}: {CONTROLLER_STATE_TOPIC} lacks the labels {lacking} "
                                "(see pm_description.interface.CONTROLLER_STATE_FIELDS)")
+    if "barrier_clamped" in law.missing_labels and "barrier_reached" not in law.missing_labels:
+        # A bag from before the clamp flag: its barrier_samples count the samples at or past
+        # the barrier, the controller's summary of then counted the same.
+        law.missing_labels.remove("barrier_clamped")
+        law.columns["barrier_clamped"] = law.columns["barrier_reached"].copy()
+        notes.append(f"{CONTROLLER_STATE_TOPIC} has no barrier_clamped label (recorded before "
+                     "it): barrier_samples counts the samples at or past the barrier")
     if law.missing_labels:
         notes.append(f"{CONTROLLER_STATE_TOPIC} lacks the labels {law.missing_labels}: NaN")
     if law.malformed:
         notes.append(f"{law.malformed} {CONTROLLER_STATE_TOPIC} messages with a different "
                      "number of names and values: ignored")
+    # The recorder stores the plant in the trial's metadata (written first: a truncated bag
+    # keeps it); a bag without it is judged by a pm_sim sim_status.
+    plant = info["metadata"].get(TRIAL_METADATA, {}).get("plant", "")
+    if plant in ("sim", "rig"):
+        decoded.simulated = plant == "sim"
     true_errors, true_note = _true_errors(decoded, scenario, samples)
     notes += [true_note] if true_note else []
     data = _per_stamp(decoded, law)

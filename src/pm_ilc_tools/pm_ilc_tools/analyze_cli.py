@@ -18,12 +18,16 @@ offline run's table, computed by the same function -- and writes into
 ``--rerun`` also runs the control law on each bag's recorded states and
 reference, sample by sample as the controller did, and prints the largest
 difference from the recorded u, u_ilc and u_r per iteration; above
-``--tolerance`` (1e-9 kPa) the check fails.
+``--tolerance`` (1e-9 kPa) the check fails.  The controller's own
+``iteration_summary`` in the bag is compared with the table computed from the
+bag's samples; a relative difference above :data:`SUMMARY_TOLERANCE` fails too
+(the bag does not hold what the controller answered).
 
-Exit codes: 0 every bag analysed (and every ``--rerun`` within tolerance;
-warnings such as a truncated bag or a missing topic do not change it);
-1 something was analysed but a bag was skipped as unusable or a re-run check
-failed; 2 nothing could be analysed (every bag unusable) or a bad command line.
+Exit codes: 0 every bag analysed (its summary agreeing, and every ``--rerun``
+within tolerance; warnings such as a truncated bag or a missing topic do not
+change it); 1 something was analysed but a bag was skipped as unusable, its
+summary disagreed or a re-run check failed; 2 nothing could be analysed (every
+bag unusable) or a bad command line.
 """
 
 from __future__ import annotations
@@ -41,6 +45,10 @@ from pm_ilc_controller.metrics import format_table, write_csv
 __all__ = ["main"]
 
 PROG = "pm_ilc_analyze"
+#: The largest relative difference between the controller's iteration_summary and the table
+#: computed from the bag's samples that still counts as agreement: both come from the same
+#: samples through the same metrics, so only rounding may differ.
+SUMMARY_TOLERANCE = 1e-9
 EXIT_OK, EXIT_PARTIAL, EXIT_UNUSABLE = 0, 1, 2
 
 
@@ -146,10 +154,18 @@ def main(argv: Sequence[str] | None = None) -> int:
         for note in trial.notes:
             warn(f"{bag}: {note}")
         agreement = trial.summary_difference()
-        if agreement is not None:
+        if agreement is not None and agreement[0] <= SUMMARY_TOLERANCE:
             worst, compared = agreement
             print(f"  the controller's own iteration_summary agrees on {compared} iterations "
                   f"to a relative difference of {worst:.1e}")
+        elif agreement is not None:
+            worst, compared = agreement
+            print(f"{PROG}: error: {bag}: the controller's own iteration_summary disagrees with "
+                  f"the bag's samples: a relative difference of {worst:.1e} over {compared} "
+                  f"iterations (the rule: at most {SUMMARY_TOLERANCE:g}, the same samples give "
+                  "the same table): the bag does not hold what the controller answered",
+                  file=sys.stderr)
+            failed_checks.append(f"{bag}: iteration_summary disagrees by {worst:.1e}")
         elif trial.recorded_summary:
             print("  the controller's own iteration_summary is not compared: every iteration "
                   "has samples it never answered, where its summary keeps stale values")
