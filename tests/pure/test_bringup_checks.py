@@ -351,36 +351,40 @@ def _row(i: int) -> dict[str, Any]:
     return {"iteration": i, **{name: 1e-4 for name, *_ in COLUMNS[1:]}, "barrier_samples": 0}
 
 
+class _QuietListener:
+    """A stand-in for bring-up's listener on a graph with nothing else in it."""
+
+    def __init__(self, namespace: str) -> None:
+        pass
+
+    def nodes_in_namespace(self, listen_s: float) -> list[str]:
+        return []
+
+    def spin_once(self, timeout: float) -> None:
+        pass
+
+    def summary_publisher_matched(self) -> bool:
+        return True
+
+    def other_publishers(self) -> str:
+        return ""
+
+    def discovery_state(self) -> str:
+        return ""
+
+    def close(self) -> None:
+        pass
+
+
 def test_a_controller_fault_is_printed_with_its_reason_and_a_failed_buffer_save_is_a_loss(
         monkeypatch: pytest.MonkeyPatch, tmp_path: Path):
-    class Listener:
+    class Listener(_QuietListener):
         rows = {1: _row(1)}
         sim_status = {"trial_complete": "true", "samples_published": "1000"}
         controller_events = [
             ("fault", "buffer_save", "saving the learning buffers of iteration 1 failed: "
                                      "buffers/latest.npz: No space left on device"),
             ("running", "", "reset")]
-
-        def __init__(self, namespace: str) -> None:
-            pass
-
-        def nodes_in_namespace(self, listen_s: float) -> list[str]:
-            return []
-
-        def spin_once(self, timeout: float) -> None:
-            pass
-
-        def summary_publisher_matched(self) -> bool:
-            return True
-
-        def other_publishers(self) -> str:
-            return ""
-
-        def discovery_state(self) -> str:
-            return ""
-
-        def close(self) -> None:
-            pass
 
     monkeypatch.setattr(bringup.TrialProcesses, "start", lambda self, *a, **k: None)
     monkeypatch.setattr(bringup.TrialProcesses, "stop", lambda self, *a, **k: {})
@@ -410,31 +414,10 @@ def test_a_summary_csv_that_cannot_be_written_is_a_loss_naming_it(
     monkeypatch.setattr(bringup, "write_csv", full)
     folder = tmp_path / "f"
 
-    class Listener:
+    class Listener(_QuietListener):
         rows = {1: _row(1)}
         sim_status = {"trial_complete": "true"}
         controller_events: list[tuple[str, str, str]] = []
-
-        def __init__(self, namespace: str) -> None:
-            pass
-
-        def nodes_in_namespace(self, listen_s: float) -> list[str]:
-            return []
-
-        def spin_once(self, timeout: float) -> None:
-            pass
-
-        def summary_publisher_matched(self) -> bool:
-            return True
-
-        def other_publishers(self) -> str:
-            return ""
-
-        def discovery_state(self) -> str:
-            return ""
-
-        def close(self) -> None:
-            pass
 
     monkeypatch.setattr(bringup.TrialProcesses, "start", lambda self, *a, **k: None)
     monkeypatch.setattr(bringup.TrialProcesses, "stop", lambda self, *a, **k: {})

@@ -137,7 +137,7 @@ from pm_description.scenario import LAWS, ControllerSettings, ScenarioError
 
 from .buffers import LearningBuffers
 from .law import BlfIlcLaw, IterativeLaw, LawSample, barrier_terms, report_barriers, require_finite
-from .settings_check import pd_ilc_settings_problems, pd_settings_problems, \
+from .settings_check import pd_ilc_settings_problems, pd_settings_problems, refuse, \
     p_ilc_settings_problems
 
 __all__ = ["PTypeIlcLaw", "PdFeedbackLaw", "PdIlcLaw", "LAW_CLASSES", "make_law", "describe_law",
@@ -188,9 +188,7 @@ class PTypeIlcLaw(_BaselineLaw):
 
     @staticmethod
     def _check(settings: ControllerSettings) -> None:
-        problems = p_ilc_settings_problems(settings)
-        if problems:
-            raise ScenarioError("controller settings refused: " + "; ".join(problems))
+        refuse(p_ilc_settings_problems(settings))
 
     def _load_settings(self, s: ControllerSettings) -> None:
         self._load_report_settings(s)
@@ -256,9 +254,7 @@ class PdFeedbackLaw(_BaselineLaw):
 
     @staticmethod
     def _check(settings: ControllerSettings) -> None:
-        problems = pd_settings_problems(settings)
-        if problems:
-            raise ScenarioError("controller settings refused: " + "; ".join(problems))
+        refuse(pd_settings_problems(settings))
 
     def _load_settings(self, s: ControllerSettings) -> None:
         self._load_report_settings(s)
@@ -304,9 +300,7 @@ class PdIlcLaw(PTypeIlcLaw):
 
     @staticmethod
     def _check(settings: ControllerSettings) -> None:
-        problems = pd_ilc_settings_problems(settings)
-        if problems:
-            raise ScenarioError("controller settings refused: " + "; ".join(problems))
+        refuse(pd_ilc_settings_problems(settings))
 
     def _load_settings(self, s: ControllerSettings) -> None:
         super()._load_settings(s)

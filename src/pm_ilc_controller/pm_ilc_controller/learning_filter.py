@@ -41,6 +41,7 @@ import numpy as np
 from pm_description.scenario import ControllerSettings, ScenarioError
 
 from .buffers import LearningBuffers
+from .settings_check import refuse
 
 __all__ = ["LearningFilter", "q_filter_gain", "learning_filter_problems"]
 
@@ -96,9 +97,7 @@ class LearningFilter:
 
     def __init__(self, settings: ControllerSettings, samples: int,
                  sample_period: float | None, batch_shape: tuple[int, ...] = ()) -> None:
-        problems = learning_filter_problems(settings, sample_period)
-        if problems:
-            raise ScenarioError("controller settings refused: " + "; ".join(problems))
+        refuse(learning_filter_problems(settings, sample_period))
         cutoff = np.broadcast_to(np.asarray(settings.q_filter_cutoff_hz, dtype=float),
                                  batch_shape)
         forgetting = np.broadcast_to(np.asarray(settings.forgetting, dtype=float), batch_shape)

@@ -16,7 +16,7 @@ from pm_description.scenario import ControllerSettings, ScenarioError
 
 __all__ = ["require", "require_positive", "check_report_settings", "check_settings",
            "format_values", "failing_set", "p_ilc_settings_problems", "pd_settings_problems",
-           "pd_ilc_settings_problems"]
+           "pd_ilc_settings_problems", "refuse"]
 
 
 def failing_set(v: Any) -> str:
@@ -88,6 +88,11 @@ def check_settings(s: ControllerSettings) -> None:
     elif s.switching == "boundary_layer":
         need("robust.boundary_layer_width", s.boundary_layer_width,
              np.asarray(s.boundary_layer_width, dtype=float) > 0.0, "> 0 with a boundary layer")
+    refuse(problems)
+
+
+def refuse(problems: list[str]) -> None:
+    """Raise the one error of refused controller settings when there are ``problems``."""
     if problems:
         raise ScenarioError("controller settings refused: " + "; ".join(problems))
 
