@@ -108,7 +108,8 @@ def _trial(scenario, iterations: int) -> list[object]:
                                               scenario.velocity_limit))
     held = all(r["margin_ks1"] > 0 and r["margin_ks2"] > 0 for r in rows)
     at20 = rows[min(20, iterations) - 1]["rms_e1_true"]
-    return [verdict, sum(int(r["barrier_samples"]) for r in rows), "yes" if held else "no",
+    past = int(np.count_nonzero(record.signals["barrier_reached"]))
+    return [verdict, sum(int(r["barrier_samples"]) for r in rows), past, "yes" if held else "no",
             f"{at20:.3e}", f"{rows[-1]['rms_e1_true']:.3e}",
             f"{max(r['max_u'] for r in rows):.1f}", float(np.float64(at20))]
 
@@ -141,16 +142,20 @@ def _noise(iterations: int) -> Section:
             noise = f"{position * 1e6:g} um / {velocity * 1e3:g} mm/s"
             rows.append([case, sensing, kind, noise] + cells[:-1])
             data[f"{case}/{kind}/{position:g}"] = {"barrier_samples": cells[1],
+                                                   "past_the_barrier": cells[2],
                                                    "rms_e1_true_it20": cells[-1]}
     last, early = iterations, min(20, iterations)
     return Section(
         f"Estimation: sensor noise, {iterations} iterations offline",
         markdown_table(["scenario", "sensing", "estimator", "noise (x1 / x2 std)",
-                        "precondition", "barrier samples", "constraints held",
+                        "precondition", "barrier samples", "past the barrier",
+                        "constraints held",
                         f"true rms e1 it {early} [m]", f"true rms e1 it {last} [m]",
                         "max \\|u\\| [kPa]"], rows),
         ["Barrier samples: samples of the state the law uses at the barrier's clamp "
-         "(barrier.clamp_ratio), over every iteration.  Constraints: the plant's true "
+         "(barrier.clamp_ratio), over every iteration; past the barrier: those of them at "
+         "or beyond kb1 or kb2 (where a node latches the barrier fault).  Constraints: the "
+         "plant's true "
          "|x1| < ks1, |x2| < ks2 throughout.  A refused run is run anyway (check=False) to "
          "show what the precondition prevents.  `.venv/bin/python bench/estimation.py`"
          f".  Load average after: {load_average()}."], data)
