@@ -9,6 +9,7 @@
 from __future__ import annotations
 
 import io
+import os
 import signal
 import subprocess
 import sys
@@ -19,6 +20,7 @@ from typing import Any
 import pytest
 
 from pm_bringup import bringup, checks
+from pm_bringup.trial_lock import TrialLock
 from pm_description.scenario import ScenarioError, load_scenario, paper_scenario_path
 
 
@@ -83,6 +85,9 @@ def test_only_the_trial_files_that_exist_are_listed(tmp_path: Path):
 
 _STUBBORN = """
 import signal, sys, time
+# as a node's rclpy does, whatever it inherited (a background job of a non-interactive
+# shell starts with SIGINT ignored)
+signal.signal(signal.SIGINT, signal.default_int_handler)
 for name in sys.argv[1:]:
     signal.signal(getattr(signal, name), signal.SIG_IGN)
 print("ready", flush=True)
@@ -306,7 +311,7 @@ def test_run_trial_gives_every_node_the_trial_namespace(monkeypatch: pytest.Monk
         def discovery_state(self) -> str:
             return ""
 
-        def nodes_in_namespace(self, listen_s: float) -> list[str]:
+        def nodes_in_namespace(self, listen_s: float, until_found: bool = False) -> list[str]:
             return []
 
         def close(self) -> None:
@@ -357,7 +362,7 @@ class _QuietListener:
     def __init__(self, namespace: str) -> None:
         pass
 
-    def nodes_in_namespace(self, listen_s: float) -> list[str]:
+    def nodes_in_namespace(self, listen_s: float, until_found: bool = False) -> list[str]:
         return []
 
     def spin_once(self, timeout: float) -> None:
@@ -429,3 +434,35 @@ def test_a_summary_csv_that_cannot_be_written_is_a_loss_naming_it(
     assert losses == [f"could not write {folder / 'summary.csv'}: No space left on device"]
     assert not (folder / "summary.csv").exists()          # ... is not left to look like one
     assert not any("summary:" in line for line in bringup.trial_paths(folder, "f", False))
+
+
+# --- one trial per namespace and domain on this machine ---------------------------------
+
+_HOLD_LOCK = """
+import sys, time
+from pm_bringup.trial_lock import TrialLock
+lock = TrialLock(sys.argv[1], sys.argv[2])
+print("held" if lock.acquire() is None else "refused", flush=True)
+time.sleep(120)
+"""
+
+
+def test_a_trial_s_lock_names_the_process_holding_it_and_dies_with_it():
+    namespace = f"/lock_test_{os.getpid()}"
+    holder = subprocess.Popen([sys.executable, "-c", _HOLD_LOCK, "7", namespace],
+                              stdout=subprocess.PIPE, text=True)
+    try:
+        assert holder.stdout is not None and holder.stdout.readline().strip() == "held"
+        second = TrialLock("7", namespace)
+        assert second.acquire() == holder.pid
+        assert TrialLock("8", namespace).acquire() is None       # another domain: free
+        holder.kill()                                            # SIGKILL: no clean-up
+        holder.wait(60.0)
+        assert second.acquire() is None                          # the kernel released it
+        assert TrialLock("7", namespace).acquire() == os.getpid()
+        second.release()
+        assert TrialLock("7", namespace).acquire() is None
+    finally:
+        if holder.poll() is None:
+            holder.kill()
+            holder.wait(60.0)

@@ -60,7 +60,7 @@ class _QuietListener:
     def other_publishers(self) -> str:
         return ""
 
-    def nodes_in_namespace(self, listen_s: float) -> list[str]:
+    def nodes_in_namespace(self, listen_s: float, until_found: bool = False) -> list[str]:
         return []
 
     def close(self) -> None:

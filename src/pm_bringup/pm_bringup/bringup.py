@@ -45,6 +45,7 @@ from pm_ilc_controller.metrics import COLUMNS, Limits, format_table, true_error_
     write_csv, summary_rows as metric_summary_rows
 from pm_ros_common.realtime import PRIORITY_ENV
 
+from .trial_lock import TrialLock
 from .checks import check_iterations, check_node_params, check_trial_name, trial_namespace, \
     with_absolute_files
 
@@ -63,6 +64,9 @@ SUMMARY_GRACE_S = 10.0
 GRAPH_CHECK_PERIOD_S = 0.5
 #: before starting its nodes, how long bring-up listens for nodes already in its namespace [s]
 NAMESPACE_CHECK_S = 1.5
+#: when another bring-up on this machine holds the trial's lock (trial_lock.py), how long
+#: discovery is given to name its nodes for the refusal [s]
+NAMING_WAIT_S = 10.0
 #: controller modes whose start and end bring-up prints with the reason (controller_status)
 NOTABLE_MODES = ("watchdog", "fault", "resuming")
 #: the controller's fault_kind for a learning-buffer save that failed
@@ -498,25 +502,31 @@ class _SummaryListener:
         return ""
 
     def nodes_in_namespace(self, listen_s: float, settle_s: float = 1.0,
-                           longest_s: float = 3.0 * NAMESPACE_CHECK_S) -> list[str]:
+                           longest_s: float = 3.0 * NAMESPACE_CHECK_S,
+                           until_found: bool = False) -> list[str]:
         """Return the other nodes of this namespace seen within ``listen_s`` of discovery.
 
         While the graph still grows, listening goes on until it has been still for
-        ``settle_s``, at most ``longest_s`` in all: on a loaded machine discovery
-        names a running trial's nodes one by one, over seconds.
+        ``settle_s``, at most ``longest_s`` in all (or ``listen_s`` if longer): on a
+        loaded machine discovery names a running trial's nodes one by one, over
+        seconds.  ``until_found``: return as soon as one is named.
         """
         started = time.monotonic()
         deadline = started + listen_s
+        longest = started + max(listen_s, longest_s)
         seen = 0
-        while True:
-            now = time.monotonic()
-            if now >= deadline:
-                break
+        found = self._others()
+        while not (until_found and found) and time.monotonic() < deadline:
             self._rclpy.spin_once(self.node, timeout_sec=0.05)
             known = len(self.node.get_node_names_and_namespaces())
             if known != seen:
                 seen = known
-                deadline = min(max(deadline, time.monotonic() + settle_s), started + longest_s)
+                deadline = min(max(deadline, time.monotonic() + settle_s), longest)
+            found = self._others()
+        return found
+
+    def _others(self) -> list[str]:
+        """Return the nodes of this namespace in the graph, this listener left out."""
         mine = self.node.get_namespace()
         found = sorted(f"{ns.rstrip('/')}/{name}"
                        for name, ns in self.node.get_node_names_and_namespaces() if ns == mine)
@@ -693,6 +703,7 @@ def run_trial(scenario: Scenario, scenario_path: Path, iterations: int, clock_mo
     caller_range = os.environ.get(DISCOVERY_RANGE)
     os.environ[DISCOVERY_RANGE] = env[DISCOVERY_RANGE]
     listener = _SummaryListener(namespace)
+    lock = TrialLock(env.get("ROS_DOMAIN_ID", "0"), namespace)
     started = time.monotonic()
     interrupted = False
     failed: NodeProcess | None = None
@@ -708,11 +719,18 @@ def run_trial(scenario: Scenario, scenario_path: Path, iterations: int, clock_mo
     previous_sigint = signal.signal(signal.SIGINT, signal.default_int_handler)
     try:
         try:
-            in_use = listener.nodes_in_namespace(NAMESPACE_CHECK_S)
-            if in_use:
+            holder = lock.acquire()
+            # Held here: discovery is given the time it needs to name the holder's nodes.
+            in_use = listener.nodes_in_namespace(
+                NAMESPACE_CHECK_S if holder is None else NAMING_WAIT_S,
+                until_found=holder is not None)
+            if in_use or holder is not None:
+                by = ", ".join(in_use) or "nodes discovery has not named yet"
+                if holder:
+                    by += f" (pm_bringup, pid {holder}, on this machine)"
                 raise RuntimeError(f"the namespace {namespace} of trial '{trial}' is in use by "
-                                   f"{', '.join(in_use)}: another pm_bringup --trial {trial} is "
-                                   "running on this domain; choose another --trial name")
+                                   f"{by}: another pm_bringup --trial {trial} is running on "
+                                   "this domain; choose another --trial name")
             processes.start(env, rt_priority)
             print(f"[pm_bringup] trial '{trial}' (namespace {namespace}): {iterations} "
                   f"iterations of {scenario.name}, "
@@ -775,6 +793,7 @@ def run_trial(scenario: Scenario, scenario_path: Path, iterations: int, clock_mo
             codes = processes.stop()
             discovery = listener.discovery_state()
             listener.close()
+            lock.release()
             if caller_range is None:
                 os.environ.pop(DISCOVERY_RANGE, None)
             else:
