@@ -11,6 +11,7 @@ must do"), so bring-up starts either with the same ``start.*`` and
 
 from __future__ import annotations
 
+import time
 from array import array
 from typing import Any, Callable
 
@@ -38,6 +39,10 @@ __all__ = ["PlantTopics", "true_state_topic", "declare_plant_start", "declare_si
 _MARKER = 1.0e300          # a value no template field holds: finds the offsets to patch
 _START_POLL_S = 0.02       # wall period of the start-gate poll
 _STATUS_PERIOD_S = 1.0     # sim_status period (wall)
+#: how long a pressure_command writer whose node the graph does not name yet is given to be
+#: named before it counts as a second commander [s] (PlantTopics._commanders)
+UNNAMED_GRACE_S = 3.0
+_NOT_YET_NAMED = -1        # _commanders: a publisher in its grace
 
 
 def _joint_state_template() -> CdrTemplate:
@@ -99,6 +104,8 @@ class PlantTopics:
             self.command_type, PRESSURE_COMMAND.name, on_command, qos_profile(command_qos),
             raw=True, event_callbacks=SubscriptionEventCallbacks(matched=self._on_matched))
         self._commanders_of: tuple[int, int] | None = None   # (matched, distinct nodes)
+        self._unnamed_since: float | None = None   # when a publisher was first seen unnamed
+        self._unnamed_logged: float | None = None
         self.reference_type = msg_type(REFERENCE_TRAJECTORY)
         node.create_subscription(self.reference_type, REFERENCE_TRAJECTORY.name,   # any bytes
                                  on_reference, qos_profile(REFERENCE_TRAJECTORY), raw=True)
@@ -123,6 +130,8 @@ class PlantTopics:
         publishers = self.command_sub.get_publisher_count()   # one C call: no allocation
         if publishers > 1:
             publishers = self._commanders(publishers)
+            if publishers == _NOT_YET_NAMED:
+                return self._held_until_named(command, loop)
         if loop.needs_screening(command[1], publishers):
             return self._screened(command, publishers, loop)
         return command
@@ -160,6 +169,26 @@ class PlantTopics:
             return None
         return command[0], self.safe_pa
 
+    def _held_until_named(self, command: tuple[int, float], loop: PlantLoop
+                          ) -> tuple[int, float] | None:
+        """Refuse a command quietly while a publisher's node is not yet named in the graph.
+
+        Counted in ``foreign_commands`` (it came with more than one publisher matched),
+        but no ERROR: most likely a controller started again, whose node the graph
+        names a moment after its writer matched.  Lockstep waits (the stall resend
+        brings the loop back), realtime holds the safe pressure.
+        """
+        loop.foreign_commands += 1
+        if self._unnamed_logged is not self._unnamed_since:
+            self._unnamed_logged = self._unnamed_since
+            self._node.get_logger().warn(
+                f"a publisher on {PRESSURE_COMMAND.name} is not named in the graph yet "
+                f"({self._publishers()}): commands refused until it is, at most "
+                f"{UNNAMED_GRACE_S:g} s, then it counts as a commander of its own")
+        if loop.mode == "lockstep":
+            return None
+        return command[0], self.safe_pa
+
     def _on_matched(self, _info: Any) -> None:
         self._commanders_of = None       # a publisher came or went: look at the graph again
 
@@ -178,8 +207,19 @@ class PlantTopics:
             return cached[1]
         infos = self._node.get_publishers_info_by_topic(PRESSURE_COMMAND.name)
         nodes = {(i.node_namespace, i.node_name) for i in infos}
-        known = not any(name.startswith("_NODE_NAME_UNKNOWN") for _ns, name in nodes)
-        self._commanders_of = (matched, len(nodes)) if known else None
+        if not any(name.startswith("_NODE_NAME_UNKNOWN") for _ns, name in nodes):
+            self._unnamed_since = None
+            self._commanders_of = (matched, len(nodes))
+            return len(nodes)
+        # A writer whose node the graph cannot name yet (its ros_discovery_info comes after
+        # the writer's match): not judged for UNNAMED_GRACE_S, then a commander of its own
+        # (a DDS writer that never names a node).  Looked up again at every command meanwhile.
+        self._commanders_of = None
+        now = time.monotonic()
+        if self._unnamed_since is None:
+            self._unnamed_since = now
+        if now - self._unnamed_since < UNNAMED_GRACE_S:
+            return _NOT_YET_NAMED
         return len(nodes)
 
     def _publishers(self) -> str:
