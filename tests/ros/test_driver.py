@@ -171,14 +171,13 @@ def stamps_on_grid(controller: Controller) -> list[int]:
 def largest_stamp_jump(controller: Controller) -> tuple[int, float]:
     """Return where the stamps jump most (the index after the jump) and the jump in s.
 
-    Also checks that no sample was stamped after it arrived here (the realtime stamps
-    are on this machine's ROS clock; 5 ms for the grid point ahead and rounding): a
-    link re-anchored on the wall clock is never ahead of it.  Where it arrived late
-    (a loaded machine) says nothing about the stamps, so only this bound is used.
+    Found in the stamps, not in the arrival times: a loaded machine delays arrivals,
+    never the stamps.  (Nor can a stamp be held against its arrival: the grid's epoch
+    is the first sample's arrival rounded up to the grid, so a later sample that
+    arrives sooner after its sampling comes before its stamp; the re-anchoring
+    arithmetic itself is checked exactly on a fake clock in tests/pure/test_rig_link.py.)
     """
     stamps = stamps_on_grid(controller)
-    ahead = [(s, t) for s, _, t in controller.states if s > t + 5_000_000]
-    assert not ahead, f"stamped after they arrived: {ahead[:3]}"
     gap_at = max(range(1, len(stamps)), key=lambda i: stamps[i] - stamps[i - 1])
     return gap_at, (stamps[gap_at] - stamps[gap_at - 1]) / 1e9
 
@@ -322,9 +321,9 @@ def test_a_board_that_restarted_while_unplugged_is_re_anchored_on_the_wall_clock
     spin_until(lambda: int(ctl.last().get("board_restarts", "0")) == 1, 8.0, "a restart")
     n = len(ctl.states)
     spin_until(lambda: len(ctl.states) >= n + 300, 10.0, "states after the restart")
-    # Still increasing and on the grid, never ahead of the wall clock, and across the
-    # restart (the counter from 0) a jump of at least the time unplugged: the stamps
-    # follow the wall clock, neither the counter nor the old epoch.
+    # Still increasing and on the grid, and across the restart (the counter from 0) a
+    # jump of at least the time unplugged: the stamps follow the wall clock, neither the
+    # counter nor the old epoch (tests/pure/test_rig_link.py: the jump to the sample).
     gap_at, jump_s = largest_stamp_jump(ctl)
     assert jump_s > 0.35, jump_s
     stamps = stamps_on_grid(ctl)
