@@ -64,6 +64,9 @@ SUMMARY_GRACE_S = 10.0
 GRAPH_CHECK_PERIOD_S = 0.5
 #: before starting its nodes, how long bring-up listens for nodes already in its namespace [s]
 NAMESPACE_CHECK_S = 1.5
+#: how long bring-up waits for discovery to name a second publisher it found, for the line
+#: that stops the trial [s]
+INTRUDER_NAMING_S = 3.0
 #: when another bring-up on this machine holds the trial's lock (trial_lock.py), how long
 #: discovery is given to name its nodes for the refusal [s]
 NAMING_WAIT_S = 10.0
@@ -494,6 +497,13 @@ class _SummaryListener:
         for topic in self._exclusive_topics:
             infos = self.node.get_publishers_info_by_topic(topic)
             if len(infos) > 1:
+                # Found: before saying so, give discovery a moment to name the nodes (a
+                # writer is matched before its node's name arrives); the stop waits for it.
+                deadline = time.monotonic() + INTRUDER_NAMING_S
+                while any("UNKNOWN" in i.node_name for i in infos) and \
+                        time.monotonic() < deadline:
+                    self._rclpy.spin_once(self.node, timeout_sec=0.05)
+                    infos = self.node.get_publishers_info_by_topic(topic) or infos
                 names = ", ".join(sorted(
                     f"{i.node_namespace.rstrip('/')}/{i.node_name}"
                     if "UNKNOWN" not in i.node_name else "a node not yet named in the graph"
