@@ -324,14 +324,9 @@ class PdIlcLaw(PTypeIlcLaw):
         out.u = u_ilc + u_fb
         return out
 
-    def alignment_step(self, x1: Any, x2: Any, x1r: Any, x2r: Any, x2r_dot: Any) -> LawSample:
-        """Return the PD feedback alone, storing nothing (the lead-in is tracked, not learned)."""
-        out = self._report(x1, x2, x1r, x2r, x2r_dot)
-        u_fb = -(self._kp * out.e1 + self._kd * out.e2)
-        out.u_ilc = self._zero
-        out.u_r = u_fb
-        out.u = u_fb
-        return out
+    # The lead-in is tracked by the PD feedback alone, storing nothing (not learned): the
+    # PD law's own step, on the same attributes (_report, _kp, _kd, _zero).
+    alignment_step = PdFeedbackLaw._feedback
 
 
 #: ``controller.law`` value -> law class.
