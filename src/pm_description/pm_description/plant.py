@@ -36,7 +36,7 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass, field, replace
-from typing import Any, Callable, Protocol
+from typing import Any, Callable, Protocol, Sequence
 
 import numpy as np
 
@@ -238,6 +238,41 @@ class SensorNoise:
             n = rng.standard_normal(shape)
             return n[0] * position_std, n[1] * velocity_std
         return draw_batch
+
+    def source_per_set(self, seeds: Sequence[int],
+                       block: int = 1000) -> Callable[[], tuple[Any, Any]]:
+        """Return a function drawing one sample's noise for a batch, one generator per set.
+
+        Set ``s`` draws from a generator seeded with ``seeds[s]``, in the order
+        :meth:`source` draws for a single system (one ``standard_normal(2)``,
+        position then velocity, per sample): each set gets bit for bit the noise of
+        a run of it alone with ``seed = seeds[s]``, whatever the batch it runs in
+        (a study's chunks).  ``source(batch_shape)`` instead draws one array for
+        the whole batch from ``seed``, so there a set's noise depends on the batch.
+        The draws are made ``block`` samples at a time (the generators' streams do
+        not depend on how many values a call takes).  Disabled noise draws nothing.
+        """
+        if not self.enabled:
+            return lambda: (0.0, 0.0)
+        if block < 1:
+            raise ValueError(f"block = {block!r} must be >= 1")
+        generators = [np.random.default_rng(int(seed)) for seed in seeds]
+        if not generators:
+            raise ValueError("source_per_set needs at least one seed")
+        position_std, velocity_std = self.position_std, self.velocity_std
+        pending: list[tuple[Any, Any]] = []
+
+        def refill() -> None:
+            normals = np.stack([rng.standard_normal((block, 2)) for rng in generators], axis=-1)
+            positions = normals[:, 0, :] * position_std  # (block, sets)
+            velocities = normals[:, 1, :] * velocity_std
+            pending.extend(zip(positions[::-1], velocities[::-1]))
+
+        def draw_per_set() -> tuple[Any, Any]:
+            if not pending:
+                refill()
+            return pending.pop()
+        return draw_per_set
 
 
 #: dx2/dt as a function of (t, x1, x2, u) on fixed branches (:meth:`Plant.dynamics`).

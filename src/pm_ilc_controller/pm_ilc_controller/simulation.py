@@ -19,12 +19,12 @@ from __future__ import annotations
 import time
 from dataclasses import dataclass, field
 from operator import attrgetter
-from typing import Any, Callable
+from typing import Any, Callable, Sequence
 
 import numpy as np
 
 from pm_description.numerics import ARRAY, SCALAR
-from pm_description.plant import PlantSimulator
+from pm_description.plant import Plant, PlantSimulator
 from pm_description.scenario import ControllerSettings, Scenario
 from pm_description.trajectory import PeriodicReference
 
@@ -70,7 +70,9 @@ def simulate(scenario: Scenario, iterations: int, settings: ControllerSettings |
              batch_shape: tuple[int, ...] = (),
              progress: Callable[[int, dict[str, np.ndarray]], None] | None = None,
              initial_buffers: LearningBuffers | None = None,
-             check: bool = True, keep_signals: bool = True) -> TrialRecord:
+             check: bool = True, keep_signals: bool = True,
+             true_plant: Plant | None = None,
+             noise_seeds: Sequence[int] | None = None) -> TrialRecord:
     """Run ``iterations`` learning iterations of ``scenario`` offline.
 
     ``settings`` overrides the scenario's controller settings (arrays of shape
@@ -82,6 +84,14 @@ def simulate(scenario: Scenario, iterations: int, settings: ControllerSettings |
     ``iterations x N x sets``.
     Without ``initial_buffers`` the law starts from ``learning.initial_input``
     (zero, the paper's, by default).
+
+    ``true_plant`` is simulated instead of the scenario's plant (its coefficients
+    may be arrays of ``batch_shape``: a robustness study's plant scalings); the
+    precondition check and a model-based ``initial_input`` keep using the
+    scenario's plant, the model the law was designed on.  ``noise_seeds`` (a
+    batch only: one seed per set) gives each set its own noise generator,
+    :meth:`~pm_description.plant.SensorNoise.source_per_set`, so that a set's
+    noise does not depend on the batch it runs in.
     """
     if int(iterations) != iterations or iterations < 1:
         raise ValueError(f"iterations = {iterations!r} must be a whole number >= 1")
@@ -89,7 +99,13 @@ def simulate(scenario: Scenario, iterations: int, settings: ControllerSettings |
     reference = scenario.reference()
     plant = scenario.plant()
     x1_0, x2_0 = scenario.initial_state(reference)
-    draw_noise = scenario.noise().source(batch_shape)
+    if noise_seeds is None:
+        draw_noise = scenario.noise().source(batch_shape)
+    elif batch_shape != (len(noise_seeds),):
+        raise ValueError(f"noise_seeds: {len(noise_seeds)} seeds for batch_shape = {batch_shape} "
+                         "(one seed per set of a batch (S,))")
+    else:
+        draw_noise = scenario.noise().source_per_set(noise_seeds)
     first_noise: list[tuple[Any, Any]] = []
     if batch_shape == () and scenario.noise().enabled:
         # As pm_reference does, plan the lead-in from the first *measured* sample: with
@@ -122,7 +138,8 @@ def simulate(scenario: Scenario, iterations: int, settings: ControllerSettings |
     if batch_shape:
         x1_0 = np.full(batch_shape, x1_0)
         x2_0 = np.full(batch_shape, x2_0)
-    sim = PlantSimulator(plant, reference.dt, x1_0, x2_0, substeps=scenario.substeps)
+    sim = PlantSimulator(true_plant if true_plant is not None else plant, reference.dt,
+                         x1_0, x2_0, substeps=scenario.substeps)
     # The plant receives what crossed the interface: (P0 + u) * 1000 Pa, within the valve's
     # range, back in kPa -- bit for bit what the simulator node applies.
     valve = scenario.valve()
