@@ -47,7 +47,8 @@ from pm_description.trajectory import TrajectoryError
 from pm_ilc_controller.law import settings_from_arrays
 from pm_ilc_controller.simulation import simulate
 
-__all__ = ["main", "GridAxis", "parse_axis", "run_sweep", "SWEEP_COLUMNS", "SweepError"]
+__all__ = ["main", "GridAxis", "parse_axis", "parse_values", "run_sweep", "SWEEP_COLUMNS",
+           "SweepError"]
 
 #: (column, header, unit) of the sweep table after the grid columns.
 SWEEP_COLUMNS: tuple[tuple[str, str, str], ...] = (
@@ -95,35 +96,43 @@ def _setting_name(name: str) -> str:
                      f"{', '.join(sorted(_ALIASES))})")
 
 
-def parse_axis(text: str) -> GridAxis:
-    """``NAME=START:STOP:COUNT`` or ``NAME=V1,V2,...`` -> a :class:`GridAxis`."""
-    name, sep, spec = text.partition("=")
-    if not sep or not name.strip() or not spec.strip():
-        raise SweepError(f"--grid {text!r}: expected NAME=START:STOP:COUNT or NAME=V1,V2,...")
-    name = _setting_name(name.strip())
+def parse_values(option: str, text: str, spec: str) -> tuple[float, ...]:
+    """``START:STOP:COUNT`` or ``V1,V2,...`` -> distinct finite values.
+
+    ``option`` and ``text`` (the whole argument) name the input in the errors.
+    """
     try:
         if ":" in spec:
             parts = spec.split(":")
             if len(parts) != 3:
-                raise SweepError(f"--grid {text!r}: a range is START:STOP:COUNT")
+                raise SweepError(f"{option} {text!r}: a range is START:STOP:COUNT")
             start, stop = float(parts[0]), float(parts[1])
             count = int(parts[2])
             if count < 1:
-                raise SweepError(f"--grid {text!r}: COUNT = {count} must be >= 1")
+                raise SweepError(f"{option} {text!r}: COUNT = {count} must be >= 1")
             values = tuple(np.linspace(start, stop, count).tolist())
         else:
             values = tuple(float(v) for v in spec.split(",") if v.strip())
     except ValueError as exc:
         if isinstance(exc, SweepError):
             raise
-        raise SweepError(f"--grid {text!r}: not numbers ({exc})") from None
+        raise SweepError(f"{option} {text!r}: not numbers ({exc})") from None
     if not values:
-        raise SweepError(f"--grid {text!r}: no values")
+        raise SweepError(f"{option} {text!r}: no values")
     if not all(math.isfinite(v) for v in values):
-        raise SweepError(f"--grid {text!r}: values must be finite")
+        raise SweepError(f"{option} {text!r}: values must be finite")
     if len(set(values)) != len(values):
-        raise SweepError(f"--grid {text!r}: repeated values")
-    return GridAxis(name, values)
+        raise SweepError(f"{option} {text!r}: repeated values")
+    return values
+
+
+def parse_axis(text: str) -> GridAxis:
+    """``NAME=START:STOP:COUNT`` or ``NAME=V1,V2,...`` -> a :class:`GridAxis`."""
+    name, sep, spec = text.partition("=")
+    if not sep or not name.strip() or not spec.strip():
+        raise SweepError(f"--grid {text!r}: expected NAME=START:STOP:COUNT or NAME=V1,V2,...")
+    name = _setting_name(name.strip())
+    return GridAxis(name, parse_values("--grid", text, spec))
 
 
 def _grid_sets(axes: Sequence[GridAxis]) -> list[tuple[float, ...]]:
