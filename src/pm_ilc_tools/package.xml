@@ -3,7 +3,7 @@
 <package format="3">
   <name>pm_ilc_tools</name>
   <version>0.1.0</version>
-  <description>Offline tools of pm-ilc (no ROS graph): the paper's reproduction, the comparison of laws, gain sweeps, the analysis of recorded bags and the figures.</description>
+  <description>Offline tools of pm-ilc (no ROS graph): the paper's reproduction, the comparison of laws, gain sweeps, robustness studies on Dask, the analysis of recorded bags and the figures.</description>
   <maintainer email="pm-ilc@example.com">pm-ilc maintainers</maintainer>
   <license>Apache-2.0</license>
 
@@ -13,6 +13,7 @@
   <exec_depend>python3-numpy</exec_depend>
   <exec_depend>python3-matplotlib</exec_depend>
   <exec_depend>python3-mcap-pip</exec_depend>
+  <exec_depend>python3-distributed</exec_depend>
   <test_depend>python3-pytest</test_depend>
 
   <export>

@@ -27,6 +27,7 @@ setup(
             'pm_ilc_analyze = pm_ilc_tools.analyze_cli:main',
             'pm_ilc_compare = pm_ilc_tools.compare_cli:main',
             'pm_ilc_sweep = pm_ilc_tools.sweep_cli:main',
+            'pm_ilc_study = pm_ilc_tools.study_cli:main',
         ],
     },
 )

@@ -34,6 +34,7 @@ ROSDEP_KEY = {
     "matplotlib": "python3-matplotlib",
     "mcap": "python3-mcap-pip",
     "serial": "python3-serial",   # pyserial
+    "distributed": "python3-distributed",  # dask.distributed (Debian's name)
 }
 # Imports a package may make without an <exec_depend>: lazy, optional back-ends only.
 OPTIONAL_IMPORTS = {

@@ -8,7 +8,8 @@ log |e1| panel beside the paper's linear one (on +-kb1 the late iterations
 are a flat line); legends sit outside the axes, clear of the barrier lines;
 the convergence figure can mark the iterations that crossed a barrier or
 violated a constraint; :func:`energy` draws the composite energy E_i(T) of
-(9) that Theorem 1 bounds.
+(9) that Theorem 1 bounds; :func:`study_distributions` the spread of a
+robustness study's final error and barrier margin over its parameter sets.
 """
 
 from __future__ import annotations
@@ -27,7 +28,7 @@ import matplotlib.pyplot as plt  # noqa: E402 - after matplotlib.use
 from matplotlib.ticker import MaxNLocator  # noqa: E402 - after matplotlib.use
 
 __all__ = ["error_profiles", "control_profile", "convergence", "states_with_constraints",
-           "pick_iterations", "energy", "VIOLATION_MARKS"]
+           "pick_iterations", "energy", "study_distributions", "VIOLATION_MARKS"]
 
 #: How :func:`convergence` marks an iteration: kind -> (legend text, marker style).
 VIOLATION_MARKS: dict[str, tuple[str, dict[str, Any]]] = {
@@ -251,5 +252,55 @@ def states_with_constraints(t: np.ndarray, x1: np.ndarray, x2: np.ndarray, x1r: 
         _legend_outside(ax)
     ax1.set_title(f"states and constraints -- {title}")
     ax2.set_xlabel("t within the period [s]")
+    fig.tight_layout()
+    return _save(fig, path)
+
+
+def study_distributions(final_rms_e1: np.ndarray, min_margin: np.ndarray, path: Path,
+                        groups: Mapping[str, np.ndarray] | None = None,
+                        title: str = "") -> Path:
+    """Histogram of the final RMS e1 and ECDF of the minimum barrier margin over a study.
+
+    One value per parameter set; ``groups`` (label -> boolean mask over the sets)
+    draws one curve per group, otherwise one for all sets.  Sets with a non-finite
+    value (diverged) are left out and counted in the panel titles.  The margin
+    ``min(1 - max|e1|/kb1, 1 - max|gamma2|/kb2)`` is > 0 inside the barriers (8):
+    the ECDF's height at 0 is the fraction of sets that reached one.
+    """
+    rms = np.asarray(final_rms_e1, dtype=float)
+    margin = np.asarray(min_margin, dtype=float)
+    chosen = dict(groups) if groups else {"all sets": np.ones(rms.shape, dtype=bool)}
+    fig, (ax_rms, ax_margin) = plt.subplots(1, 2, figsize=(12, 4.4))
+    finite_rms = rms[np.isfinite(rms) & (rms > 0)]
+    if finite_rms.size:
+        lo, hi = np.min(finite_rms), np.max(finite_rms)
+        edges = np.geomspace(lo, hi if hi > lo else lo * 1.01, 41)
+    else:
+        edges = np.geomspace(1e-6, 1e-2, 41)
+    for label, mask in chosen.items():
+        values = rms[mask & np.isfinite(rms) & (rms > 0)]
+        ax_rms.hist(values, bins=edges, histtype="step", linewidth=1.3,
+                    label=f"{label} ({values.size})")
+        values = np.sort(margin[mask & np.isfinite(margin)])
+        if values.size:
+            ecdf = np.arange(1, values.size + 1) / values.size
+            ax_margin.step(values, ecdf, where="post", label=f"{label} ({values.size})")
+    ax_rms.set_xscale("log")
+    ax_rms.set_xlabel("final-iteration RMS $e_1$ (true) [m]")
+    ax_rms.set_ylabel("parameter sets")
+    ax_margin.axvline(0.0, color="k", lw=1.0, ls="--", label="barrier (margin 0)")
+    ax_margin.set_xlabel(r"min barrier margin  min$(1-\max|e_1|/k_{b1},\ "
+                         r"1-\max|\gamma_2|/k_{b2})$")
+    ax_margin.set_ylabel("fraction of sets with margin <= x")
+    ax_margin.set_ylim(0.0, 1.02)
+    left_out = int(np.count_nonzero(~np.isfinite(rms)))
+    note = f" ({left_out} diverged, left out)" if left_out else ""
+    ax_rms.set_title("final error" + note)
+    ax_margin.set_title("barrier margin (ECDF)" + note)
+    for ax in (ax_rms, ax_margin):
+        ax.grid(True, alpha=0.3)
+    _legend_outside(ax_margin)
+    if title:
+        fig.suptitle(title)
     fig.tight_layout()
     return _save(fig, path)
