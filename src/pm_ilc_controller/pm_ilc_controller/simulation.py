@@ -72,7 +72,8 @@ def simulate(scenario: Scenario, iterations: int, settings: ControllerSettings |
              initial_buffers: LearningBuffers | None = None,
              check: bool = True, keep_signals: bool = True,
              true_plant: Plant | None = None,
-             noise_seeds: Sequence[int] | None = None) -> TrialRecord:
+             noise_seeds: Sequence[int] | None = None,
+             signals: Sequence[str] | None = None) -> TrialRecord:
     """Run ``iterations`` learning iterations of ``scenario`` offline.
 
     ``settings`` overrides the scenario's controller settings (arrays of shape
@@ -91,10 +92,18 @@ def simulate(scenario: Scenario, iterations: int, settings: ControllerSettings |
     scenario's plant, the model the law was designed on.  ``noise_seeds`` (a
     batch only: one seed per set) gives each set its own noise generator,
     :meth:`~pm_description.plant.SensorNoise.source_per_set`, so that a set's
-    noise does not depend on the batch it runs in.
+    noise does not depend on the batch it runs in.  ``signals`` names the
+    :data:`RECORDED_SIGNALS` to record (all by default; ``x1`` always): a large
+    batch that needs a few spends less time storing the rest.
     """
     if int(iterations) != iterations or iterations < 1:
         raise ValueError(f"iterations = {iterations!r} must be a whole number >= 1")
+    # x1 always: the record's shape (iterations, samples) is read from it
+    recorded = RECORDED_SIGNALS if signals is None else ("x1",) + tuple(
+        name for name in signals if name != "x1")
+    unknown = sorted(set(recorded) - set(RECORDED_SIGNALS))
+    if unknown or not recorded:
+        raise ValueError(f"signals = {list(recorded)!r}: each must be one of {RECORDED_SIGNALS}")
     settings = settings if settings is not None else scenario.controller()
     reference = scenario.reference()
     plant = scenario.plant()
@@ -145,9 +154,13 @@ def simulate(scenario: Scenario, iterations: int, settings: ControllerSettings |
     valve = scenario.valve()
     valve_ops = SCALAR if batch_shape == () else ARRAY
     through_valve = valve.command_through_valve
-    law_signals = tuple(name for name in RECORDED_SIGNALS
+    law_signals = tuple(name for name in recorded
                         if name not in ("x1", "x2", "x1r", "x2r", "e1_true"))
-    read_sample = attrgetter(*law_signals)  # one C call: the LawSample fields, as a tuple
+    # one C call: the LawSample fields, as a tuple
+    read_sample: Callable[[Any], tuple[Any, ...]] = (
+        attrgetter(*law_signals) if len(law_signals) > 1
+        else (lambda out, get=attrgetter(*law_signals): (get(out),)) if law_signals
+        else (lambda out: ()))
     started = time.perf_counter()
 
     def run_phase(x1r: np.ndarray, x2r: np.ndarray, x2r_dot: np.ndarray, learning: bool,
@@ -175,7 +188,14 @@ def simulate(scenario: Scenario, iterations: int, settings: ControllerSettings |
             sim_step(through_valve(out.u, valve_ops))
 
         def put(name: str, column: Any) -> None:
+            if name not in store:
+                return
             target = store[name]
+            if (batch_shape and isinstance(column, tuple) and column
+                    and all(np.shape(v) == batch_shape for v in column)):
+                # a batch's samples, each an array (S,): written in place, no temporary
+                np.stack(column, out=target[row], casting="same_kind")
+                return
             values = np.asarray(column)  # (N,) or (N,) + batch_shape
             target[row] = values.reshape(values.shape + (1,) * (target.ndim - 1 - values.ndim))
 
@@ -184,8 +204,9 @@ def simulate(scenario: Scenario, iterations: int, settings: ControllerSettings |
         put("x2", x2_column)
         put("x1r", x1r)
         put("x2r", x2r)
-        x1_true = np.asarray(x1_column, dtype=float)
-        put("e1_true", x1_true - x1r.reshape(x1r.shape + (1,) * (x1_true.ndim - 1)))
+        if "e1_true" in store:
+            x1_true = np.asarray(x1_column, dtype=float)
+            put("e1_true", x1_true - x1r.reshape(x1r.shape + (1,) * (x1_true.ndim - 1)))
         for name, column in zip(law_signals, zip(*outputs)):
             put(name, column)
 
@@ -193,14 +214,14 @@ def simulate(scenario: Scenario, iterations: int, settings: ControllerSettings |
     if lead is not None:
         m = lead.samples
         lead_store = {name: np.zeros((1, m) + batch_shape, dtype=bool if name in
-                                     _BOOLEAN_SIGNALS else float) for name in RECORDED_SIGNALS}
+                                     _BOOLEAN_SIGNALS else float) for name in recorded}
         run_phase(lead.x1, lead.x2, lead.x2_dot, False, lead_store, 0)
         lead_store = {k: v[0] for k, v in lead_store.items()}
 
     rows = iterations if keep_signals else 1
     signals = {name: np.zeros((rows, n) + batch_shape,
                               dtype=bool if name in _BOOLEAN_SIGNALS else float)
-               for name in RECORDED_SIGNALS}
+               for name in recorded}
     for i in range(iterations):
         row = i if keep_signals else 0
         law.start_iteration()

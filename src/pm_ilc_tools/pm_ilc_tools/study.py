@@ -260,6 +260,9 @@ class SetMetrics:
     mean over a contiguous row), so a set's figures do not depend on the batch.
     """
 
+    #: the signals :meth:`add` reads
+    SIGNALS = ("x1", "x2", "e1", "e1_true", "gamma2", "u", "barrier_reached")
+
     def __init__(self, sets: int, kb1: Any, kb2: Any, position_limit: float,
                  velocity_limit: float) -> None:
         self.kb1 = np.broadcast_to(np.asarray(kb1, dtype=float), (sets,))
@@ -342,7 +345,8 @@ def run_chunk(plan: StudyPlan, start: int, stop: int) -> dict[str, Any]:
     try:
         simulate(scenario, plan.iterations, settings=settings, batch_shape=(sets,),
                  progress=metrics.add, check=False, keep_signals=False, true_plant=true_plant,
-                 noise_seeds=columns["seed"].tolist() if noise.enabled else None)
+                 noise_seeds=columns["seed"].tolist() if noise.enabled else None,
+                 signals=SetMetrics.SIGNALS)
     except ValueError as exc:
         if sets == 1:
             out: dict[str, Any] = _diverged_row()
