@@ -61,7 +61,16 @@ def test_every_axis_reaches_the_sets(serial_rows):
     np.testing.assert_array_equal(serial_rows.columns["scale.c"], [0.8, 0.8, 1.2, 1.2] * 2)
 
 
-def test_a_local_cluster_gives_the_serial_rows(serial_rows):
+def test_a_local_cluster_gives_the_serial_rows(serial_rows, monkeypatch):
+    """Also when the chunks come back last first (each goes to its own place)."""
+    import distributed
+
+    def last_first(futures):
+        futures = list(futures)
+        distributed.wait(futures)
+        return reversed(futures)
+
+    monkeypatch.setattr(distributed, "as_completed", last_first)
     chunks = []
     on_dask = run_study(_noisy_plan(), chunk=3, scheduler="local", workers=2, log=None,
                         on_chunk=lambda done, total, sets: chunks.append((done, total, sets)))
