@@ -2,6 +2,7 @@
 """Robustness study speed: a single run's real-time factor, a 10,000-set study's wall time.
 
     .venv/bin/python bench/study.py [--workers 2] [--chunk 1000] [--no-serial] [--quick]
+                                    [--max-load 2.5 --wait 300]
 
 1. One 20-iteration run of paper_case1 (the float law, ``simulate``): wall time,
    best and median of ``--repeat``, as a real-time factor (simulated s / wall s).
@@ -25,7 +26,7 @@ import sys
 import time
 
 import common  # noqa: F401 - sets up the import path
-from common import Section, load_average, markdown_table, print_sections
+from common import Section, load_average, markdown_table, print_sections, quiet_wait
 
 
 def single_run(iterations: int, repeat: int) -> Section:
@@ -65,7 +66,8 @@ def study_plan(iterations: int, per_axis: int):  # -> StudyPlan
                      (0,), iterations)
 
 
-def study(iterations: int, per_axis: int, workers: int, chunk: int, serial: bool) -> Section:
+def study(iterations: int, per_axis: int, workers: int, chunk: int, serial: bool,
+          max_load: float = 0.0, wait: float = 0.0) -> Section:
     import numpy as np
     from pm_ilc_tools.study import run_study
 
@@ -75,6 +77,8 @@ def study(iterations: int, per_axis: int, workers: int, chunk: int, serial: bool
     runs = [("local", workers)] + ([("serial", 1)] if serial else [])
     results = {}
     for scheduler, count in runs:
+        if max_load > 0:
+            quiet_wait(max_load, wait)
         before = load_average()
         started = time.perf_counter()
         result = run_study(plan, chunk=chunk, scheduler=scheduler, workers=count, log=None)
@@ -85,8 +89,10 @@ def study(iterations: int, per_axis: int, workers: int, chunk: int, serial: bool
         target = "<= 60 s" if scheduler == "local" and count == 2 else ""
         rows.append([label, plan.sets, iterations, chunk, result.chunks,
                      f"{result.wall_time:.1f}", f"{total:.1f}",
-                     f"{plan.sets / result.wall_time:,.0f}", target, before, load_average()])
-        data[scheduler] = {"wall_s": result.wall_time, "total_s": total, "workers": count}
+                     f"{plan.sets / result.wall_time:,.0f}", f"{result.cpu_time:.1f}",
+                     f"{result.cpu_time / count:.1f}", target, before, load_average()])
+        data[scheduler] = {"wall_s": result.wall_time, "total_s": total, "workers": count,
+                           "cpu_s": result.cpu_time}
     n = per_axis
     notes = [f"paper_case1, {n} k2 (30..70) x {n} c x {n} stiffness_low_pressure_mean x {n} "
              f"damping_inflation_mean scalings (0.8..1.2) = {plan.sets} sets: "
@@ -95,7 +101,10 @@ def study(iterations: int, per_axis: int, workers: int, chunk: int, serial: bool
              f"damping_inflation_mean=0.8:1.2:{per_axis} --iterations {iterations} "
              f"--chunk {chunk} --workers {workers}`.  'wall s' runs from the first task "
              "submitted to the last result in; 'with start-up' adds the precondition check "
-             "and the cluster's start and stop."]
+             "and the cluster's start and stop.  'CPU s (chunks)' is the CPU time the chunks "
+             "took (each its thread's): the work, whatever else the machine runs; divided by "
+             "the workers it is the wall time the study would take on that many idle cores "
+             "(an estimate, not a measurement)."]
     if "serial" in results:
         a, b = results["local"].columns, results["serial"].columns
         same = all(np.array_equal(a[k], b[k], equal_nan=True) for k in a)
@@ -103,7 +112,8 @@ def study(iterations: int, per_axis: int, workers: int, chunk: int, serial: bool
         data["identical"] = same
     return Section(f"Robustness study: {plan.sets} sets x {iterations} iterations",
                    markdown_table(["run", "sets", "iterations", "chunk", "chunks", "wall s",
-                                   "wall s with start-up", "sets per s", "target",
+                                   "wall s with start-up", "sets per s", "CPU s (chunks)",
+                                   "CPU s / workers", "target",
                                    "load before", "load after"], rows), notes, data)
 
 
@@ -115,6 +125,10 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--chunk", type=int, default=1000)
     parser.add_argument("--repeat", type=int, default=5)
     parser.add_argument("--no-serial", action="store_true", help="skip the serial comparison")
+    parser.add_argument("--max-load", type=float, default=0.0,
+                        help="before each study run wait (at most --wait s) for the 1-minute "
+                             "load average to drop below this (0: do not wait)")
+    parser.add_argument("--wait", type=float, default=300.0)
     parser.add_argument("--quick", action="store_true",
                         help="2 iterations, 3 values per axis (81 sets), 1 repeat")
     args = parser.parse_args(argv)
@@ -123,7 +137,7 @@ def main(argv: list[str] | None = None) -> int:
         args.chunk = min(args.chunk, 20)
     print_sections([single_run(20 if not args.quick else 2, args.repeat),
                     study(args.iterations, args.per_axis, args.workers, args.chunk,
-                          not args.no_serial)])
+                          not args.no_serial, args.max_load, args.wait)])
     return 0
 
 

@@ -30,6 +30,7 @@ would be tuned; the scaled plants are only simulated.
 
 from __future__ import annotations
 
+import importlib
 import itertools
 import math
 import os
@@ -321,6 +322,18 @@ def _diverged_row() -> dict[str, np.ndarray]:
 def run_chunk(plan: StudyPlan, start: int, stop: int) -> dict[str, Any]:
     """Run sets ``start .. stop-1`` at once; their figures (:data:`STUDY_COLUMNS`) by name.
 
+    Also ``errors`` (below) and ``cpu_s``, the CPU time the chunk took (its thread's):
+    what the study costs whatever else the machine runs.
+    """
+    cpu = time.thread_time()
+    out = _run_span(plan, start, stop)
+    out["cpu_s"] = time.thread_time() - cpu
+    return out
+
+
+def _run_span(plan: StudyPlan, start: int, stop: int) -> dict[str, Any]:
+    """Run sets ``start .. stop-1`` at once (:func:`run_chunk`).
+
     A set whose run fails (non-finite state: the law refuses it) would stop its whole
     batch; then every set of the chunk is run alone, and the failing ones are marked
     ``diverged`` (NaN figures), so that what a set gets never depends on its chunk.
@@ -352,7 +365,7 @@ def run_chunk(plan: StudyPlan, start: int, stop: int) -> dict[str, Any]:
             out: dict[str, Any] = _diverged_row()
             out["errors"] = [(start, str(exc))]
             return out
-        parts = [run_chunk(plan, i, i + 1) for i in range(start, stop)]
+        parts = [_run_span(plan, i, i + 1) for i in range(start, stop)]
         merged: dict[str, Any] = {name: np.concatenate([p[name] for p in parts])
                                   for name, _h, _u in STUDY_COLUMNS}
         merged["errors"] = [e for p in parts for e in p["errors"]]
@@ -369,6 +382,7 @@ class StudyResult:
     errors: list[tuple[int, str]]
     wall_time: float
     chunks: int
+    cpu_time: float                  # s, summed over the chunks (run_chunk's cpu_s)
     where: str                       # "serial", "LocalCluster(2 workers)", an address
 
     @property
@@ -441,8 +455,10 @@ def run_study(plan: StudyPlan, chunk: int = 1000, scheduler: str = "local",
         from distributed import as_completed
 
         client, cluster, where = _dask_client(scheduler, int(workers), connect_timeout)
-        started = time.perf_counter()  # the cluster's start-up is not the study's
         try:
+            # every worker imports the law before the clock starts: start-up, not the study
+            client.run(importlib.import_module, __name__)
+            started = time.perf_counter()
             futures = {client.submit(run_chunk, plan, lo, hi, pure=False): index
                        for index, (lo, hi) in enumerate(spans)}
             for future in as_completed(futures):
@@ -456,7 +472,8 @@ def run_study(plan: StudyPlan, chunk: int = 1000, scheduler: str = "local",
     for name, _h, _u in STUDY_COLUMNS:
         columns[name] = np.concatenate([results[i][name] for i in range(len(spans))])
     errors = [e for i in range(len(spans)) for e in results[i]["errors"]]
-    return StudyResult(plan, columns, errors, wall, len(spans), where)
+    cpu = sum(results[i]["cpu_s"] for i in range(len(spans)))
+    return StudyResult(plan, columns, errors, wall, len(spans), cpu, where)
 
 
 def _percentiles(values: np.ndarray, qs: Sequence[float]) -> list[float]:
