@@ -319,3 +319,50 @@ def test_the_figure_draws_the_distributions(drawn):
     barrier = ecdfs["barrier (margin 0)"]
     assert list(barrier.get_xdata()) == [0.0, 0.0]
     assert ax_margin.get_legend() is not None
+
+
+# --- the example in docs/studies.md ---------------------------------------------------------
+
+ROOT = Path(__file__).resolve().parents[2]
+EXAMPLE = ROOT / "docs" / "studies" / "example" / "study.csv"
+
+
+def _example_plan() -> StudyPlan:
+    """The plan of the docs' example command (docs/studies.md)."""
+    return StudyPlan(load_scenario(paper_scenario_path("paper_case1")),
+                     (parse_axis("k2=30:70:5"),),
+                     (parse_scale("c=0.2:1.8:5", "benchmark"),
+                      parse_scale("stiffness_low_pressure_mean=0.5:1.5:5", "benchmark")),
+                     (0,), 20)
+
+
+def _example_result() -> study.StudyResult:
+    plan = _example_plan()
+    with EXAMPLE.open() as fh:
+        rows = list(csv.DictReader(fh))
+    assert len(rows) == plan.sets
+    columns = {}
+    for name in rows[0]:
+        if name == "set":
+            continue
+        integer = name == "seed" or name in ("barrier_samples", "constraint_samples", "diverged")
+        columns[name] = np.array([int(r[name]) if integer else float(r[name]) for r in rows])
+    for name, values in plan.columns(0, plan.sets).items():
+        np.testing.assert_array_equal(columns[name], values)
+    return study.StudyResult(plan, columns, [], 0.0, 1, 0.0, "serial")
+
+
+def test_the_docs_example_table_is_the_committed_csv():
+    table = study_cli.format_summary(_example_result())
+    page = (ROOT / "docs" / "studies.md").read_text()
+    assert table in page, table
+
+
+def test_the_docs_example_csv_is_what_the_study_computes_now():
+    """A few sets of the committed CSV, recomputed (first, middle, last)."""
+    plan, committed = _example_plan(), _example_result().columns
+    for start in (0, plan.sets // 2, plan.sets - 1):
+        now = run_chunk(plan, start, start + 1)
+        for name, _h, _u in STUDY_COLUMNS:
+            assert now[name][0] == committed[name][start] or (
+                np.isnan(now[name][0]) and np.isnan(committed[name][start])), (start, name)

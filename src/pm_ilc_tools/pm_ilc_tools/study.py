@@ -405,7 +405,10 @@ def _dask_client(scheduler: str, workers: int, connect_timeout: float) -> tuple[
 
     if scheduler == "local":
         cluster = LocalCluster(n_workers=workers, threads_per_worker=1, processes=True,
-                               dashboard_address=None, silence_logs=logging.ERROR)
+                               dashboard_address=None,
+                               # a task's error reaches future.result(); the rest (a
+                               # heartbeat racing the shutdown) is noise on the console
+                               silence_logs=logging.CRITICAL)
         return Client(cluster), cluster, f"LocalCluster ({workers} worker processes)"
     try:
         client = Client(scheduler, timeout=connect_timeout)

@@ -127,8 +127,7 @@ def _build_parser() -> argparse.ArgumentParser:
                         help=f"LocalCluster worker processes (default: the cores, here "
                              f"{default_workers()})")
     parser.add_argument("--chunk", type=int, default=1000,
-                        help="sets per task (1000: the batch size the array law runs fastest "
-                             "at here, see docs/studies.md)")
+                        help="sets per task (1000; docs/studies.md says why)")
     parser.add_argument("--connect-timeout", type=float, default=10.0,
                         help="seconds to wait for a --scheduler address (10)")
     parser.add_argument("--max-sets", type=int, default=1_000_000,
