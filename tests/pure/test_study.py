@@ -328,7 +328,7 @@ EXAMPLE = ROOT / "docs" / "studies" / "example" / "study.csv"
 
 
 def _example_plan() -> StudyPlan:
-    """The plan of the docs' example command (docs/studies.md)."""
+    """Return the plan of the docs' example command (docs/studies.md)."""
     return StudyPlan(load_scenario(paper_scenario_path("paper_case1")),
                      (parse_axis("k2=30:70:5"),),
                      (parse_scale("c=0.2:1.8:5", "benchmark"),
