@@ -3,7 +3,8 @@ r"""``pm_recorder`` node: records every topic of the contract to a rosbag2 MCAP 
 Subscribes to every topic of :data:`pm_description.interface.TOPICS` with its
 contract QoS and ``raw=True``, so what is written is exactly what went over
 the wire (CDR bytes, never deserialized), through
-:class:`pm_bag.Rosbag2Writer`.  The scenario file is
+:class:`pm_bag.Rosbag2Writer`; each topic's callback is built once at start-up
+by :class:`pm_bag.recording.Recording` (the per-message path, pure).  The scenario file is
 stored in the bag as an MCAP metadata record ``pm_ilc.scenario`` (and in
 ``metadata.yaml``'s ``custom_data``), with the trial's name and clock mode.
 
@@ -44,12 +45,12 @@ from typing import Any, Callable
 from rclpy.node import Node
 
 from pm_description import interface as api
-from pm_ros_common.cdr import read_stamp
 from pm_ros_common.node_runner import run_node
 from pm_ros_common.parameters import declare_extra, freeze_parameters
 from pm_ros_common.qos import msg_type, qos_profile
 from pm_description.scenario import ScenarioError
 
+from .recording import Recording, describe_os_error
 from .trial_clock import TIME_BASES, TrialClock
 from .writer import DEFAULT_CHUNK_SIZE, Rosbag2Writer
 
@@ -90,13 +91,13 @@ class RecorderNode(Node):
         if mode not in TIME_BASES:
             raise ScenarioError(f"clock_mode = {mode!r} must be one of {', '.join(TIME_BASES)}")
         self.clock = TrialClock(mode)
-        self.failed = ""           # the write error that stopped the recording, if any
-        self.dropped = 0           # messages received after it
         try:
             scenario_text = Path(scenario_file).read_text() if scenario_file else ""
             self.writer = Rosbag2Writer(Path(folder), chunk_size=chunk_size)
         except OSError as exc:
-            raise ScenarioError(f"pm_recorder cannot create its bag: {_describe(exc)}") from None
+            raise ScenarioError(
+                f"pm_recorder cannot create its bag: {describe_os_error(exc)}") from None
+        self.recording = Recording(self.writer, self.clock, self._stop_recording)
         self.writer.add_metadata(SCENARIO_METADATA, {"path": scenario_file, "yaml": scenario_text})
         self.writer.add_metadata(TRIAL_METADATA, {
             "trial": trial, "plant": plant, "started_unix_ns": str(time.time_ns()),
@@ -110,33 +111,24 @@ class RecorderNode(Node):
                 continue
             topic = _absolute(spec.name, namespace)
             channel = self.writer.add_topic(topic, spec.type_name, qos_profile(spec))
-            callback = self._writer_for(channel, spec is api.STATE)
+            callback = self.recording.callback(channel, spec is api.STATE)
             self._recorded.append((self.create_subscription(
                 msg_type(spec), spec.name, callback, qos_profile(spec), raw=True), callback))
         self.get_logger().info(f"recording {len(self.writer.topic_message_counts())} topics to "
                                f"{folder}")
 
-    def _writer_for(self, channel: int, clock_source: bool) -> Callable[[bytes], None]:
-        """Return the callback that logs one topic; ``clock_source``: it moves the clock."""
-        write = self.writer.write_channel
-        now = time.time_ns
-        log_time = (lambda data: self.clock.on_sample(read_stamp(data))) if clock_source \
-            else (lambda data: self.clock.now())
+    @property
+    def failed(self) -> str:
+        """The write error that stopped the recording ('' while it records)."""
+        return self.recording.failed
 
-        def record(data: bytes) -> None:
-            if self.failed:
-                self.dropped += 1
-                return
-            try:
-                write(channel, data, log_time(data), now())
-            except OSError as exc:
-                self._stop_recording(exc)
-        return record
+    @property
+    def dropped(self) -> int:
+        """Messages not written after a write failed (the failed one included)."""
+        return self.recording.dropped
 
     def _stop_recording(self, exc: OSError) -> None:
         """Say once that a write failed, keep what was written, and end the node (exit 1)."""
-        self.failed = _describe(exc, self._bag_file())
-        self.dropped += 1
         print(f"[pm_recorder] ERROR: cannot write the bag: {self.failed}; it holds the "
               f"{self.writer.message_count} messages before this, readable up to its last "
               "complete chunk (python -m pm_bag recover); recording stopped",
@@ -168,9 +160,9 @@ class RecorderNode(Node):
         try:
             self.writer.close()
         except OSError as exc:
-            self.failed = self.failed or _describe(exc, self._bag_file())
+            self.recording.failed = self.failed or describe_os_error(exc, self._bag_file())
             print(f"[pm_recorder] ERROR: cannot finish the bag: "
-                  f"{_describe(exc, self._bag_file())}; "
+                  f"{describe_os_error(exc, self._bag_file())}; "
                   f"{self.writer.folder} is readable up to its last complete chunk "
                   "(python -m pm_bag recover)", file=sys.stderr, flush=True)
             return
@@ -179,11 +171,6 @@ class RecorderNode(Node):
               f"{self.writer.folder} ({drained} taken at the stop"
               + (f"; {ignored} {api.STATE.name} stamps too far ahead to move the clock"
                  if ignored else "") + ")", file=sys.stderr, flush=True)
-
-
-def _describe(exc: OSError, path: Path | str = "?") -> str:
-    """Return "<file>: <error>" (the errno's words, no traceback); ``path`` if exc has none."""
-    return f"{exc.filename if exc.filename is not None else path}: {exc.strerror or exc}"
 
 
 def main(args: list[str] | None = None) -> None:
