@@ -47,7 +47,7 @@ ROS_MODULES = {
     "pm_ros_common.serialization", "pm_ros_common.reference_codec", "pm_ros_common.diagnostics",
     "pm_reference.reference_node", "pm_ilc_controller.controller_node", "pm_sim_node.sim_node",
     "pm_sim_node.plant_side", "pm_rig_driver.driver_node", "pm_bag.recorder_node",
-    "pm_bag.replay_node", "pm_bringup.bringup", "pm_bringup.ctl_cli",
+    "pm_bag.replay_node", "pm_bringup.bringup", "pm_bringup.ctl_cli", "pm_bringup.loop_host",
     "pm_bag.rclpy_decode",  # decoding into rclpy message classes
 }
 

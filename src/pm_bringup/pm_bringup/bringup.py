@@ -80,7 +80,11 @@ NODE_MODULES = {
     "pm_rig_driver": "pm_rig_driver.driver_node",
 }
 PLANTS = ("sim", "rig")   # --plant: the simulator, or the rig driver (docs/rig.md)
-_PLANT_NODES = ("pm_sim", "pm_rig_driver", "pm_board_emulator")
+#: --host: every node its own process, or the plant and the controller in one (loop_host.py)
+HOSTS = ("separate", "composed")
+#: the composed host's process (pm_sim + pm_ilc_controller on one executor)
+LOOP_HOST = "pm_loop_host"
+_PLANT_NODES = ("pm_sim", "pm_rig_driver", "pm_board_emulator", LOOP_HOST)
 #: Safety settings for lockstep trials: a simulated plant waits for its command, so a
 #: pause of the loop (a loaded machine) is no danger, and a short watchdog would
 #: only interrupt a deterministic trial; a dead peer is still noticed within 1 s, and
@@ -602,6 +606,25 @@ def _plant_nodes(plant: str, folder: Path, params: Path, overrides: dict[str, An
     return nodes
 
 
+def composed_host(controller: dict[str, Any], plant: dict[str, Any], folder: Path, params: Path,
+                  namespace: str) -> NodeProcess:
+    """Return the one process that runs ``pm_sim`` and ``pm_ilc_controller`` (loop_host.py).
+
+    Each node's bring-up settings (``controller``, ``plant``) go in a params file of
+    their own, keyed by the node's full name (a ``-p`` would reach both nodes).
+    """
+    import yaml
+
+    prefix = namespace.rstrip("/")
+    forced = folder / "logs" / "host_overrides.yaml"
+    forced.write_text(yaml.safe_dump({
+        f"{prefix}/pm_ilc_controller": {"ros__parameters": _nested(controller)},
+        f"{prefix}/pm_sim": {"ros__parameters": _nested(plant)}}, sort_keys=False))
+    command = [sys.executable, "-m", "pm_bringup.loop_host", "--ros-args", "-r",
+               f"__ns:={namespace}", "--params-file", str(params), "--params-file", str(forced)]
+    return NodeProcess(LOOP_HOST, command, folder / "logs" / f"{LOOP_HOST}.log")
+
+
 def _sigterm_as_interrupt(signum: int, frame: Any) -> None:
     """SIGTERM stops a trial as Ctrl-C does: every node stopped, the bag closed."""
     raise KeyboardInterrupt
@@ -639,8 +662,8 @@ def run_trial(scenario: Scenario, scenario_path: Path, iterations: int, clock_mo
               log: Any = sys.stderr, plant: str = "sim",
               rig: dict[str, Any] | None = None,
               node_params: dict[str, dict[str, Any]] | None = None,
-              rt_priority: int = 0, losses: list[str] | None = None
-              ) -> tuple[Path, list[dict[str, Any]]]:
+              rt_priority: int = 0, losses: list[str] | None = None,
+              host: str = "separate") -> tuple[Path, list[dict[str, Any]]]:
     """Run one trial; returns its folder and the per-iteration rows.
 
     ``losses`` (if given) receives one line for each thing the trial lost that its
@@ -649,8 +672,14 @@ def run_trial(scenario: Scenario, scenario_path: Path, iterations: int, clock_mo
 
     ``node_params`` (node name -> {parameter: value}) are passed as ``-p`` to that
     node after bring-up's own settings (so they win); in lockstep
-    :data:`LOCKSTEP_SAFETY` comes first.
+    :data:`LOCKSTEP_SAFETY` comes first.  ``host`` 'composed' runs the simulator and
+    the controller in one process (:func:`composed_host`; not with the rig yet).
     """
+    if host not in HOSTS:
+        raise ScenarioError(f"--host {host!r} must be one of {', '.join(HOSTS)}")
+    if host == "composed" and plant != "sim":
+        raise ScenarioError("--host composed runs with --plant sim only (the rig driver is "
+                            "not composed yet): use --host separate")
     extra: dict[str, dict[str, Any]] = {}
     for source in ((LOCKSTEP_SAFETY if clock_mode == "lockstep" else {}), node_params or {}):
         for node, values in source.items():
@@ -678,23 +707,30 @@ def run_trial(scenario: Scenario, scenario_path: Path, iterations: int, clock_mo
             "scenario_file": str(scenario_file),
             "clock_mode": clock_mode, **extra.get("pm_recorder", {})}, namespace),
             folder / "logs" / "pm_recorder.log"))
-    nodes.append(NodeProcess("pm_ilc_controller", node_command("pm_ilc_controller", params, {
+    controller = {
         "trial.iterations": iterations, "buffers.directory": str(buffers),
         "start.min_command_subscribers": 1 + int(record),
-        "start.min_state_subscribers": int(record), **extra.get("pm_ilc_controller", {})},
-        namespace),
-        folder / "logs" / "pm_ilc_controller.log"))
+        "start.min_state_subscribers": int(record), **extra.get("pm_ilc_controller", {})}
+    if host == "separate":
+        nodes.append(NodeProcess("pm_ilc_controller", node_command(
+            "pm_ilc_controller", params, controller, namespace),
+            folder / "logs" / "pm_ilc_controller.log"))
     nodes.append(NodeProcess("pm_reference", node_command("pm_reference", params, {
         "start.min_reference_subscribers": int(record), **extra.get("pm_reference", {})},
         namespace),
         folder / "logs" / "pm_reference.log"))
-    nodes += _plant_nodes(plant, folder, params, {
+    plant_settings = {
         "start.min_subscribers": subscribers,
         "start.min_pressure_subscribers": int(record),
         "start.min_command_publishers": 1,
         "trial.iterations": iterations,
-        **extra.get("pm_sim" if plant == "sim" else "pm_rig_driver", {})}, clock_mode, rig or {},
-        namespace, scenario_file)
+        **extra.get("pm_sim" if plant == "sim" else "pm_rig_driver", {})}
+    if host == "composed":
+        nodes.append(composed_host(controller, {"clock_mode": clock_mode, **plant_settings},
+                                   folder, params, namespace))
+    else:
+        nodes += _plant_nodes(plant, folder, params, plant_settings, clock_mode, rig or {},
+                              namespace, scenario_file)
     processes = TrialProcesses(nodes)
     env = trial_environment(os.environ)
     print(discovery_report(os.environ, env), file=log)
@@ -895,6 +931,10 @@ def _build_parser() -> argparse.ArgumentParser:
     parser.add_argument("--plant", choices=PLANTS, default="sim",
                         help="sim: the simulator pm_sim (default); rig: the rig driver "
                              "pm_rig_driver talking to the board (docs/rig.md)")
+    parser.add_argument("--host", choices=HOSTS, default="separate",
+                        help="separate: every node its own process (default); composed: the "
+                        "simulator and the controller in one process, one executor, the loop "
+                        "in-process (pm_bringup.loop_host; topics published as before)")
     parser.add_argument("--port", help="rig: the board's serial port (else serial.port of "
                                        "--rig-params, default /dev/ttyACM0)")
     parser.add_argument("--rig-params", type=Path,
@@ -1000,6 +1040,7 @@ def _main(argv: Sequence[str] | None = None) -> int:
                                  plant=args.plant, rig={"port": args.port, "emulate": args.emulate,
                                                         "params": args.rig_params},
                                  node_params=node_params, rt_priority=args.rt_priority,
+                                 host=args.host,
                                  losses=losses)
     except (ScenarioError, TrajectoryError) as exc:
         print(f"pm_bringup: error: {exc}", file=sys.stderr)

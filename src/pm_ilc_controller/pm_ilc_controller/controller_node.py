@@ -22,15 +22,13 @@ calls the supervisor and publishes what it returns.  See
 
 Start gate: until the reference is known and ``pressure_command`` /
 ``controller_state`` have ``start.min_command_subscribers`` /
-``start.min_state_subscribers`` matched subscribers (the plant, the recorder),
-the node holds the newest state sample and answers it as soon as the gate
-opens, so no first message is lost (in lockstep the simulator waits; in
-realtime older samples go unanswered and the simulator counts them).
+``start.min_state_subscribers`` matched subscribers, the newest state sample is
+held and answered as the gate opens (lockstep: the simulator waits; realtime:
+older samples go unanswered, counted).  A composed host (:mod:`pm_bringup.loop_host`)
+hands the states in and takes the commands in-process (:meth:`IlcControllerNode.compose`).
 
-Start alone::
-
-    python -m pm_ilc_controller.controller_node --ros-args \
-        --params-file src/pm_description/config/paper_case1.yaml
+Start alone: ``python -m pm_ilc_controller.controller_node --ros-args --params-file
+src/pm_description/config/paper_case1.yaml``.
 """
 
 from __future__ import annotations
@@ -50,7 +48,7 @@ from rclpy.parameter import Parameter
 
 from pm_description import interface as api
 from pm_description.scenario import CONTROLLER_NODE
-from pm_ros_common.cdr import joint_names_bytes, read_joint_state, read_stamp
+from pm_ros_common.cdr import joint_names_bytes, read_joint_state, read_stamp, tee
 from pm_ros_common.diagnostics import diagnostic_array
 from pm_ros_common.node_runner import run_node
 from pm_ros_common.parameters import declare_extra, declare_scenario
@@ -148,8 +146,9 @@ class IlcControllerNode(Node):
             event_callbacks=SubscriptionEventCallbacks(
                 liveliness=self._on_reference_liveliness,
                 incompatible_qos=self._on_reference_incompatible))
-        self.create_subscription(msg_type(api.STATE), api.STATE.name, self._on_state,
-                                 qos_profile(api.LOOP_CONSUMER_QOS), raw=True)
+        self._state_sub = self.create_subscription(
+            self._state_type, api.STATE.name, self.take_state, qos_profile(api.LOOP_CONSUMER_QOS),
+            raw=True)
         self.create_subscription(DiagnosticArray, api.SIM_STATUS.name, self._on_plant_status,
                                  qos_profile(api.SIM_STATUS), raw=True)
         self.create_service(srv_type(api.RESET_FAULT), api.RESET_FAULT.name, self._on_reset)
@@ -182,11 +181,11 @@ class IlcControllerNode(Node):
         self.supervisor.start()
         if self._pending is not None:
             pending, self._pending = self._pending, None
-            self._on_state(pending)
+            self.take_state(pending)
 
     # -- the 1 kHz path -------------------------------------------------------
-    def _on_state(self, data: bytes) -> None:
-        """Answer a ``joint_states`` sample, as the CDR bytes that came over the wire."""
+    def take_state(self, data: bytes) -> None:
+        """Answer a ``joint_states`` sample, given as its CDR bytes (DDS or a composed host)."""
         if not self._gate_open:
             stamp = read_stamp(data)
             if stamp is not None and (self._newest_stamp is None or stamp > self._newest_stamp):
@@ -217,6 +216,12 @@ class IlcControllerNode(Node):
             self._publish_law(self._law_cdr.pack(t_ns, supervisor.law_values))
         if supervisor.iteration_complete:
             supervisor.close_iteration()
+
+    def compose(self, command_sink: Any) -> Any:
+        """Composed host: commands also to ``command_sink``; DDS states dropped; -> take_state."""
+        self._publish_command = tee(self._command_pub.publish, command_sink)
+        self._state_sub.callback = lambda _data: None
+        return self.take_state
 
     def _send(self, command: SafeCommand | None) -> None:
         if command is not None:

@@ -16,9 +16,9 @@ return None, and the caller falls back to rclpy's deserializer.
 from __future__ import annotations
 
 import struct
-from typing import Sequence
+from typing import Callable, Sequence
 
-__all__ = ["CdrTemplate", "read_joint_state", "read_fluid_pressure", "read_stamp",
+__all__ = ["CdrTemplate", "tee", "read_joint_state", "read_fluid_pressure", "read_stamp",
            "joint_names_bytes", "find_double", "find_time"]
 
 _ORIGIN = 4                       # CDR alignment is relative to the end of the encapsulation
@@ -171,3 +171,12 @@ def read_fluid_pressure(data: bytes) -> tuple[int, float] | None:
     except struct.error:
         return None
     return sec * 1_000_000_000 + nanosec, pressure
+
+
+def tee(first: Callable[[bytes], None], then: Callable[[bytes], None]
+        ) -> Callable[[bytes], None]:
+    """Return a function giving its bytes to ``first``, then ``then`` (a publish, a hand-off)."""
+    def both(data: bytes) -> None:
+        first(data)
+        then(data)
+    return both

@@ -14,7 +14,7 @@ from rclpy.node import Node
 
 from .realtime import apply_realtime_priority
 
-__all__ = ["EXECUTOR_ENV", "TEARDOWN_GRACE_S", "default_executor", "run_node"]
+__all__ = ["EXECUTOR_ENV", "TEARDOWN_GRACE_S", "default_executor", "run_node", "run_nodes"]
 
 EXECUTOR_ENV = "PM_ILC_EXECUTOR"
 #: once a node stops spinning, how long its teardown (close, destroy_node, DDS) may take
@@ -48,7 +48,18 @@ def default_executor() -> Any:
 
 def run_node(factory: Callable[[], Node], args: Sequence[str] | None = None,
              executor_factory: Callable[[], Any] = default_executor) -> int:
-    """Run a node as the Jazzy ``main`` does: init, spin, always destroy the node and shut down.
+    """Run one node (:func:`run_nodes`); return the exit code."""
+    return run_nodes(lambda nodes: nodes.append(factory()), args, executor_factory)
+
+
+def run_nodes(build: Callable[[list[Node]], None], args: Sequence[str] | None = None,
+              executor_factory: Callable[[], Any] = default_executor) -> int:
+    """Run nodes as the Jazzy ``main`` does: init, spin, always destroy the nodes and shut down.
+
+    ``build`` appends the nodes it creates to the list it is given, one at a time,
+    so those made before a refusal are torn down too; all spin on one executor
+    (a composed host: :mod:`pm_bringup.loop_host`) and are closed and destroyed in
+    reverse order.
 
     SIGINT and SIGTERM: rclpy's handler shuts the context down, the spin ends
     with ExternalShutdownException, and ``node.close()`` (if the node has one)
@@ -73,13 +84,14 @@ def run_node(factory: Callable[[], Node], args: Sequence[str] | None = None,
     if priority_note:
         print(f"[run_node] {priority_note}", file=sys.stderr, flush=True)
     rclpy.init(args=list(args) if args is not None else sys.argv)
-    node: Node | None = None
+    nodes: list[Node] = []
     code = 0
     try:
-        node = factory()
+        build(nodes)
         executor = executor_factory()
-        executor.add_node(node)
-        context = node.context
+        for node in nodes:
+            executor.add_node(node)
+        context = nodes[0].context
         try:
             # A spin_once loop, not spin(): in rclpy 7.1, EventsExecutor.spin() fires no
             # timers and does not return after shutdown (measured); spin_once does both.
@@ -98,7 +110,7 @@ def run_node(factory: Callable[[], Node], args: Sequence[str] | None = None,
             raise
     finally:
         signal.alarm(TEARDOWN_GRACE_S)
-        if node is not None:
+        for node in reversed(nodes):
             close = getattr(node, "close", None)
             if callable(close):
                 close()

@@ -84,6 +84,8 @@ class PlantTopics:
     safe_pa = 0.0
     on_alarm: Callable[[], None] | None = None
     true_state_pub: Any = None       # pm_sim with noise: :func:`true_state_topic`
+    #: composed host (:meth:`take_commands_in_process`): the loop whose commands come in-process
+    in_process: PlantLoop | None = None
 
     def __init__(self, node: Node, on_command: Callable[[bytes], None],
                  on_reference: Callable[[bytes], None],
@@ -100,8 +102,9 @@ class PlantTopics:
                                                   qos_profile(PRESSURE))
         self.status_pub = node.create_publisher(DiagnosticArray, SIM_STATUS.name,
                                                 qos_profile(SIM_STATUS))
+        self._on_command = on_command
         self.command_sub = node.create_subscription(
-            self.command_type, PRESSURE_COMMAND.name, on_command, qos_profile(command_qos),
+            self.command_type, PRESSURE_COMMAND.name, self._on_wire, qos_profile(command_qos),
             raw=True, event_callbacks=SubscriptionEventCallbacks(matched=self._on_matched))
         self._commanders_of: tuple[int, int] | None = None   # (matched, distinct nodes)
         self._unnamed_since: float | None = None   # when a publisher was first seen unnamed
@@ -109,6 +112,24 @@ class PlantTopics:
         self.reference_type = msg_type(REFERENCE_TRAJECTORY)
         node.create_subscription(self.reference_type, REFERENCE_TRAJECTORY.name,   # any bytes
                                  on_reference, qos_profile(REFERENCE_TRAJECTORY), raw=True)
+
+    def _on_wire(self, data: bytes) -> None:
+        """Take a ``pressure_command`` from DDS, or, composed, only judge it.
+
+        Composed (:attr:`in_process` set) the commands come in-process; what DDS
+        brings is the own controller's copy of one already taken (dropped, while it
+        is the only publisher) or a stranger's: judged by :meth:`command` (the
+        second-commander ERROR, the counts), never applied.
+        """
+        loop = self.in_process
+        if loop is None:
+            self._on_command(data)
+        elif self.command_sub.get_publisher_count() > 1 or read_fluid_pressure(data) is None:
+            self.command(data, loop)
+
+    def take_commands_in_process(self, loop: PlantLoop) -> None:
+        """Switch to a composed host's in-process commands (:meth:`_on_wire`)."""
+        self.in_process = loop
 
     def command(self, data: bytes, loop: PlantLoop) -> tuple[int, float] | None:
         """Return ``(stamp_ns, pressure_pa)`` of a raw ``pressure_command``, or None.

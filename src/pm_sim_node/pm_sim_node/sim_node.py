@@ -1,39 +1,30 @@
 r"""pm_sim: the pneumatic-muscle plant of a scenario as a ROS 2 node.
 
 Topics (:mod:`pm_description.interface`): pub ``joint_states`` (sample k, stamp
-``epoch + k dt``: measured x1 [m], x2 [m/s], plant state plus the scenario's
-noise), ``pressure`` (the held absolute pressure [Pa] ``P0 + u`` over the
-interval that ended at sample k, P0 before the first command; same stamp),
-``/clock`` (lockstep only: ``t_k``, before the sample's pressure and state),
-``pm_sim/true_joint_states`` (noise on only: the plant state itself, same stamp) and
-``sim_status`` (1 Hz, at the trial end and on close); sub ``pressure_command``
-(absolute [Pa], stamped with the state it answers) and ``reference_trajectory``
-(latched: t0 and the period give the trial end).
+``epoch + k dt``: measured x1 [m], x2 [m/s] with the scenario's noise), ``pressure``
+(the held absolute pressure [Pa] ``P0 + u`` over the interval that ended at sample
+k; same stamp), ``/clock`` (lockstep: ``t_k``, first), ``pm_sim/true_joint_states``
+(noise on: the plant state) and ``sim_status`` (1 Hz, at the end, on close); sub
+``pressure_command`` (absolute [Pa], stamped with the state it answers) and
+``reference_trajectory`` (latched: t0 and the period give the trial end).
 
-Parameters: the scenario's shared and ``pm_sim`` sections, ``start.*`` and
-``trial.iterations`` (:mod:`.plant_side`), ``clock_mode`` ('lockstep' |
-'realtime', default 'lockstep'), ``lockstep.stall_warning`` (s, default 5.0:
-warn once per stall; a new controller during a stall gets the awaited sample
-again), ``realtime.spin_window`` (us, default 0: busy-wait this long before
-each tick instead of sleeping up to it; see docs/performance.md),
-``realtime.command_timeout`` (s, default 0.05: no new answer for this long and
-the valve goes to ``safe_pressure``, default P0, as the rig's board does).  One
-commander: while a second publisher is matched on ``pressure_command`` every
-command is refused (the safe pressure instead) and ``sim_status`` is ERROR
-naming the publishers; a non-finite command is refused and counted.
-
-The loop's decisions, counts and statistics are :mod:`.plant_loop`'s (pure);
-this node holds the plant, the noise and the wiring.  The plant steps exactly as
-the offline run (:func:`pm_ilc_controller.simulation.simulate`):
-``PlantSimulator`` with ``dt = reference.dt``, one noise draw per published
-sample from the same seeded generator.  Stamps are ``epoch + k dt_ns``, epoch 0
-in lockstep (each answer to ``t_k`` steps the plant and publishes sample k+1
-from the command callback) and the wall time at start rounded up to the dt grid
-in realtime (a thread ticks on absolute monotonic deadlines and holds the
-newest command).
+Parameters: the scenario's shared and ``pm_sim`` sections, ``start.*``,
+``trial.iterations``, ``clock_mode`` ('lockstep' | 'realtime'),
+``lockstep.stall_warning``, ``realtime.spin_window``, ``realtime.command_timeout``
+and ``safe_pressure`` (descriptions and defaults: :mod:`.plant_side`; see
+docs/performance.md).  One commander: while a second publisher is matched on
+``pressure_command`` every command is refused (the safe pressure instead) and
+``sim_status`` is ERROR naming the publishers; a non-finite command is refused and
+counted.  The loop's decisions and counts are :mod:`.plant_loop`'s (pure).  The
+plant steps as the offline run (:func:`pm_ilc_controller.simulation.simulate`):
+``PlantSimulator`` with ``dt = reference.dt``, one noise draw per sample from the
+same seeded generator.  Stamps ``epoch + k dt_ns``: lockstep epoch 0 (the answer
+to ``t_k`` steps the plant and publishes k+1); realtime, the start's wall time
+rounded up to the grid (a thread ticks on monotonic deadlines, holds the newest).
 
 Start it alone: ``python -m pm_sim_node.sim_node --ros-args --params-file
-src/pm_description/config/paper_case1.yaml -p clock_mode:=realtime``.
+src/pm_description/config/paper_case1.yaml -p clock_mode:=realtime``; with the
+controller in one process: :mod:`pm_bringup.loop_host` (:meth:`PmSimNode.compose`).
 """
 
 from __future__ import annotations
@@ -46,7 +37,6 @@ from typing import Callable
 import rclpy
 from rclpy.exceptions import InvalidParameterTypeException, InvalidParameterValueException
 from rclpy.node import Node
-
 from diagnostic_msgs.msg import DiagnosticArray
 from pm_description.interface import (CLOCK, LOOP_CONSUMER_QOS, PA_PER_KPA, PRESSURE_COMMAND,
                                       STATE, command_to_pressure, sample_period_ns)
@@ -57,9 +47,9 @@ from pm_ros_common.diagnostics import diagnostic_array
 from pm_ros_common.node_runner import run_node
 from pm_ros_common.parameters import declare_scenario, freeze_parameters
 from pm_ros_common.qos import msg_type, qos_profile
-from pm_ros_common.serialization import cdr_template
-
 from pm_ros_common.realtime import set_thread_timer_slack
+from pm_ros_common.cdr import tee
+from pm_ros_common.serialization import cdr_template
 
 from .plant_loop import CLOCK_MODES, LockstepLoop, RealtimeLoop, check_sim_settings
 from .plant_side import (PlantTopics, declare_plant_start, declare_sim_settings, take_reference,
@@ -117,11 +107,10 @@ class PmSimNode(Node):
         self._sent = (b"", b"", b"")      # the last sample's (clock, pressure, state) bytes
         self._clock_pub = (None if self._realtime else
                            self.create_publisher(msg_type(CLOCK), CLOCK.name, qos_profile(CLOCK)))
-        # bound once: the command callbacks run per sample
-        self._command = topics.command
-        self._loop_on_command, self._pressure_pub = self._loop.on_command, topics.pressure_pub
-        self._publish_state = topics.state_pub.publish
-        self._publish_pressure = topics.pressure_pub.publish
+        self._command, self._loop_on_command = topics.command, self._loop.on_command  # bound once
+        self._pressure_pub = pressure_pub = topics.pressure_pub
+        self._publish_pressure = pressure_pub.publish
+        self._publish_state = topics.state_pub.publish   # composed: .compose tees it
         self._publish_clock = None if self._clock_pub is None else self._clock_pub.publish
         self._start_timer, wall = wall_timers(self, self._try_start, self._publish_status)
         if not self._realtime:
@@ -273,6 +262,16 @@ class PmSimNode(Node):
         """Publish ``sim_status`` (timer thread or loop thread; serialized)."""
         with self._status_lock:
             self._topics.status_pub.publish(self._status_message())
+
+    def compose(self, state_sink: Callable[[bytes], None]) -> Callable[[bytes], None]:
+        """Composed host: each state also to ``state_sink``; return the command handler.
+
+        joint_states is still published first; DDS commands are then only judged
+        (:meth:`.plant_side.PlantTopics.take_commands_in_process`).
+        """
+        self._publish_state = tee(self._topics.state_pub.publish, state_sink)
+        self._topics.take_commands_in_process(self._loop)
+        return self._on_command_realtime if self._realtime else self._on_command_lockstep
 
     def close(self) -> None:
         """Stop the realtime loop (join) and publish a final ``sim_status``."""
