@@ -616,12 +616,13 @@ def _plant_nodes(plant: str, folder: Path, params: Path, overrides: dict[str, An
     return nodes
 
 
-def composed_host(controller: dict[str, Any], plant: dict[str, Any], folder: Path, params: Path,
-                  namespace: str) -> NodeProcess:
-    """Return the one process that runs ``pm_sim`` and ``pm_ilc_controller`` (loop_host.py).
+def composed_host(controller: dict[str, Any], reference: dict[str, Any], plant: dict[str, Any],
+                  folder: Path, params: Path, namespace: str) -> NodeProcess:
+    """Return the one process that runs pm_sim, pm_reference and pm_ilc_controller (loop_host.py).
 
-    Each node's bring-up settings (``controller``, ``plant``) go in a params file of
-    their own, keyed by the node's full name (a ``-p`` would reach both nodes).
+    Each node's bring-up settings (``controller``, ``reference``, ``plant``) go in a
+    params file of their own, keyed by the node's full name (a ``-p`` would reach
+    every node).
     """
     import yaml
 
@@ -629,6 +630,7 @@ def composed_host(controller: dict[str, Any], plant: dict[str, Any], folder: Pat
     forced = folder / "logs" / "host_overrides.yaml"
     forced.write_text(yaml.safe_dump({
         f"{prefix}/pm_ilc_controller": {"ros__parameters": _nested(controller)},
+        f"{prefix}/pm_reference": {"ros__parameters": _nested(reference)},
         f"{prefix}/pm_sim": {"ros__parameters": _nested(plant)}}, sort_keys=False))
     command = [sys.executable, "-m", "pm_bringup.loop_host", "--ros-args", "-r",
                f"__ns:={namespace}", "--params-file", str(params), "--params-file", str(forced)]
@@ -709,7 +711,9 @@ def run_trial(scenario: Scenario, scenario_path: Path, iterations: int, clock_mo
     params.write_text(f"# pm_bringup: params.yaml for the nodes in {namespace}\n"
                       + namespaced_params(scenario.to_yaml(), namespace))
     buffers = folder / "buffers"
-    subscribers = 2 + (1 if record else 0)  # controller, reference (+ recorder) on joint_states
+    # controller, reference (+ recorder) on joint_states; composed, the first two take the
+    # states in-process
+    subscribers = (2 if host == "separate" else 0) + (1 if record else 0)
     nodes: list[NodeProcess] = []
     if record:
         nodes.append(NodeProcess("pm_recorder", node_command("pm_recorder", params, {
@@ -725,10 +729,10 @@ def run_trial(scenario: Scenario, scenario_path: Path, iterations: int, clock_mo
         nodes.append(NodeProcess("pm_ilc_controller", node_command(
             "pm_ilc_controller", params, controller, namespace),
             folder / "logs" / "pm_ilc_controller.log"))
-    nodes.append(NodeProcess("pm_reference", node_command("pm_reference", params, {
-        "start.min_reference_subscribers": int(record), **extra.get("pm_reference", {})},
-        namespace),
-        folder / "logs" / "pm_reference.log"))
+    reference = {"start.min_reference_subscribers": int(record), **extra.get("pm_reference", {})}
+    if host == "separate":
+        nodes.append(NodeProcess("pm_reference", node_command(
+            "pm_reference", params, reference, namespace), folder / "logs" / "pm_reference.log"))
     plant_settings = {
         "start.min_subscribers": subscribers,
         "start.min_pressure_subscribers": int(record),
@@ -736,7 +740,8 @@ def run_trial(scenario: Scenario, scenario_path: Path, iterations: int, clock_mo
         "trial.iterations": iterations,
         **extra.get("pm_sim" if plant == "sim" else "pm_rig_driver", {})}
     if host == "composed":
-        nodes.append(composed_host(controller, {"clock_mode": clock_mode, **plant_settings},
+        nodes.append(composed_host(controller, reference,
+                                   {"clock_mode": clock_mode, **plant_settings},
                                    folder, params, namespace))
     else:
         nodes += _plant_nodes(plant, folder, params, plant_settings, clock_mode, rig or {},

@@ -1,24 +1,16 @@
 r"""``pm_ilc_controller`` node: the BLF-ILC law (4)-(6) on the plant's state stream.
 
 A thin ROS adapter around :class:`pm_ilc_controller.supervisor.ControllerSupervisor`,
-which owns the law (:class:`~pm_ilc_controller.law.BlfIlcLaw`, the same object
-the offline run uses, or a baseline law of :mod:`pm_ilc_controller.baselines`
-when ``controller.law`` is ``p_ilc`` or ``pd``), the modes, the faults and the
-iteration boundaries; this node declares the parameters, decodes the bytes,
-calls the supervisor and publishes what it returns.  See
-:mod:`pm_description.interface` for the topics; in short:
-
-* subscribes ``joint_states`` (x1, x2, stamped on the sample grid), the latched
-  ``reference_trajectory`` (lead-in + one period, header stamp t0; its
-  liveliness) and ``sim_status``;
-* publishes, per state sample, ``pressure_command`` (absolute Pa, stamped with
-  the state's stamp) and ``controller_state`` (labelled law internals); per
-  iteration ``iteration_summary``; ``controller_status`` at every change of mode
-  and once a second;
-* serves ``reset_fault``; runtime changes of the law's parameters go through
-  the supervisor's checks (applied at the next iteration boundary);
-* saves each finished iteration's learning buffers (``buffers.directory``) from
-  a worker thread, so a trial can continue where it stopped (``buffers.resume``).
+which owns the law (:class:`~pm_ilc_controller.law.BlfIlcLaw`, the offline run's
+object, or a baseline of :mod:`pm_ilc_controller.baselines`), the modes, the faults
+and the iteration boundaries.  Topics (:mod:`pm_description.interface`): sub
+``joint_states``, the latched ``reference_trajectory`` (its liveliness) and
+``sim_status``; pub per sample ``pressure_command`` (absolute Pa, the state's stamp)
+and ``controller_state`` (labelled law internals), per iteration
+``iteration_summary``, ``controller_status`` at each change of mode and at 1 Hz.
+Serves ``reset_fault``; law parameters set at run time pass the supervisor's checks
+(applied at the next iteration boundary); each finished iteration's learning buffers
+are saved from a worker thread (``buffers.directory``, ``buffers.resume``).
 
 Start gate: until the reference is known and ``pressure_command`` /
 ``controller_state`` have ``start.min_command_subscribers`` /
@@ -35,6 +27,7 @@ from __future__ import annotations
 
 import array
 import sys
+import threading
 import time
 from pathlib import Path
 from typing import Any
@@ -53,13 +46,14 @@ from pm_ros_common.diagnostics import diagnostic_array
 from pm_ros_common.node_runner import run_node
 from pm_ros_common.parameters import declare_extra, declare_scenario
 from pm_ros_common.qos import msg_type, qos_profile, srv_type, with_liveliness
+from pm_ros_common.realtime import serialized
 from pm_ros_common.serialization import cdr_template, decode_reference, deserialize_or_none
 from pm_ros_common.stamps import stamp_ns
 
 from .baselines import describe_law
 from .buffers import LearningBuffers
 from .persistence import LATEST_BUFFERS, BackgroundSaver, resume_buffers
-from .safety import SafetyConfig, safety_parameters
+from .safety import SafetyConfig, incompatible_reference_text, safety_parameters
 from .supervisor import MODE_LEVEL, ControllerSupervisor, IterationSummary, SafeCommand
 
 __all__ = ["IlcControllerNode", "main"]
@@ -73,6 +67,10 @@ class IlcControllerNode(Node):
 
     def __init__(self) -> None:
         super().__init__(CONTROLLER_NODE)
+        # Every callback but the 1 kHz one holds this: a composed realtime host calls
+        # take_state from the plant's loop thread under it (pm_bringup.loop_host).
+        self.serial = threading.RLock()
+        locked = serialized(self.serial)
         scenario = declare_scenario(self, CONTROLLER_NODE)
         trial_iterations = int(declare_extra(
             self, "trial.iterations", 0, "learning iterations of the trial (0 = no end)"))
@@ -94,7 +92,7 @@ class IlcControllerNode(Node):
         folder = Path(buffer_dir) if buffer_dir else None
         initial, sha256 = (resume_buffers(folder, scenario.to_yaml(), self.get_logger())
                            if resume else (None, ""))
-        self._saver = (BackgroundSaver(folder, self._on_save_failed) if folder is not None
+        self._saver = (BackgroundSaver(folder, locked(self._on_save_failed)) if folder is not None
                        else None)
 
         self._command_pub = self.create_publisher(
@@ -133,35 +131,38 @@ class IlcControllerNode(Node):
         self._last_command = b""
         self._newest_stamp: int | None = None      # of the states held before the gate
         self._reference_type = msg_type(api.REFERENCE_TRAJECTORY)
-        self._gate_open = False
+        self._gate_open = self._reference_in_process = False
         steady = Clock(clock_type=ClockType.STEADY_TIME)
-        self._gate_timer = self.create_timer(0.01, self._release_pending, clock=steady)
+        self._gate_timer = self.create_timer(0.01, locked(self._release_pending), clock=steady)
         # Ask for a lease as long as the watchdog deadline (pm_reference must offer at
         # most that): its death is noticed within the deadline.
         reference_qos = with_liveliness(qos_profile(api.REFERENCE_TRAJECTORY),
                                         safety.watchdog_timeout_s)
         self.create_subscription(   # raw: any bytes, decoded and judged here
             self._reference_type, api.REFERENCE_TRAJECTORY.name,
-            self._on_reference, reference_qos, raw=True,
+            locked(self.take_reference), reference_qos, raw=True,
             event_callbacks=SubscriptionEventCallbacks(
-                liveliness=self._on_reference_liveliness,
+                liveliness=locked(self._on_reference_liveliness),
                 incompatible_qos=self._on_reference_incompatible))
         self._state_sub = self.create_subscription(
             self._state_type, api.STATE.name, self.take_state, qos_profile(api.LOOP_CONSUMER_QOS),
             raw=True)
-        self.create_subscription(DiagnosticArray, api.SIM_STATUS.name, self._on_plant_status,
+        self.create_subscription(DiagnosticArray, api.SIM_STATUS.name,
+                                 locked(self._on_plant_status),
                                  qos_profile(api.SIM_STATUS), raw=True)
-        self.create_service(srv_type(api.RESET_FAULT), api.RESET_FAULT.name, self._on_reset)
-        self.create_timer(safety.watchdog_timeout_s / 5.0, self._check_watchdog, clock=steady)
-        self.create_timer(_STATUS_PERIOD_S, self._publish_status, clock=steady)
-        self.add_on_set_parameters_callback(self._on_set_parameters)
+        self.create_service(srv_type(api.RESET_FAULT), api.RESET_FAULT.name, locked(self._on_reset))
+        self.create_timer(safety.watchdog_timeout_s / 5.0, locked(self._check_watchdog),
+                          clock=steady)
+        self.create_timer(_STATUS_PERIOD_S, locked(self._publish_status), clock=steady)
+        self.add_on_set_parameters_callback(locked(self._on_set_parameters))
         self.get_logger().info(f"controller.law = {scenario.controller().law}: "
                                f"{describe_law(scenario.controller())}; "
                                f"waiting for {api.REFERENCE_TRAJECTORY.name}")
         self._publish_status()
 
     # -- start-up -----------------------------------------------------------
-    def _on_reference(self, data: bytes) -> None:
+    def take_reference(self, data: bytes) -> None:
+        """Take ``reference_trajectory``'s bytes (DDS or a composed host): the first good holds."""
         if not self.supervisor.has_reference:   # the trial's reference is fixed once known
             self.supervisor.offer_reference(decode_reference(data, self._reference_type),
                                             self._newest_stamp,
@@ -170,10 +171,7 @@ class IlcControllerNode(Node):
 
     def _release_pending(self) -> None:
         """Open the start gate once the reference and the subscribers are there."""
-        if self._gate_open or not self.supervisor.has_reference:
-            return
-        if (self._command_pub.get_subscription_count() < self._min_command_subscribers
-                or self._state_pub.get_subscription_count() < self._min_state_subscribers):
+        if self._gate_open or not self.supervisor.has_reference or not self.subscribers_matched():
             return
         self._gate_open = True
         self._gate_timer.cancel()
@@ -182,6 +180,11 @@ class IlcControllerNode(Node):
         if self._pending is not None:
             pending, self._pending = self._pending, None
             self.take_state(pending)
+
+    def subscribers_matched(self) -> bool:
+        """Return True when the start gate's subscribers (``start.*``) are matched."""
+        return (self._command_pub.get_subscription_count() >= self._min_command_subscribers
+                and self._state_pub.get_subscription_count() >= self._min_state_subscribers)
 
     # -- the 1 kHz path -------------------------------------------------------
     def take_state(self, data: bytes) -> None:
@@ -217,11 +220,16 @@ class IlcControllerNode(Node):
         if supervisor.iteration_complete:
             supervisor.close_iteration()
 
-    def compose(self, command_sink: Any) -> Any:
-        """Composed host: commands also to ``command_sink``; DDS states dropped; -> take_state."""
+    def compose(self, command_sink: Any) -> None:
+        """Composed host: commands also to ``command_sink``; states come to take_state.
+
+        The ``joint_states`` subscription goes (its law answers its own plant only), and
+        the reference's liveliness is not watched (it is in this process); a caller on
+        another thread holds :attr:`serial` around take_state.
+        """
         self._publish_command = tee(self._command_pub.publish, command_sink)
-        self._state_sub.callback = lambda _data: None
-        return self.take_state
+        self.destroy_subscription(self._state_sub)
+        self._reference_in_process = True
 
     def _send(self, command: SafeCommand | None) -> None:
         if command is not None:
@@ -253,16 +261,13 @@ class IlcControllerNode(Node):
             ((ord(s.level), s.message or s.name) for s in msg.status), time.monotonic_ns()))
 
     def _on_reference_liveliness(self, info: Any) -> None:
-        self._send(self.supervisor.on_reference_liveliness(info.alive_count > 0,
-                                                           time.monotonic_ns()))
+        if not self._reference_in_process:     # composed: its death is this process's
+            self._send(self.supervisor.on_reference_liveliness(info.alive_count > 0,
+                                                               time.monotonic_ns()))
 
     def _on_reference_incompatible(self, info: Any) -> None:
-        self.get_logger().error(
-            f"{api.REFERENCE_TRAJECTORY.name}: the publisher's QoS is incompatible "
-            f"(policy {info.last_policy_kind}); most likely pm_reference's liveliness.lease is "
-            "longer than this node's watchdog.timeout = "
-            f"{self.supervisor.safety.watchdog_timeout_s:g} s: set it to at most the watchdog "
-            "deadline")
+        self.get_logger().error(incompatible_reference_text(info.last_policy_kind,
+                                                            self.supervisor.safety))
 
     def _on_reset(self, request: Any, response: Any) -> Any:
         response.success, response.message = self.supervisor.reset_fault(time.monotonic_ns())

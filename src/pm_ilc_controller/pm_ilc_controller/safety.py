@@ -25,7 +25,7 @@ from dataclasses import dataclass, field
 from math import isfinite
 from typing import Any, Iterable, Mapping
 
-from pm_description.interface import REFERENCE_LIVELINESS_LEASE
+from pm_description.interface import REFERENCE_LIVELINESS_LEASE, REFERENCE_TRAJECTORY
 from pm_description.scenario import CONTROLLER_NODE, SCHEMA, Scenario, ScenarioError, \
     check_value
 
@@ -33,7 +33,8 @@ from .hold import HoldSettings, hold_parameters
 from .preconditions import check_preconditions
 
 __all__ = ["REJECTION_RULES", "FAULT_KINDS", "LATCHABLE_FAULTS", "CONTROLLER_CLOCK_MODES",
-           "SafetyLimits", "SafetyConfig", "safety_parameters", "RejectionCounter",
+           "incompatible_reference_text", "SafetyLimits", "SafetyConfig", "safety_parameters",
+           "RejectionCounter",
            "check_layout", "check_state", "check_values", "runtime_change", "RUNTIME_PARAMETERS",
            "describe_changes"]
 
@@ -262,3 +263,11 @@ def runtime_change(scenario: Scenario, changes: Mapping[str, Any], reference: An
 def describe_changes(changes: Iterable[tuple[str, Any]]) -> str:
     """Return ``name = value, ...`` for a log line or a refusal."""
     return ", ".join(f"{name} = {value!r}" for name, value in changes)
+
+
+def incompatible_reference_text(policy: object, safety: SafetyConfig) -> str:
+    """Return the error line for a ``reference_trajectory`` publisher of incompatible QoS."""
+    return (f"{REFERENCE_TRAJECTORY.name}: the publisher's QoS is incompatible (policy "
+            f"{policy}); most likely pm_reference's liveliness.lease is longer than this "
+            f"node's watchdog.timeout = {safety.watchdog_timeout_s:g} s: set it to at most the "
+            "watchdog deadline")

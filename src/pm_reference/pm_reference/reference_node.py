@@ -36,17 +36,18 @@ from __future__ import annotations
 
 import math
 import sys
-from typing import Any
+from typing import Any, Callable
 
 from rclpy.clock import Clock, ClockType
 from rclpy.exceptions import InvalidParameterTypeException, InvalidParameterValueException
 from rclpy.node import Node
+from rclpy.serialization import serialize_message
 from builtin_interfaces.msg import Duration
 from trajectory_msgs.msg import JointTrajectoryPoint
 
 from pm_description.interface import (JOINT_NAME, REFERENCE,
                                       REFERENCE_TRAJECTORY, STATE, sample_period_ns)
-from pm_ros_common.cdr import read_stamp
+from pm_ros_common.cdr import read_stamp, tee
 from pm_ros_common.node_runner import run_node
 from pm_ros_common.parameters import declare_extra, declare_scenario, freeze_parameters
 from pm_ros_common.qos import msg_type, qos_profile, with_liveliness
@@ -109,6 +110,7 @@ class PmReferenceNode(Node):
         self._trajectory_pub = self.create_publisher(
             traj_type, REFERENCE_TRAJECTORY.name,
             with_liveliness(qos_profile(REFERENCE_TRAJECTORY), lease))
+        self._publish_trajectory = self._trajectory_pub.publish   # composed: .compose tees it
         self._reference_pub = self.create_publisher(msg_type(REFERENCE), REFERENCE.name,
                                                     qos_profile(REFERENCE))
         self._publish_reference = self._reference_pub.publish
@@ -121,8 +123,8 @@ class PmReferenceNode(Node):
         self._gate_timer = self.create_timer(0.01, self._release_pending,
                                              clock=Clock(clock_type=ClockType.STEADY_TIME))
         self._state_type = msg_type(STATE)
-        self.create_subscription(self._state_type, STATE.name, self._on_state, qos_profile(STATE),
-                                 raw=True)
+        self._state_sub = self.create_subscription(self._state_type, STATE.name, self._on_state,
+                                                   qos_profile(STATE), raw=True)
         self.get_logger().info(
             f"reference {reference.description}: N = {self._n} samples, T = "
             f"{reference.period:g} s, dt = {dt_ns} ns; waiting for the first {STATE.name}")
@@ -157,7 +159,8 @@ class PmReferenceNode(Node):
             self._lead = (lead.x1.tolist(), lead.x2.tolist(), lead.x2_dot.tolist())
         t0 = t_first + self._m * self._dt_ns
         self._t0_ns = t0
-        self._trajectory_pub.publish(trajectory_to_message(lead, self._reference, t0))
+        self._publish_trajectory(serialize_message(trajectory_to_message(lead, self._reference,
+                                                                         t0)))
         where = ("on the orbit: no lead-in" if lead is None else
                  f"off the orbit: lead-in of {self._m} samples ({lead.description})")
         self.get_logger().info(
@@ -223,6 +226,22 @@ class PmReferenceNode(Node):
             x1, x2, acc = self._ref
         self._publish_reference(self._template.pack_with_duration(t, (x1[i], x2[i], acc[i]),
                                                                   since))
+
+    def ready_to_plan(self) -> bool:
+        """Return True when ``reference`` has the subscribers to plan (start.*) matched."""
+        return self._reference_pub.get_subscription_count() >= self._min_subscribers
+
+    def compose(self, trajectory_sink: Callable[[bytes], None]) -> Callable[[bytes], None]:
+        """Composed host: reference_trajectory's bytes also to ``trajectory_sink``.
+
+        Returns the state handler to call with each state's bytes; the ``joint_states``
+        subscription and the gate's poll go (the host opens the plant's gate only
+        when :meth:`ready_to_plan`; a state before it is answered by a later one).
+        """
+        self._publish_trajectory = tee(self._trajectory_pub.publish, trajectory_sink)
+        self.destroy_subscription(self._state_sub)
+        self._gate_timer.cancel()
+        return self._on_state
 
     def _skip(self, why: str) -> None:
         """Drop a state that cannot be used; say so for the first, count the rest."""

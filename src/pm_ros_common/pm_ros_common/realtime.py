@@ -7,10 +7,11 @@ the board emulator, which runs the rig's clock.
 from __future__ import annotations
 
 import os
+from typing import Any, Callable, ContextManager
 
 from pm_description.scenario import ScenarioError
 
-__all__ = ["PRIORITY_ENV", "apply_realtime_priority", "set_thread_timer_slack"]
+__all__ = ["PRIORITY_ENV", "apply_realtime_priority", "serialized", "set_thread_timer_slack"]
 
 PRIORITY_ENV = "PM_ILC_RT_PRIORITY"
 
@@ -59,3 +60,19 @@ def set_thread_timer_slack(ns: int = 1_000) -> bool:
         return libc.prctl(29, ctypes.c_ulong(ns), 0, 0, 0) == 0  # 29 = PR_SET_TIMERSLACK
     except (OSError, AttributeError):
         return False
+
+
+def serialized(lock: ContextManager[Any]) -> Callable[[Callable[..., Any]], Callable[..., Any]]:
+    """Return a wrapper that runs a callback holding ``lock`` (and returns its result).
+
+    A node whose callbacks share state with another thread (a composed host's
+    loop thread, :mod:`pm_bringup.loop_host`) registers them wrapped, so each
+    runs whole before or after that thread's call; the wrapper is built once,
+    at registration.
+    """
+    def wrap(callback: Callable[..., Any]) -> Callable[..., Any]:
+        def locked(*args: Any) -> Any:
+            with lock:
+                return callback(*args)
+        return locked
+    return wrap

@@ -86,6 +86,8 @@ class PlantTopics:
     true_state_pub: Any = None       # pm_sim with noise: :func:`true_state_topic`
     #: composed host (:meth:`take_commands_in_process`): the loop whose commands come in-process
     in_process: PlantLoop | None = None
+    #: composed host: what else must be ready before sample 0 (the host's other nodes)
+    host_ready: Callable[[], bool] | None = None
 
     def __init__(self, node: Node, on_command: Callable[[bytes], None],
                  on_reference: Callable[[bytes], None],
@@ -256,8 +258,11 @@ class PlantTopics:
     def gate_open(self, start: PlantStart) -> bool:
         """Return True when the start gate's readers and writers are matched.
 
-        The recorder counted on ``pressure`` must be on the true state too, if published.
+        The recorder counted on ``pressure`` must be on the true state too, if published;
+        composed, the host's other nodes must be ready (:attr:`host_ready`).
         """
+        if self.host_ready is not None and not self.host_ready():
+            return False
         recorders = self.pressure_pub.get_subscription_count()
         if self.true_state_pub is not None:
             recorders = min(recorders, self.true_state_pub.get_subscription_count())

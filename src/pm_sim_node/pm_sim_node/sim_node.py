@@ -9,22 +9,20 @@ k; same stamp), ``/clock`` (lockstep: ``t_k``, first), ``pm_sim/true_joint_state
 ``reference_trajectory`` (latched: t0 and the period give the trial end).
 
 Parameters: the scenario's shared and ``pm_sim`` sections, ``start.*``,
-``trial.iterations``, ``clock_mode`` ('lockstep' | 'realtime'),
-``lockstep.stall_warning``, ``realtime.spin_window``, ``realtime.command_timeout``
-and ``safe_pressure`` (descriptions and defaults: :mod:`.plant_side`; see
-docs/performance.md).  One commander: while a second publisher is matched on
-``pressure_command`` every command is refused (the safe pressure instead) and
-``sim_status`` is ERROR naming the publishers; a non-finite command is refused and
-counted.  The loop's decisions and counts are :mod:`.plant_loop`'s (pure).  The
-plant steps as the offline run (:func:`pm_ilc_controller.simulation.simulate`):
-``PlantSimulator`` with ``dt = reference.dt``, one noise draw per sample from the
-same seeded generator.  Stamps ``epoch + k dt_ns``: lockstep epoch 0 (the answer
-to ``t_k`` steps the plant and publishes k+1); realtime, the start's wall time
-rounded up to the grid (a thread ticks on monotonic deadlines, holds the newest).
+``trial.iterations``, ``clock_mode``, ``lockstep.stall_warning``, ``realtime.*`` and
+``safe_pressure`` (descriptions and defaults: :mod:`.plant_side`). One commander: while
+a second publisher is matched on ``pressure_command`` every command is refused (the safe
+pressure instead) and ``sim_status`` is ERROR naming the publishers; a non-finite
+command is refused and counted. The loop's decisions and counts are :mod:`.plant_loop`'s
+(pure). The plant steps as the offline run (:func:`pm_ilc_controller.simulation.simulate`):
+``PlantSimulator`` with ``dt = reference.dt``, one noise draw per sample from the same
+seeded generator. Stamps ``epoch + k dt_ns``: lockstep epoch 0 (the answer to ``t_k``
+steps the plant and publishes k+1); realtime, the start's wall time rounded up to the
+grid (a thread ticks on monotonic deadlines, holds the newest).
 
 Start it alone: ``python -m pm_sim_node.sim_node --ros-args --params-file
-src/pm_description/config/paper_case1.yaml -p clock_mode:=realtime``; with the
-controller in one process: :mod:`pm_bringup.loop_host` (:meth:`PmSimNode.compose`).
+src/pm_description/config/paper_case1.yaml -p clock_mode:=realtime``; composed with the
+controller: :mod:`pm_bringup.loop_host`.
 """
 
 from __future__ import annotations
@@ -263,13 +261,15 @@ class PmSimNode(Node):
         with self._status_lock:
             self._topics.status_pub.publish(self._status_message())
 
-    def compose(self, state_sink: Callable[[bytes], None]) -> Callable[[bytes], None]:
+    def compose(self, state_sink: Callable[[bytes], None],
+                ready: Callable[[], bool] | None = None) -> Callable[[bytes], None]:
         """Composed host: each state also to ``state_sink``; return the command handler.
 
-        joint_states is still published first; DDS commands are then only judged
-        (:meth:`.plant_side.PlantTopics.take_commands_in_process`).
+        joint_states is still published first; DDS commands are then only judged;
+        sample 0 waits for ``ready()`` too.
         """
         self._publish_state = tee(self._topics.state_pub.publish, state_sink)
+        self._topics.host_ready = ready
         self._topics.take_commands_in_process(self._loop)
         return self._on_command_realtime if self._realtime else self._on_command_lockstep
 
