@@ -5,13 +5,17 @@
   separate-process trial's commands exactly, with every contract topic
   recorded (the recorder sees the same contract), and no command taken twice
   (the own controller's DDS copy is dropped: no stale command at the plant).
-* ``--host composed`` with the rig is refused with the reason, before any node starts.
+* realtime, with the simulator and with the rig driver (and the board emulator),
+  the controller takes over at the first sample;
+* bring-up gives the composed rig driver its params files, the loop host
+  refuses a plant it does not know.
 """
 
 from __future__ import annotations
 
 import subprocess
 import sys
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -73,11 +77,68 @@ def test_composed_and_separate_trials_give_the_same_commands(trials):
                for t in la) == 0.0
 
 
-def test_composed_host_with_the_rig_is_refused_before_anything_starts(tmp_path):
-    proc = subprocess.run([sys.executable, "-m", "pm_bringup.bringup", "--plant", "rig",
-                           "--emulate", "--host", "composed", "--bags", str(tmp_path),
-                           "--trial", "rig_composed"], capture_output=True, text=True,
-                          timeout=60)
-    assert proc.returncode == 2, proc.stderr
-    assert "--host composed runs with --plant sim only" in proc.stderr
-    assert not (tmp_path / "rig_composed").exists()
+#: realtime trials here test the take-over, not learning: the latches that a late command
+#: can trip on a loaded machine (test_driver says why) are off
+NO_LATCHES = tuple(f"--param=pm_ilc_controller:faults.{kind}=false"
+                   for kind in ("barrier", "valve_range", "constraint"))
+
+
+def _first_stamps(topics: dict[str, list]) -> tuple[int, int]:
+    states = sorted(by_stamp(topics["/" + api.STATE.name]))
+    commands = sorted(by_stamp(topics["/" + api.PRESSURE_COMMAND.name]))
+    return states[0], commands[0]
+
+
+@pytest.mark.parametrize("plant", ["sim", "rig"])
+def test_a_composed_realtime_trial_takes_over_at_the_first_sample(tmp_path, plant):
+    """The plant's gate waits for the reference and the controller; sample 0 is answered.
+
+    In one process the reference plans the lead-in from sample 0 and hands
+    reference_trajectory to the controller before it sees sample 0 (separate
+    processes: the controller took over 92 to 2,628 samples later).
+    """
+    extra = ["--plant", "rig", "--emulate"] if plant == "rig" else []
+    proc = run_bringup(tmp_path, f"rt_{plant}", "--iterations", "2", "--clock-mode", "realtime",
+                       "--host", "composed", *extra, *NO_LATCHES)
+    topics = decode(tmp_path / f"rt_{plant}")
+    first_state, first_command = _first_stamps(topics)
+    assert first_command == first_state, (
+        f"the first command answers {first_command} ns, the first state was {first_state} ns "
+        f"({(first_command - first_state) / 1e6:g} samples later)")
+    if plant == "sim":
+        assert "0 samples held before the first command" in proc.stderr, proc.stderr[-2000:]
+    assert "trial complete after" in (tmp_path / f"rt_{plant}" / "logs" /
+                                      "pm_loop_host.log").read_text()
+
+
+def test_bringup_composes_the_rig_driver_with_its_params_files(tmp_path):
+    from pm_bringup.bringup import LOOP_HOST, _plant_nodes
+
+    import yaml
+
+    rig_params = tmp_path / "rig.yaml"
+    rig_params.write_text("pm_rig_driver:\n  ros__parameters:\n    serial:\n      baud: 115200\n")
+    composed = {"pm_ilc_controller": {"trial.iterations": 5},
+                "pm_reference": {"start.min_reference_subscribers": 1}}
+    emulator, host = _plant_nodes("rig", tmp_path, Path("p.yaml"), {"trial.iterations": 5},
+                                  "realtime", {"emulate": True, "params": rig_params}, "/t",
+                                  Path("params.yaml"), composed)
+    assert emulator.name == "pm_board_emulator" and host.name == LOOP_HOST
+    cmd = host.command
+    assert cmd[cmd.index("--plant") + 1] == "rig"
+    assert cmd.index("--plant") < cmd.index("--ros-args")
+    files = [cmd[i + 1] for i, c in enumerate(cmd) if c == "--params-file"]
+    assert files == ["p.yaml", str(tmp_path / "rig_params.yaml"),
+                     str(tmp_path / "logs" / "host_overrides.yaml")]
+    assert yaml.safe_load(Path(files[2]).read_text()) == {
+        "/t/pm_ilc_controller": {"ros__parameters": {"trial": {"iterations": 5}}},
+        "/t/pm_reference": {"ros__parameters": {"start": {"min_reference_subscribers": 1}}},
+        "/t/pm_rig_driver": {"ros__parameters": {"trial": {"iterations": 5},
+                                                 "serial": {"port": str(tmp_path / "board.pty")}}}}
+
+
+def test_the_loop_host_refuses_an_unknown_plant():
+    proc = subprocess.run([sys.executable, "-m", "pm_bringup.loop_host", "--plant", "valve",
+                           "--ros-args"], capture_output=True, text=True, timeout=60)
+    assert proc.returncode == 2
+    assert "--plant 'valve' must be one of sim, rig" in proc.stderr

@@ -85,7 +85,7 @@ NODE_MODULES = {
 PLANTS = ("sim", "rig")   # --plant: the simulator, or the rig driver (docs/rig.md)
 #: --host: every node its own process, or the plant and the controller in one (loop_host.py)
 HOSTS = ("separate", "composed")
-#: the composed host's process (pm_sim + pm_ilc_controller on one executor)
+#: the composed host's process (the plant, pm_reference and pm_ilc_controller on one executor)
 LOOP_HOST = "pm_loop_host"
 _PLANT_NODES = ("pm_sim", "pm_rig_driver", "pm_board_emulator", LOOP_HOST)
 #: Safety settings for lockstep trials: a simulated plant waits for its command, so a
@@ -577,17 +577,24 @@ def _nested(values: Mapping[str, Any]) -> dict[str, Any]:
 
 def _plant_nodes(plant: str, folder: Path, params: Path, overrides: dict[str, Any],
                  clock_mode: str, rig: dict[str, Any], namespace: str,
-                 scenario_file: Path) -> list[NodeProcess]:
+                 scenario_file: Path, composed: dict[str, dict[str, Any]] | None = None
+                 ) -> list[NodeProcess]:
     """Return the plant's processes: ``pm_sim``, or ``pm_rig_driver`` (+ the board emulator).
 
-    ``params``: the nodes' (namespaced) params file; ``scenario_file``: the trial's scenario.
+    ``params``: the nodes' (namespaced) params file; ``scenario_file``: the trial's
+    scenario.  ``composed`` (the other nodes' bring-up settings, by node name): the
+    plant runs in the loop host with them (:func:`composed_host`).
     """
     import yaml
 
     logs = folder / "logs"
     if plant == "sim":
-        return [NodeProcess("pm_sim", node_command("pm_sim", params, {
-            "clock_mode": clock_mode, **overrides}, namespace), logs / "pm_sim.log")]
+        settings = {"clock_mode": clock_mode, **overrides}
+        if composed is not None:
+            return [composed_host(plant, {**composed, "pm_sim": settings}, [], folder, params,
+                                  namespace)]
+        return [NodeProcess("pm_sim", node_command("pm_sim", params, settings, namespace),
+                            logs / "pm_sim.log")]
     nodes = []
     port = rig.get("port")
     if rig.get("emulate"):
@@ -598,14 +605,17 @@ def _plant_nodes(plant: str, folder: Path, params: Path, overrides: dict[str, An
             "--link", port], logs / "pm_board_emulator.log"))
     if port:
         overrides = {**overrides, "serial.port": port}
-    # In a params file of their own, last and keyed by the node: they win over the
-    # pm_rig_driver section of --rig-params (a node-qualified -p cannot name a namespace).
-    command = node_command("pm_rig_driver", params, {}, namespace)
     files = []
     if rig.get("params"):     # the driver's own params file, after the scenario's
         rig_params = folder / "rig_params.yaml"
         rig_params.write_text(namespaced_params(Path(rig["params"]).read_text(), namespace))
         files.append(rig_params)
+    if composed is not None:
+        return nodes + [composed_host(plant, {**composed, "pm_rig_driver": overrides}, files,
+                                      folder, params, namespace)]
+    # In a params file of their own, last and keyed by the node: they win over the
+    # pm_rig_driver section of --rig-params (a node-qualified -p cannot name a namespace).
+    command = node_command("pm_rig_driver", params, {}, namespace)
     forced = folder / "rig_overrides.yaml"
     forced.write_text(yaml.safe_dump({f"{namespace.rstrip('/')}/pm_rig_driver": {
         "ros__parameters": _nested(overrides)}}, sort_keys=False))
@@ -616,24 +626,26 @@ def _plant_nodes(plant: str, folder: Path, params: Path, overrides: dict[str, An
     return nodes
 
 
-def composed_host(controller: dict[str, Any], reference: dict[str, Any], plant: dict[str, Any],
+def composed_host(plant: str, settings: dict[str, dict[str, Any]], files: list[Path],
                   folder: Path, params: Path, namespace: str) -> NodeProcess:
-    """Return the one process that runs pm_sim, pm_reference and pm_ilc_controller (loop_host.py).
+    """Return the one process that runs the plant, pm_reference and pm_ilc_controller.
 
-    Each node's bring-up settings (``controller``, ``reference``, ``plant``) go in a
-    params file of their own, keyed by the node's full name (a ``-p`` would reach
-    every node).
+    (:mod:`pm_bringup.loop_host`, ``--plant sim|rig``.)  Each node's bring-up
+    ``settings`` (node name -> values) go in a params file of their own, keyed by
+    the node's full name (a ``-p`` would reach every node), after ``params`` and
+    ``files`` (the rig's own params file), so they win.
     """
     import yaml
 
     prefix = namespace.rstrip("/")
     forced = folder / "logs" / "host_overrides.yaml"
-    forced.write_text(yaml.safe_dump({
-        f"{prefix}/pm_ilc_controller": {"ros__parameters": _nested(controller)},
-        f"{prefix}/pm_reference": {"ros__parameters": _nested(reference)},
-        f"{prefix}/pm_sim": {"ros__parameters": _nested(plant)}}, sort_keys=False))
-    command = [sys.executable, "-m", "pm_bringup.loop_host", "--ros-args", "-r",
-               f"__ns:={namespace}", "--params-file", str(params), "--params-file", str(forced)]
+    forced.parent.mkdir(parents=True, exist_ok=True)
+    forced.write_text(yaml.safe_dump({f"{prefix}/{node}": {"ros__parameters": _nested(values)}
+                                      for node, values in settings.items()}, sort_keys=False))
+    command = [sys.executable, "-m", "pm_bringup.loop_host", "--plant", plant, "--ros-args",
+               "-r", f"__ns:={namespace}", "--params-file", str(params)]
+    for file in [*files, forced]:
+        command += ["--params-file", str(file)]
     return NodeProcess(LOOP_HOST, command, folder / "logs" / f"{LOOP_HOST}.log")
 
 
@@ -684,14 +696,11 @@ def run_trial(scenario: Scenario, scenario_path: Path, iterations: int, clock_mo
 
     ``node_params`` (node name -> {parameter: value}) are passed as ``-p`` to that
     node after bring-up's own settings (so they win); in lockstep
-    :data:`LOCKSTEP_SAFETY` comes first.  ``host`` 'composed' runs the simulator and
-    the controller in one process (:func:`composed_host`; not with the rig yet).
+    :data:`LOCKSTEP_SAFETY` comes first.  ``host`` 'composed' runs the plant (simulator
+    or rig driver), the reference and the controller in one process (:func:`composed_host`).
     """
     if host not in HOSTS:
         raise ScenarioError(f"--host {host!r} must be one of {', '.join(HOSTS)}")
-    if host == "composed" and plant != "sim":
-        raise ScenarioError("--host composed runs with --plant sim only (the rig driver is "
-                            "not composed yet): use --host separate")
     extra: dict[str, dict[str, Any]] = {}
     for source in ((LOCKSTEP_SAFETY if clock_mode == "lockstep" else {}), node_params or {}):
         for node, values in source.items():
@@ -739,13 +748,10 @@ def run_trial(scenario: Scenario, scenario_path: Path, iterations: int, clock_mo
         "start.min_command_publishers": 1,
         "trial.iterations": iterations,
         **extra.get("pm_sim" if plant == "sim" else "pm_rig_driver", {})}
-    if host == "composed":
-        nodes.append(composed_host(controller, reference,
-                                   {"clock_mode": clock_mode, **plant_settings},
-                                   folder, params, namespace))
-    else:
-        nodes += _plant_nodes(plant, folder, params, plant_settings, clock_mode, rig or {},
-                              namespace, scenario_file)
+    nodes += _plant_nodes(plant, folder, params, plant_settings, clock_mode, rig or {},
+                          namespace, scenario_file,
+                          {"pm_ilc_controller": controller, "pm_reference": reference}
+                          if host == "composed" else None)
     processes = TrialProcesses(nodes)
     env = trial_environment(os.environ)
     print(discovery_report(os.environ, env), file=log)
@@ -948,8 +954,9 @@ def _build_parser() -> argparse.ArgumentParser:
                              "pm_rig_driver talking to the board (docs/rig.md)")
     parser.add_argument("--host", choices=HOSTS, default="separate",
                         help="separate: every node its own process (default); composed: the "
-                        "simulator and the controller in one process, one executor, the loop "
-                        "in-process (pm_bringup.loop_host; topics published as before)")
+                        "plant (simulator or rig driver), the reference and the controller in "
+                        "one process, one executor, the loop in-process (pm_bringup.loop_host; "
+                        "topics published as before)")
     parser.add_argument("--port", help="rig: the board's serial port (else serial.port of "
                                        "--rig-params, default /dev/ttyACM0)")
     parser.add_argument("--rig-params", type=Path,

@@ -11,17 +11,13 @@ published as before (``joint_states``, ``reference_trajectory``, ``reference``,
 ``ros2 topic echo``):
 
 * the plant publishes ``joint_states`` and hands the same bytes to
-  :class:`InProcessLink`, which gives them to the reference node's state handler,
-  then to the controller's
-  :meth:`~pm_ilc_controller.controller_node.IlcControllerNode.take_state`.
-  Lockstep: as a task of the executor (``create_task``, about 10 us), so the
-  chain state -> command -> next state does not recurse and every other
-  callback (timers, services, a stranger's command) has its turn between two
-  samples, as in separate processes.  Realtime: at once, on the plant's loop
-  thread, holding the controller's :attr:`serial` lock (every other controller
-  callback holds it too), so the command is there well before the next tick;
-  while a callback holds it the sample goes to the executor instead, and is
-  dropped there if a newer one was taken first (as ``joint_states``' keep last 1);
+  :class:`~pm_ros_common.handoff.InProcessLink`, which gives them to the
+  reference node's state handler, then to the controller's
+  :meth:`~pm_ilc_controller.controller_node.IlcControllerNode.take_state`:
+  lockstep as a task of the executor (``create_task``, about 10 us: no
+  recursion, every other callback has its turn between two samples);
+  realtime at once on the plant's loop thread, under the controller's
+  :attr:`serial` lock, so the command is there well before the next tick;
 * take-over at the first sample: the plant's gate also waits until the
   reference node may plan and the controller's subscribers are matched; the
   reference plans the lead-in from sample 0 and hands ``reference_trajectory``'s
@@ -41,7 +37,7 @@ set): its topics are for observers, and Fast DDS's thread sends them, not the
 loop's.  Start it as each node alone, with the nodes' parameters (one params
 file, or one per node)::
 
-    python -m pm_bringup.loop_host --ros-args \
+    python -m pm_bringup.loop_host [--plant sim|rig] --ros-args \
         --params-file src/pm_description/config/paper_case1.yaml
 
 ``pm_bringup --host composed`` runs a trial with it.
@@ -51,71 +47,30 @@ from __future__ import annotations
 
 import os
 import sys
-from typing import Any, Callable
+from typing import Any
 
 from pm_ilc_controller.controller_node import IlcControllerNode
 from pm_reference.reference_node import PmReferenceNode
+from pm_ros_common.handoff import InProcessLink
 from pm_ros_common.node_runner import default_executor, run_nodes
 from pm_sim_node.sim_node import PmSimNode
 
-__all__ = ["InProcessLink", "PUBLICATION_MODE_ENV", "compose", "main"]
+__all__ = ["InProcessLink", "PLANTS", "PUBLICATION_MODE_ENV", "compose", "main"]
+
+#: ``--plant``: the simulator or the rig driver
+PLANTS = ("sim", "rig")
 
 #: rmw_fastrtps's publication mode (SYNCHRONOUS: a publish sends in the caller's thread)
 PUBLICATION_MODE_ENV = "RMW_FASTRTPS_PUBLICATION_MODE"
 
 
-class InProcessLink:
-    """The plant -> reference, controller hand-off of each state's bytes (module docstring).
-
-    :meth:`bind` gives it the executor (after the nodes are built); no state is
-    published before the executor spins.
-    """
-
-    def __init__(self, take_reference_state: Callable[[bytes], None],
-                 take_state: Callable[[bytes], None], serial: Any, realtime: bool) -> None:
-        self._take_reference_state = take_reference_state
-        self._take_state = take_state
-        self._serial = serial
-        self._create_task: Callable[..., Any] | None = None
-        self._handed = 0        # realtime: states handed on so far
-        self._taken = 0         # ... and the newest of them taken
-        self.state_out: Callable[[bytes], None] = (self._now_or_later if realtime
-                                                   else self._later)
-
-    def bind(self, executor: Any) -> Any:
-        """Hand states on through ``executor`` (returned, for run_nodes)."""
-        self._create_task = executor.create_task
-        return executor
-
-    def _deliver(self, data: bytes) -> None:
-        self._take_reference_state(data)
-        self._take_state(data)
-
-    def _later(self, data: bytes) -> None:
-        self._create_task(self._deliver, data)
-
-    def _now_or_later(self, data: bytes) -> None:
-        self._handed = handed = self._handed + 1
-        serial = self._serial
-        if serial.acquire(blocking=False):
-            try:
-                self._taken = handed
-                self._deliver(data)
-            finally:
-                serial.release()
-        else:            # a controller callback runs: the executor hands it on after that
-            self._create_task(self._deliver_unless_superseded, data, handed)
-
-    def _deliver_unless_superseded(self, data: bytes, handed: int) -> None:
-        with self._serial:
-            if handed > self._taken:
-                self._taken = handed
-                self._deliver(data)
-
-
-def compose(plant: PmSimNode, reference: PmReferenceNode,
+def compose(plant: Any, reference: PmReferenceNode,
             controller: IlcControllerNode) -> InProcessLink:
-    """Wire the three nodes in-process (module docstring); return the link."""
+    """Wire the three nodes in-process (module docstring); return the link.
+
+    ``plant``: a :class:`~pm_sim_node.sim_node.PmSimNode` or a
+    :class:`~pm_rig_driver.driver_node.PmRigDriverNode` (both have ``compose``).
+    """
     realtime = plant.get_parameter("clock_mode").value == "realtime"
     link = InProcessLink(reference.compose(controller.take_reference), controller.take_state,
                          controller.serial, realtime)
@@ -125,23 +80,36 @@ def compose(plant: PmSimNode, reference: PmReferenceNode,
     return link
 
 
-def _build(nodes: list[Any], links: list[InProcessLink]) -> None:
+def _build(nodes: list[Any], links: list[InProcessLink], plant: str) -> None:
     """Create the controller and the reference first (subscribers up before sample 0)."""
     controller = IlcControllerNode()
     nodes.append(controller)
     reference = PmReferenceNode()
     nodes.append(reference)
-    plant = PmSimNode()
-    nodes.append(plant)
-    links.append(compose(plant, reference, controller))
+    if plant == "rig":
+        from pm_rig_driver.driver_node import PmRigDriverNode
+        nodes.append(PmRigDriverNode())
+    else:
+        nodes.append(PmSimNode())
+    links.append(compose(nodes[-1], reference, controller))
 
 
 def main(args: list[str] | None = None) -> None:
-    """Run ``python -m pm_bringup.loop_host --ros-args ...`` (the nodes' parameters)."""
+    """Run ``python -m pm_bringup.loop_host [--plant sim|rig] --ros-args ...``."""
+    argv = list(sys.argv if args is None else args)
+    plant = "sim"
+    own = argv[:argv.index("--ros-args")] if "--ros-args" in argv else argv
+    if "--plant" in own:
+        i = own.index("--plant")
+        plant = argv[i + 1] if i + 1 < len(argv) else ""
+        del argv[i:i + 2]
+    if plant not in PLANTS:
+        print(f"[FATAL] --plant {plant!r} must be one of {', '.join(PLANTS)}", file=sys.stderr)
+        sys.exit(2)
     # Measured: lockstep with recording 3,200 -> 5,000 samples/s (docs/performance.md).
     os.environ.setdefault(PUBLICATION_MODE_ENV, "ASYNCHRONOUS")
     links: list[InProcessLink] = []
-    sys.exit(run_nodes(lambda nodes: _build(nodes, links), args,
+    sys.exit(run_nodes(lambda nodes: _build(nodes, links, plant), argv,
                        executor_factory=lambda: links[0].bind(default_executor())))
 
 

@@ -26,6 +26,7 @@ from __future__ import annotations
 
 import sys
 import threading
+from typing import Callable
 
 import rclpy
 from rclpy.exceptions import InvalidParameterTypeException, InvalidParameterValueException
@@ -34,6 +35,7 @@ from rclpy.node import Node
 from diagnostic_msgs.msg import DiagnosticArray
 from pm_description.interface import LOOP_CONSUMER_QOS, STATE, sample_period_ns
 from pm_description.scenario import ScenarioError
+from pm_ros_common.cdr import tee
 from pm_ros_common.diagnostics import diagnostic_array
 from pm_ros_common.node_runner import run_node
 from pm_ros_common.parameters import declare_extra, declare_scenario, freeze_parameters
@@ -160,6 +162,19 @@ class PmRigDriverNode(Node):
     def _on_reference_trajectory(self, data: bytes) -> None:
         take_reference(self, data, self._topics, self._link.loop, self._dt_ns,
                        self._start.iterations, self._limits)
+
+    def compose(self, state_sink: Callable[[bytes], None],
+                ready: Callable[[], bool] | None = None) -> Callable[[bytes], None]:
+        """Composed host (:mod:`pm_bringup.loop_host`): as :meth:`PmSimNode.compose`.
+
+        Each state also to ``state_sink`` (after ``joint_states``, from the link
+        thread); sample 0 waits for ``ready()`` too; returns the command handler,
+        DDS commands are then only judged.
+        """
+        self._publish_state = tee(self._topics.state_pub.publish, state_sink)
+        self._topics.take_commands_in_process(self._link.loop)
+        self._topics.host_ready = ready
+        return self._on_command
 
     def _status_message(self) -> DiagnosticArray:
         level, message, values = self._link.status()
