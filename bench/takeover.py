@@ -6,7 +6,8 @@
 Two tables:
 
 1. In this process (no ROS graph), paper_case1's ``reference_trajectory`` without
-   and with a 1 s lead-in (1000 and 2000 points), ``--repeats`` times each: the
+   and with the lead-in from rest of a realtime trial (1000 and 4000 points),
+   ``--repeats`` times each: the
    milliseconds from its CDR bytes to the decoded trajectory, by rclpy's
    deserializer and :func:`~pm_ros_common.reference_codec.message_to_trajectory`
    (the old path) and by :func:`pm_ros_common.serialization.decode_reference` (what
@@ -63,7 +64,6 @@ def decode_table(repeats: int) -> Section:
 
     from pm_description import interface as api
     from pm_description.scenario import load_scenario, paper_scenario_path
-    from pm_description.trajectory import plan_lead_in
     from pm_ilc_controller.safety import SafetyConfig, safety_parameters
     from pm_ilc_controller.supervisor import ControllerSupervisor
     from pm_ros_common.qos import msg_type
@@ -72,7 +72,7 @@ def decode_table(repeats: int) -> Section:
 
     scenario = load_scenario(paper_scenario_path("paper_case1"))
     reference = scenario.reference()
-    lead = plan_lead_in(reference, 0.0, 0.0, 1.0, scenario.sample_rate, 1e-6, 1e-5)
+    lead = scenario.with_values(initial_state__mode="rest").lead_in(reference)   # realtime
     safety = SafetyConfig.from_values(
         scenario, {name: default for name, default, _ in safety_parameters(scenario)})
     kind = msg_type(api.REFERENCE_TRAJECTORY)

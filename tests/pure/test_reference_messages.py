@@ -109,3 +109,104 @@ def test_decoder_refuses_malformed_messages():
     msg.points[3].positions = [0.0, 1.0]
     with pytest.raises(TrajectoryError, match="point 3: positions has 2 values"):
         message_to_trajectory(msg)
+
+
+# --- the CDR bytes read column-wise (pm_ros_common.cdr.read_joint_trajectory) -------------
+
+def _cdr(stamp_ns: int, names: list[str], points: list[tuple[list[float], ...]],
+         tfs_ns: list[int], frame_id: str = "") -> bytes:
+    """Little-endian CDR of a JointTrajectory, written from the XCDR1 rules (not rclpy's)."""
+    import struct
+    out = bytearray(b"\x00\x01\x00\x00")
+
+    def align(size: int) -> None:
+        out.extend(b"\xee" * ((-(len(out) - 4)) % size))   # padding bytes are undefined
+
+    def string(text: str) -> None:
+        raw = text.encode() + b"\x00"
+        align(4)
+        out.extend(struct.pack("<I", len(raw)) + raw)
+
+    out.extend(struct.pack("<iI", *divmod(stamp_ns, 10**9)))
+    string(frame_id)
+    align(4)
+    out.extend(struct.pack("<I", len(names)))
+    for name in names:
+        string(name)
+    align(4)
+    out.extend(struct.pack("<I", len(points)))
+    for arrays, t in zip(points, tfs_ns):
+        for values in arrays:
+            align(4)
+            out.extend(struct.pack("<I", len(values)))
+            if values:
+                align(8)
+                out.extend(struct.pack(f"<{len(values)}d", *values))
+        align(4)
+        out.extend(struct.pack("<iI", *divmod(t, 10**9)))
+    return bytes(out)
+
+
+def _reference_cdr(lead, ref, t0: int, frame_id: str = "") -> bytes:
+    parts = ([lead] if lead is not None else []) + [ref]
+    x1, x2, acc = (np.concatenate([getattr(p, name) for p in parts])
+                   for name in ("x1", "x2", "x2_dot"))
+    m = lead.samples if lead is not None else 0
+    return _cdr(t0, [JOINT_NAME], [([a], [b], [c], []) for a, b, c in zip(x1, x2, acc)],
+                [(i - m) * DT_NS for i in range(len(x1))], frame_id)
+
+
+@pytest.mark.parametrize("frame_id", ["", "a", "abcd", "odom"])
+def test_cdr_bytes_decode_as_the_message_does(frame_id):
+    from pm_ros_common.cdr import read_joint_trajectory
+    from pm_ros_common.reference_codec import columns_to_trajectory
+    for period in (1.0, 0.251):
+        ref = sinusoid(0.015, period, RATE, offset=0.001)
+        for lead in (None, plan_lead_in(ref, 0.0, 0.0, 1.0, RATE, 1e-6, 1e-5)):
+            t0 = 5 * 10**9 + 3 * DT_NS
+            want = message_to_trajectory(trajectory_to_message(lead, ref, t0))
+            data = _reference_cdr(lead, ref, t0, frame_id)
+            got = columns_to_trajectory(read_joint_trajectory(data))
+            assert got[2:] == want[2:]
+            assert (got[0] is None) == (want[0] is None)
+            for a, b in zip(got[:2], want[:2]):
+                if b is not None:
+                    _assert_reference_equal(a, b)
+                    assert (a.end_state, a.description) == (b.end_state, b.description)
+
+
+def test_cdr_points_of_other_shapes_are_read_one_by_one_and_refused_by_the_codec():
+    from pm_ros_common.cdr import read_joint_trajectory
+    from pm_ros_common.reference_codec import columns_to_trajectory
+    points = [([0.001], [0.0], [0.0], [])] * 6
+    points[4] = ([0.001, 0.002], [0.0], [0.0], [1.0])     # two positions at point 4
+    data = _cdr(0, [JOINT_NAME], points, [k * DT_NS for k in range(6)])
+    columns = read_joint_trajectory(data)
+    assert list(columns.positions_count) == [1, 1, 1, 1, 2, 1]
+    assert columns.positions_first[4] == 0.001 and columns.time_from_start_ns[5] == 5 * DT_NS
+    with pytest.raises(TrajectoryError, match="point 4: positions has 2 values"):
+        columns_to_trajectory(columns)
+    points[4] = ([0.001], [], [0.0], [])
+    with pytest.raises(TrajectoryError, match="point 4: velocities has 0 values"):
+        columns_to_trajectory(read_joint_trajectory(
+            _cdr(0, [JOINT_NAME], points, [k * DT_NS for k in range(6)])))
+
+
+def test_truncated_and_hostile_cdr_bytes_are_refused_with_the_field_and_byte():
+    import struct
+    from pm_ros_common.cdr import read_joint_trajectory
+    ref = sinusoid(0.015, 0.01, RATE)
+    data = _reference_cdr(None, ref, 0)
+    for cut in range(2, len(data)):
+        why = read_joint_trajectory(data[:cut])
+        assert isinstance(why, str) and why.startswith(f"{cut} bytes") and "needs" in why, why
+    assert "encapsulation" in read_joint_trajectory(b"\x00\x00" + data[2:])   # big-endian
+    assert "encapsulation" in read_joint_trajectory(b"")
+    # a points count of 2**32 - 1 is refused from the bytes left, before any allocation
+    at = data.index(struct.pack("<I", ref.samples))
+    huge = data[:at] + struct.pack("<I", 2**32 - 1) + data[at + 4:]
+    assert "points' count 4294967295" in read_joint_trajectory(huge)
+    names_at = 20     # after the encapsulation, the stamp and the empty frame_id
+    assert struct.unpack_from("<I", data, names_at) == (1,)
+    assert "joint_names' count" in read_joint_trajectory(
+        data[:names_at] + struct.pack("<I", 10**9) + data[names_at + 4:])

@@ -5,6 +5,7 @@ from __future__ import annotations
 import array
 import math
 import random
+from typing import Any
 
 import pytest
 
@@ -16,6 +17,7 @@ from sensor_msgs.msg import FluidPressure, JointState  # noqa: E402
 
 from pm_ros_common.cdr import CdrTemplate, find_double, joint_names_bytes, \
     read_joint_state  # noqa: E402
+from pm_ros_common.serialization import serialize_exact  # noqa: E402
 from pm_description.interface import JOINT_NAME  # noqa: E402
 
 NAMES = joint_names_bytes([JOINT_NAME])
@@ -186,3 +188,162 @@ def test_read_fluid_pressure_equals_rclpy(frame_id):
         assert read_fluid_pressure(serialize_message(msg)) == \
             (1_797_000_000_999_999_999, pressure)
     assert read_fluid_pressure(serialize_message(msg)[:14]) is None
+
+
+# --- reference_trajectory: read_joint_trajectory / decode_reference against rclpy ---------
+
+def _trajectory(rng: random.Random, points: int, lead: int, frame_id: str = "",
+                names: list[str] | None = None, counts: tuple[int, ...] | None = None) -> Any:
+    from trajectory_msgs.msg import JointTrajectory, JointTrajectoryPoint
+    msg = JointTrajectory()
+    msg.header.stamp.sec, msg.header.stamp.nanosec = rng.randrange(0, 2**31), rng.randrange(10**9)
+    msg.header.frame_id = frame_id
+    msg.joint_names = [JOINT_NAME] if names is None else names
+    dt_ns = rng.choice((1_000_000, 500_000, 2_000_000))
+    out = []
+    for i in range(points):
+        p = JointTrajectoryPoint()
+        n = (1, 1, 1, 0) if counts is None else tuple(rng.choice(counts) for _ in range(4))
+        p.positions, p.velocities, p.accelerations, p.effort = (
+            [rng.uniform(-0.02, 0.02) for _ in range(k)] for k in n)
+        p.time_from_start.sec, p.time_from_start.nanosec = divmod((i - lead) * dt_ns, 10**9)
+        out.append(p)
+    msg.points = out
+    return msg
+
+
+def _columns_of(msg: Any) -> tuple:
+    def first(v: Any) -> float:
+        return v[0] if len(v) else math.nan
+    pts = msg.points
+    return ([p.time_from_start.sec * 10**9 + p.time_from_start.nanosec for p in pts],
+            [len(p.positions) for p in pts], [first(p.positions) for p in pts],
+            [len(p.velocities) for p in pts], [first(p.velocities) for p in pts],
+            [len(p.accelerations) for p in pts], [first(p.accelerations) for p in pts])
+
+
+def _same_columns(columns: Any, msg: Any) -> None:
+    import numpy as np
+    assert columns.stamp_ns == msg.header.stamp.sec * 10**9 + msg.header.stamp.nanosec
+    assert columns.joint_names == list(msg.joint_names)
+    ours = (columns.time_from_start_ns, columns.positions_count, columns.positions_first,
+            columns.velocities_count, columns.velocities_first, columns.accelerations_count,
+            columns.accelerations_first)
+    for got, want in zip(ours, _columns_of(msg)):
+        want = np.asarray(want, dtype=got.dtype)
+        assert got.shape == want.shape
+        assert np.array_equal(got.view(np.int64), want.view(np.int64))   # bit for bit
+
+
+@pytest.mark.parametrize("frame_id", ["", "a", "abc", "abcd", "map"])
+def test_read_joint_trajectory_equals_rclpy_on_generated_references(frame_id):
+    from trajectory_msgs.msg import JointTrajectory
+    from pm_ros_common.cdr import read_joint_trajectory
+    rng = random.Random(len(frame_id))
+    for points in (1, 2, 3, 4, 5, 17, 1000, 1001, 2999):
+        for lead in {0, min(points, 3), points // 2}:
+            data = serialize_message(_trajectory(rng, points, lead, frame_id))
+            columns = read_joint_trajectory(data)
+            assert not isinstance(columns, str), columns
+            _same_columns(columns, deserialize_message(data, JointTrajectory))
+
+
+def test_read_joint_trajectory_equals_rclpy_on_points_of_any_shape():
+    from trajectory_msgs.msg import JointTrajectory
+    from pm_ros_common.cdr import read_joint_trajectory
+    rng = random.Random(3)
+    for trial in range(200):
+        names = [JOINT_NAME] if trial % 3 else ["a" * rng.randrange(0, 9)
+                                                for _ in range(rng.randrange(0, 4))]
+        msg = _trajectory(rng, rng.randrange(0, 40), rng.randrange(0, 5), "f" * (trial % 7),
+                          names, counts=(0, 1, 1, 1, 2, 3))
+        data = serialize_message(msg)
+        columns = read_joint_trajectory(data)
+        assert not isinstance(columns, str), columns
+        _same_columns(columns, deserialize_message(data, JointTrajectory))
+
+
+def test_decode_reference_equals_rclpy_and_message_to_trajectory():
+    import numpy as np
+    from trajectory_msgs.msg import JointTrajectory
+    from pm_description.scenario import load_scenario, paper_scenario_path
+    from pm_ros_common.reference_codec import message_to_trajectory, trajectory_to_message
+    from pm_ros_common.serialization import decode_reference
+    scenario = load_scenario(paper_scenario_path("paper_case1"))
+    reference = scenario.reference()
+    lead = scenario.with_values(initial_state__mode="rest").lead_in(reference)
+    assert lead is not None
+    for lead_in in (None, lead):
+        for t0 in (0, 123_456_789, 1_797_369_652_056_000_000):
+            data = serialize_message(trajectory_to_message(lead_in, reference, t0))
+            fast = decode_reference(data, JointTrajectory)
+            slow = message_to_trajectory(deserialize_message(data, JointTrajectory))
+            assert fast[2:] == slow[2:] == (t0, 1_000_000)
+            for a, b in zip(fast[:2], slow[:2]):
+                if b is None:
+                    assert a is None
+                    continue
+                for name in ("x1", "x2", "x2_dot"):
+                    assert np.array_equal(getattr(a, name).view(np.int64),
+                                          getattr(b, name).view(np.int64))
+                assert (a.period, a.end_state, a.description) == (
+                    b.period, b.end_state, b.description)
+
+
+def test_every_truncation_that_cuts_the_message_is_refused_with_a_reason():
+    """Every prefix short of the message is refused, naming the field that runs past the end.
+
+    rclpy is laxer: a prefix cutting the last point's sequence comes back as a message
+    whose last point has empty arrays (measured); the reader refuses those too.  A
+    prefix that holds the whole message (rclpy's stale bytes after it) decodes as rclpy's.
+    """
+    from trajectory_msgs.msg import JointTrajectory
+    from pm_ros_common.cdr import read_joint_trajectory
+    rng = random.Random(5)
+    for msg in (_trajectory(rng, 6, 2, "ab"),
+                _trajectory(rng, 5, 0, "", ["x", "yz"], counts=(0, 1, 2))):
+        data = serialize_message(msg)
+        exact = len(serialize_exact(msg))
+        assert exact < len(data)    # stale bytes: the prefixes from exact on hold the message
+        for cut in range(len(data)):
+            prefix = data[:cut]
+            try:
+                decoded = deserialize_message(prefix, JointTrajectory)
+            except Exception:  # noqa: BLE001 - rclpy raises RMWError on short bytes
+                decoded = None
+            columns = read_joint_trajectory(prefix)
+            if cut < exact:
+                assert isinstance(columns, str) and ("needs" in columns or cut < 2), (cut, columns)
+            else:   # stale bytes after the message: the prefix still holds all of it
+                _same_columns(columns, decoded)
+
+
+def test_hostile_bytes_never_raise_and_decode_only_as_rclpy_decodes_them():
+    """Mutated and random bytes: a reason or rclpy's own message, never an exception."""
+    from trajectory_msgs.msg import JointTrajectory
+    from pm_ros_common.cdr import read_joint_trajectory
+    rng = random.Random(11)
+    base = bytearray(serialize_message(_trajectory(rng, 8, 3, "abc")))
+    refused = 0
+    for trial in range(3000):
+        data = bytearray(base)
+        for _ in range(rng.randrange(1, 4)):
+            at = rng.randrange(2, len(data))
+            data[at] = rng.randrange(256)
+        if trial % 5 == 0:
+            data = data[:rng.randrange(len(data))]
+        if trial % 7 == 0:
+            noise = bytes(rng.randrange(256) for _ in range(rng.randrange(80)))
+            data = bytearray(b"\x00\x01\x00\x00" + noise)
+        data = bytes(data)
+        columns = read_joint_trajectory(data)
+        try:
+            decoded = deserialize_message(data, JointTrajectory)
+        except Exception:  # noqa: BLE001 - RMWError, UnicodeDecodeError, ...
+            decoded = None
+        if isinstance(columns, str):
+            refused += 1
+        else:   # what the reader accepts, rclpy reads the same
+            assert decoded is not None, trial
+            _same_columns(columns, decoded)
+    assert refused > 500

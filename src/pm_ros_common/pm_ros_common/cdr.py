@@ -16,10 +16,14 @@ return None, and the caller falls back to rclpy's deserializer.
 from __future__ import annotations
 
 import struct
+from dataclasses import dataclass
 from typing import Callable, Sequence
 
+import numpy as np
+
 __all__ = ["CdrTemplate", "tee", "read_joint_state", "read_fluid_pressure", "read_stamp",
-           "joint_names_bytes", "find_double", "find_time"]
+           "joint_names_bytes", "find_double", "find_time", "TrajectoryColumns",
+           "read_joint_trajectory", "is_little_endian"]
 
 _ORIGIN = 4                       # CDR alignment is relative to the end of the encapsulation
 _LITTLE_ENDIAN = b"\x00\x01"
@@ -180,3 +184,188 @@ def tee(first: Callable[[bytes], None], then: Callable[[bytes], None]
         first(data)
         then(data)
     return both
+
+
+def is_little_endian(data: bytes) -> bool:
+    """Return True for bytes with the little-endian CDR encapsulation (``00 01``)."""
+    return data[:2] == _LITTLE_ENDIAN
+
+
+@dataclass(frozen=True)
+class TrajectoryColumns:
+    """A trajectory_msgs/JointTrajectory read column-wise from its CDR bytes.
+
+    Per point ``i``: ``time_from_start_ns[i]``; for ``positions``, ``velocities``
+    and ``accelerations`` the number of values (``*_count[i]``) and the first
+    value (``*_first[i]``, NaN when there is none).  Efforts are skipped.
+    """
+
+    stamp_ns: int
+    joint_names: list[str]
+    time_from_start_ns: np.ndarray
+    positions_count: np.ndarray
+    positions_first: np.ndarray
+    velocities_count: np.ndarray
+    velocities_first: np.ndarray
+    accelerations_count: np.ndarray
+    accelerations_first: np.ndarray
+
+
+class _Truncated(Exception):
+    """A CDR field runs past the end of the bytes (the message says which)."""
+
+
+class _Reader:
+    """Bounds-checked little-endian CDR reads from ``data`` (offsets absolute)."""
+
+    def __init__(self, data: bytes) -> None:
+        self.data = data
+        self.size = len(data)
+
+    def need(self, at: int, count: int, what: str) -> None:
+        if at + count > self.size:
+            raise _Truncated(f"{what} at byte {at} needs {count} bytes; the message has "
+                             f"{self.size}")
+
+    def u32(self, at: int, what: str) -> tuple[int, int]:
+        at = _align(at, 4)
+        self.need(at, 4, what)
+        return _U32.unpack_from(self.data, at)[0], at + 4
+
+    def string(self, at: int, what: str) -> tuple[str, int]:
+        length, at = self.u32(at, f"{what}'s length")
+        self.need(at, length, f"{what} ({length} bytes)")
+        raw = self.data[at:at + length]
+        return raw.rstrip(b"\x00").decode("utf-8", errors="replace"), at + length
+
+    def doubles(self, at: int, what: str) -> tuple[int, float, int]:
+        """Return (count, first value or NaN, end) of a ``float64[]``."""
+        count, at = self.u32(at, f"{what}'s count")
+        if count == 0:    # an empty sequence has no alignment padding
+            return 0, float("nan"), at
+        at = _align(at, 8)
+        self.need(at, 8 * count, f"{what} ({count} doubles)")
+        return count, _F64.unpack_from(self.data, at)[0], at + 8 * count
+
+
+_POINT_ARRAYS = ("positions", "velocities", "accelerations", "effort")
+_MIN_POINT_BYTES = 4 * len(_POINT_ARRAYS) + 8   # four empty sequences and a Duration
+
+
+def _read_point(reader: _Reader, at: int, index: int
+                ) -> tuple[list[int], list[float], list[int], int, int]:
+    """Read point ``index`` from ``at``: counts, first values, their offsets, tfs offset, end."""
+    counts, firsts, offsets = [], [], []
+    for name in _POINT_ARRAYS:
+        count, first, end = reader.doubles(at, f"point {index}'s {name}")
+        counts.append(count)
+        firsts.append(first)
+        offsets.append(end - 8 * count if count else -1)
+        at = end
+    at = _align(at, 4)
+    reader.need(at, 8, f"point {index}'s time_from_start")
+    return counts, firsts, offsets, at, at + 8
+
+
+def read_joint_trajectory(data: bytes) -> TrajectoryColumns | str:
+    """Read a little-endian CDR trajectory_msgs/JointTrajectory, or say why it is none.
+
+    Every length is checked against the bytes before it is used (a truncated or
+    hostile message gives the reason, naming the field and the byte, never an
+    exception or an allocation the bytes do not back).  Trailing bytes after the
+    message are ignored, as rclpy's deserializer ignores them.  The points are
+    read with numpy when they all have one position, velocity and acceleration
+    and no effort (every ``reference_trajectory`` pm_reference sends: the
+    offsets repeat every two points); other points are read one by one.
+    """
+    if not is_little_endian(data):
+        return (f"{len(data)} bytes without the little-endian CDR encapsulation 00 01 "
+                f"(starts {bytes(data[:4]).hex(' ')})")
+    reader = _Reader(data)
+    try:
+        reader.need(4, 8, "header.stamp")
+        sec, nanosec = _I32_U32.unpack_from(data, 4)
+        _, at = reader.string(12, "header.frame_id")
+        names_count, at = reader.u32(at, "joint_names' count")
+        if 4 * names_count > reader.size - at:
+            raise _Truncated(f"joint_names' count {names_count} at byte {at - 4} needs at "
+                             f"least {4 * names_count} bytes; {reader.size - at} remain")
+        names = []
+        for i in range(names_count):
+            name, at = reader.string(at, f"joint_names[{i}]")
+            names.append(name)
+        points, at = reader.u32(at, "points' count")
+        if _MIN_POINT_BYTES * points > reader.size - at:
+            raise _Truncated(f"points' count {points} at byte {at - 4} needs at least "
+                             f"{_MIN_POINT_BYTES * points} bytes; {reader.size - at} remain")
+        columns = (_read_uniform_points(reader, at, points)
+                   or _read_points_one_by_one(reader, at, points))
+    except _Truncated as exc:
+        return f"{len(data)} bytes that are no JointTrajectory: {exc}"
+    return TrajectoryColumns(sec * 1_000_000_000 + nanosec, names, *columns)
+
+
+def _read_points_one_by_one(reader: _Reader, at: int, points: int) -> tuple[np.ndarray, ...]:
+    tfs = np.empty(points, dtype=np.int64)
+    counts = np.empty((points, 3), dtype=np.int64)
+    firsts = np.empty((points, 3))
+    for i in range(points):
+        point_counts, point_firsts, _, tfs_at, at = _read_point(reader, at, i)
+        counts[i] = point_counts[:3]
+        firsts[i] = point_firsts[:3]
+        sec, nanosec = _I32_U32.unpack_from(reader.data, tfs_at)
+        tfs[i] = sec * 1_000_000_000 + nanosec
+    return (tfs, counts[:, 0], firsts[:, 0], counts[:, 1], firsts[:, 1], counts[:, 2],
+            firsts[:, 2])
+
+
+def _read_uniform_points(reader: _Reader, at: int, points: int
+                         ) -> tuple[np.ndarray, ...] | None:
+    """Read ``points`` points of counts (1, 1, 1, 0) with numpy; None if they are not all so.
+
+    Two consecutive points span a multiple of 8 bytes (alignment is periodic), so
+    point ``i`` starts at ``start(i % 2) + (i // 2) * pair``; all counts are
+    checked at those offsets: the first point that differs sits where expected
+    (the points before it are uniform), so a mixed message is never misread.
+    """
+    if points < 2:
+        return None
+    layouts = []
+    start = at
+    for i in range(2):
+        counts, _, offsets, tfs_at, end = _read_point(reader, start, i)
+        if counts != [1, 1, 1, 0]:
+            return None
+        layouts.append((start, offsets[:3], tfs_at))
+        start = _align(end, 4)
+    pair = start - at
+    last_end = layouts[(points - 1) % 2][2] + ((points - 1) // 2) * pair + 8
+    if pair % 8 or last_end > reader.size:
+        return None
+    # Every offset is 4-aligned (CDR alignment is relative to byte 4, 4 and 8 are powers
+    # of two) and every double's offset is 4 more than a multiple of 8.
+    data = reader.data
+    words = np.frombuffer(data, dtype="<u4", count=reader.size // 4)
+    doubles = np.frombuffer(data, dtype="<f8", offset=4, count=(reader.size - 4) // 8)
+    shift = (np.arange(points) // 2) * pair
+    parity = np.arange(points) % 2
+
+    def offsets_of(k: int) -> np.ndarray:    # field k of every point: a value's offset
+        pick = np.array([layouts[0][1][k], layouts[1][1][k]])
+        return pick[parity] + shift
+
+    value_offsets = [offsets_of(k) for k in range(3)]
+    starts = np.array([layouts[0][0], layouts[1][0]])[parity] + shift
+    tfs_offsets = np.array([layouts[0][2], layouts[1][2]])[parity] + shift
+    # The counts: positions' at the point's start, each later one 8 bytes after the value
+    # before it (a count, padding to 8, one double), effort's right after accelerations'.
+    count_at = (starts, value_offsets[0] + 8, value_offsets[1] + 8, value_offsets[2] + 8)
+    expected = (1, 1, 1, 0)
+    for where, want in zip(count_at, expected):
+        if not np.all(words[where // 4] == want):
+            return None
+    seconds = words[tfs_offsets // 4].view(np.int32).astype(np.int64)
+    tfs = seconds * 1_000_000_000 + words[tfs_offsets // 4 + 1].astype(np.int64)
+    ones = np.ones(points, dtype=np.int64)
+    x1, x2, acc = (doubles[(offsets - 4) // 8] for offsets in value_offsets)
+    return tfs, ones, x1, ones, x2, ones, acc

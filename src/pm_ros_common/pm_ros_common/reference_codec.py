@@ -12,8 +12,11 @@ Negative ``time_from_start`` uses the floor convention of
 :func:`pm_ros_common.stamps.set_stamp`: ``sec`` negative, ``nanosec`` in
 ``[0, 1e9)``, so ``-1 ms`` is ``sec = -1, nanosec = 999000000``.
 
-:func:`message_to_trajectory` is the one decoder (the controller and the
-simulator read the latched message with it).  It is exact: the sample arrays
+:func:`columns_to_trajectory` is the one decoder: of a message
+(:func:`message_to_trajectory`) or of its CDR bytes read column-wise
+(:func:`pm_ros_common.cdr.read_joint_trajectory`, what the controller and the
+simulator do with the latched message:
+:func:`pm_ros_common.serialization.decode_reference`).  It is exact: the sample arrays
 come back bit for bit (``float64`` both ways), ``dt`` is the point spacing in
 integer nanoseconds, ``period = N dt`` and the lead-in's ``period = M dt``
 (``count * dt_ns / 1e9``, the correctly rounded value -- what
@@ -34,15 +37,17 @@ from __future__ import annotations
 
 import math
 from array import array
-from typing import Sequence
 
+import numpy as np
 from trajectory_msgs.msg import JointTrajectory, JointTrajectoryPoint
 
 from pm_description.interface import JOINT_NAME, NANOSECONDS_PER_SECOND, sample_period_ns
+from pm_ros_common.cdr import TrajectoryColumns
 from pm_ros_common.stamps import set_stamp, stamp_ns
 from pm_description.trajectory import PeriodicReference, TrajectoryError
 
-__all__ = ["trajectory_to_message", "message_to_trajectory", "reference_dt_ns",
+__all__ = ["trajectory_to_message", "message_to_trajectory", "columns_to_trajectory",
+           "reference_dt_ns",
            "check_reference", "REFERENCE_START_LEAD_NS"]
 
 _DECODED = "from reference_trajectory"
@@ -98,15 +103,29 @@ def trajectory_to_message(lead_in: PeriodicReference | None, reference: Periodic
     return msg
 
 
-def _scalar(values: Sequence[float], field: str, index: int) -> float:
-    if len(values) != 1:
-        raise TrajectoryError(f"reference_trajectory point {index}: {field} has {len(values)} "
-                              f"values; one joint ({JOINT_NAME!r}) needs exactly 1")
-    value = float(values[0])
-    if not math.isfinite(value):
-        raise TrajectoryError(f"reference_trajectory point {index}: {field} = [{value!r}] is "
-                              "not finite")
-    return value
+def _scalar_column(counts: np.ndarray, firsts: np.ndarray, field: str) -> np.ndarray:
+    """Return the one value per point of a field, or refuse the first point without one."""
+    bad = (counts != 1) | ~np.isfinite(firsts)
+    if np.any(bad):
+        index = int(np.flatnonzero(bad)[0])
+        if counts[index] != 1:
+            raise TrajectoryError(f"reference_trajectory point {index}: {field} has "
+                                  f"{int(counts[index])} values; one joint ({JOINT_NAME!r}) "
+                                  "needs exactly 1")
+        raise TrajectoryError(f"reference_trajectory point {index}: {field} = "
+                              f"[{float(firsts[index])!r}] is not finite")
+    return firsts
+
+
+def _message_columns(msg: JointTrajectory) -> TrajectoryColumns:
+    points = msg.points
+    columns: list[np.ndarray] = [np.array([stamp_ns(p.time_from_start) for p in points],
+                                          dtype=np.int64)]
+    for field in ("positions", "velocities", "accelerations"):
+        values = [getattr(p, field) for p in points]
+        columns.append(np.array([len(v) for v in values], dtype=np.int64))
+        columns.append(np.array([v[0] if len(v) else math.nan for v in values], dtype=float))
+    return TrajectoryColumns(stamp_ns(msg.header.stamp), list(msg.joint_names), *columns)
 
 
 def message_to_trajectory(msg: JointTrajectory
@@ -114,35 +133,49 @@ def message_to_trajectory(msg: JointTrajectory
     """Decode ``reference_trajectory``: ``(lead_in or None, reference, t0_ns, dt_ns)``.
 
     Exact inverse of :func:`trajectory_to_message` for the sample arrays (see
-    the module docstring for ``period`` and ``end_state``).  Refuses, with
-    :class:`TrajectoryError` naming the offending value, a message whose joint
-    is not :data:`JOINT_NAME`, whose points are not one value each, or whose
-    ``time_from_start`` are not the grid ``(m - M) dt`` / ``k dt`` in order.
+    the module docstring for ``period`` and ``end_state``); the rules are
+    :func:`columns_to_trajectory`'s.
     """
-    if list(msg.joint_names) != [JOINT_NAME]:
-        raise TrajectoryError(f"reference_trajectory joint_names = {list(msg.joint_names)!r}; "
-                              f"expected [{JOINT_NAME!r}]")
-    points = msg.points
-    tfs = [stamp_ns(p.time_from_start) for p in points]
-    m_total = sum(1 for t in tfs if t < 0)
+    return columns_to_trajectory(_message_columns(msg))
+
+
+def columns_to_trajectory(columns: TrajectoryColumns
+                          ) -> tuple[PeriodicReference | None, PeriodicReference, int, int]:
+    """Decode ``reference_trajectory`` read column-wise (from a message or its CDR bytes).
+
+    Refuses, with :class:`TrajectoryError` naming the offending value, a message
+    whose joint is not :data:`JOINT_NAME`, whose points are not one finite value
+    each, or whose ``time_from_start`` are not the grid ``(m - M) dt`` / ``k dt``
+    in order.
+    """
+    if list(columns.joint_names) != [JOINT_NAME]:
+        raise TrajectoryError(f"reference_trajectory joint_names = {list(columns.joint_names)!r}"
+                              f"; expected [{JOINT_NAME!r}]")
+    tfs = columns.time_from_start_ns
+    m_total = int(np.count_nonzero(tfs < 0))
     n_total = len(tfs) - m_total
     if n_total < 2:
         raise TrajectoryError(f"reference_trajectory has {n_total} points with "
                               "time_from_start >= 0; a period needs at least 2")
-    dt_ns = tfs[m_total + 1]
+    dt_ns = int(tfs[m_total + 1])
     if dt_ns <= 0:
         raise TrajectoryError(f"reference_trajectory point {m_total + 1}: time_from_start = "
                               f"{dt_ns} ns; the sample period must be > 0")
-    for i, t in enumerate(tfs):
-        expected = (i - m_total) * dt_ns
-        if t != expected:
-            raise TrajectoryError(
-                f"reference_trajectory point {i}: time_from_start = {t} ns, expected "
-                f"{expected} ns (({i} - {m_total} lead-in points) * dt = {dt_ns} ns)")
-    x1 = [_scalar(p.positions, "positions", i) for i, p in enumerate(points)]
-    x2 = [_scalar(p.velocities, "velocities", i) for i, p in enumerate(points)]
-    acc = [_scalar(p.accelerations, "accelerations", i) for i, p in enumerate(points)]
-    start = (x1[m_total], x2[m_total], acc[m_total])
+    # Python ints: (i - M) dt must not wrap where int64 would (a hostile dt near 2**63).
+    if (len(tfs) - m_total) * dt_ns >= 2**63 or m_total * dt_ns >= 2**63:
+        raise TrajectoryError(f"reference_trajectory: dt = {dt_ns} ns over {len(tfs)} points "
+                              "overflows a 64-bit time_from_start")
+    off_grid = np.flatnonzero(tfs != (np.arange(len(tfs), dtype=np.int64) - m_total) * dt_ns)
+    if off_grid.size:
+        i = int(off_grid[0])
+        raise TrajectoryError(
+            f"reference_trajectory point {i}: time_from_start = {int(tfs[i])} ns, expected "
+            f"{(i - m_total) * dt_ns} ns (({i} - {m_total} lead-in points) * dt = {dt_ns} ns)")
+    x1 = _scalar_column(columns.positions_count, columns.positions_first, "positions")
+    x2 = _scalar_column(columns.velocities_count, columns.velocities_first, "velocities")
+    acc = _scalar_column(columns.accelerations_count, columns.accelerations_first,
+                         "accelerations")
+    start = (float(x1[m_total]), float(x2[m_total]), float(acc[m_total]))
     reference = PeriodicReference(x1[m_total:], x2[m_total:], acc[m_total:],
                                   n_total * dt_ns / NANOSECONDS_PER_SECOND, start,
                                   description=_DECODED)
@@ -151,7 +184,7 @@ def message_to_trajectory(msg: JointTrajectory
         lead_in = PeriodicReference(x1[:m_total], x2[:m_total], acc[:m_total],
                                     m_total * dt_ns / NANOSECONDS_PER_SECOND, start,
                                     description=f"lead-in {_DECODED}")
-    return lead_in, reference, stamp_ns(msg.header.stamp), dt_ns
+    return lead_in, reference, columns.stamp_ns, dt_ns
 
 
 def check_reference(lead_in: PeriodicReference | None, reference: PeriodicReference,

@@ -10,8 +10,8 @@ from rclpy.serialization import deserialize_message, serialize_message
 
 from pm_description.trajectory import TrajectoryError
 
-from .cdr import CdrTemplate, find_double, find_time
-from .reference_codec import message_to_trajectory
+from .cdr import CdrTemplate, find_double, find_time, is_little_endian, read_joint_trajectory
+from .reference_codec import columns_to_trajectory, message_to_trajectory
 
 __all__ = ["serialize_exact", "deserialize_or_none", "decode_reference", "message_class",
            "cdr_template"]
@@ -54,15 +54,24 @@ def deserialize_or_none(data: bytes, kind: Any) -> Any | None:
 
 
 def decode_reference(data: bytes, kind: Any) -> tuple[Any, Any, int, int] | str:
-    """Return raw ``reference_trajectory`` bytes decoded (message_to_trajectory), or why not.
+    """Return raw ``reference_trajectory`` bytes decoded (columns_to_trajectory), or why not.
 
+    Little-endian CDR (what every DDS here writes) is read from the bytes with
+    numpy (:func:`~pm_ros_common.cdr.read_joint_trajectory`: about 1 ms for
+    4000 points where rclpy's deserializer and the per-point conversion took
+    40-90 ms, bench/takeover.py); any other encapsulation goes through rclpy.
     Never raises: bytes that are no ``kind`` message, or a message the codec
     refuses, give the reason as a string, for the node to log and count.
     """
-    msg = deserialize_or_none(data, kind)
-    if msg is None:
-        return f"{len(data)} bytes that do not decode as a {kind.__name__} message"
     try:
+        if is_little_endian(data):
+            columns = read_joint_trajectory(data)
+            if isinstance(columns, str):
+                return columns
+            return columns_to_trajectory(columns)
+        msg = deserialize_or_none(data, kind)
+        if msg is None:
+            return f"{len(data)} bytes that do not decode as a {kind.__name__} message"
         return message_to_trajectory(msg)
     except (TrajectoryError, ValueError) as exc:
         return str(exc)
