@@ -210,3 +210,47 @@ def test_truncated_and_hostile_cdr_bytes_are_refused_with_the_field_and_byte():
     assert struct.unpack_from("<I", data, names_at) == (1,)
     assert "joint_names' count" in read_joint_trajectory(
         data[:names_at] + struct.pack("<I", 10**9) + data[names_at + 4:])
+
+
+def test_written_trajectory_bytes_read_back_bit_for_bit():
+    """write_joint_trajectory is the inverse of read_joint_trajectory for one-value points."""
+    from pm_ros_common.cdr import read_joint_trajectory, write_joint_trajectory
+    rng = np.random.default_rng(11)
+    for points in (0, 1, 2, 3, 4, 5, 17, 1000, 4001):
+        for frame_id in ("", "a", "abc", "abcd"):
+            for names in ([JOINT_NAME], ["a", "bcd"]):
+                tfs = rng.integers(-5 * 10**9, 5 * 10**9, points)
+                values = rng.normal(size=(3, points))
+                values[:, ::7] = np.array([-0.0, np.inf, 5e-324])[:, None]   # edge values
+                data = write_joint_trajectory(42_000_000_007, frame_id, names, tfs, *values)
+                columns = read_joint_trajectory(data)
+                assert not isinstance(columns, str), columns
+                assert columns.stamp_ns == 42_000_000_007
+                assert columns.joint_names == names
+                assert np.array_equal(columns.time_from_start_ns, tfs)
+                for count, first, want in ((columns.positions_count, columns.positions_first,
+                                            values[0]),
+                                           (columns.velocities_count, columns.velocities_first,
+                                            values[1]),
+                                           (columns.accelerations_count,
+                                            columns.accelerations_first, values[2])):
+                    assert np.all(count == 1)
+                    assert np.array_equal(first.view(np.int64), want.view(np.int64))
+
+
+def test_trajectory_bytes_decode_to_the_planned_reference():
+    from pm_ros_common.cdr import read_joint_trajectory
+    from pm_ros_common.reference_codec import columns_to_trajectory, trajectory_to_bytes
+    scenario = load_scenario(paper_scenario_path("paper_case1"))
+    reference = scenario.reference()
+    lead = scenario.with_values(initial_state__mode="rest").lead_in(reference)
+    for lead_in in (None, lead):
+        got_lead, got_reference, t0, dt_ns = columns_to_trajectory(
+            read_joint_trajectory(trajectory_to_bytes(lead_in, reference, 123_456_789)))
+        assert (t0, dt_ns) == (123_456_789, 1_000_000)
+        for got, want in ((got_reference, reference), (got_lead, lead_in)):
+            if want is None:
+                assert got is None
+                continue
+            for name in ("x1", "x2", "x2_dot"):
+                assert np.array_equal(getattr(got, name), getattr(want, name))

@@ -347,3 +347,44 @@ def test_hostile_bytes_never_raise_and_decode_only_as_rclpy_decodes_them():
             assert decoded is not None, trial
             _same_columns(columns, decoded)
     assert refused > 500
+
+
+def test_trajectory_bytes_deserialize_to_the_message_rclpy_builds():
+    """pm_reference's numpy-written reference_trajectory is trajectory_to_message's message.
+
+    (rclpy's own bytes differ in their padding and the slack after the message:
+    the fields are compared, through rclpy's deserializer.)
+    """
+    import numpy as np
+    from trajectory_msgs.msg import JointTrajectory
+    from pm_description.scenario import load_scenario, paper_scenario_path
+    from pm_ros_common.cdr import write_joint_trajectory
+    from pm_ros_common.reference_codec import trajectory_to_bytes, trajectory_to_message
+    for case in ("paper_case1", "paper_case2"):
+        scenario = load_scenario(paper_scenario_path(case))
+        reference = scenario.reference()
+        for mode in ("rest", "on_orbit"):
+            lead = scenario.with_values(initial_state__mode=mode).lead_in(reference)
+            for t0 in (0, 1_797_369_652_056_000_000):
+                ours = deserialize_message(trajectory_to_bytes(lead, reference, t0),
+                                           JointTrajectory)
+                assert ours == trajectory_to_message(lead, reference, t0), (case, mode, t0)
+    rng = np.random.default_rng(5)
+    for points in (0, 1, 2, 3, 4, 5, 6, 7, 63, 1000):
+        for frame_id in ("", "a", "ab", "abc", "abcd"):
+            for names in ([JOINT_NAME], [], ["a", "bcd", "efghi"]):
+                tfs = rng.integers(-3 * 10**9, 3 * 10**9, points)
+                values = rng.normal(size=(3, points))
+                msg = deserialize_message(
+                    write_joint_trajectory(1_797_369_652_056_000_123, frame_id, names, tfs,
+                                           *values), JointTrajectory)
+                assert (msg.header.stamp.sec, msg.header.stamp.nanosec) == (1_797_369_652,
+                                                                            56_000_123)
+                assert (msg.header.frame_id, list(msg.joint_names)) == (frame_id, names)
+                assert len(msg.points) == points
+                for i, point in enumerate(msg.points):
+                    assert [list(point.positions), list(point.velocities),
+                            list(point.accelerations), list(point.effort)] == [
+                        [values[0, i]], [values[1, i]], [values[2, i]], []]
+                    assert (point.time_from_start.sec * 10**9 + point.time_from_start.nanosec
+                            == tfs[i])

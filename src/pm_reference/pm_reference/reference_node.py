@@ -41,7 +41,6 @@ from typing import Any, Callable
 from rclpy.clock import Clock, ClockType
 from rclpy.exceptions import InvalidParameterTypeException, InvalidParameterValueException
 from rclpy.node import Node
-from rclpy.serialization import serialize_message
 from builtin_interfaces.msg import Duration
 from trajectory_msgs.msg import JointTrajectoryPoint
 
@@ -56,7 +55,7 @@ from pm_ros_common.stamps import stamp_ns
 from pm_description.scenario import REFERENCE_NODE, ScenarioError
 from pm_description.trajectory import PeriodicReference, TrajectoryError
 
-from pm_ros_common.reference_codec import reference_dt_ns, trajectory_to_message
+from pm_ros_common.reference_codec import reference_dt_ns, trajectory_to_bytes
 
 __all__ = ["PmReferenceNode", "main"]
 
@@ -159,8 +158,7 @@ class PmReferenceNode(Node):
             self._lead = (lead.x1.tolist(), lead.x2.tolist(), lead.x2_dot.tolist())
         t0 = t_first + self._m * self._dt_ns
         self._t0_ns = t0
-        self._publish_trajectory(serialize_message(trajectory_to_message(lead, self._reference,
-                                                                         t0)))
+        self._publish_trajectory(trajectory_to_bytes(lead, self._reference, t0))
         where = ("on the orbit: no lead-in" if lead is None else
                  f"off the orbit: lead-in of {self._m} samples ({lead.description})")
         self.get_logger().info(

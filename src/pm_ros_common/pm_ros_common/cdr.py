@@ -23,7 +23,7 @@ import numpy as np
 
 __all__ = ["CdrTemplate", "tee", "read_joint_state", "read_fluid_pressure", "read_stamp",
            "joint_names_bytes", "find_double", "find_time", "TrajectoryColumns",
-           "read_joint_trajectory", "is_little_endian"]
+           "read_joint_trajectory", "write_joint_trajectory", "is_little_endian"]
 
 _ORIGIN = 4                       # CDR alignment is relative to the end of the encapsulation
 _LITTLE_ENDIAN = b"\x00\x01"
@@ -369,3 +369,67 @@ def _read_uniform_points(reader: _Reader, at: int, points: int
     ones = np.ones(points, dtype=np.int64)
     x1, x2, acc = (doubles[(offsets - 4) // 8] for offsets in value_offsets)
     return tfs, ones, x1, ones, x2, ones, acc
+
+
+def _string_bytes(text: str) -> bytes:
+    raw = text.encode("utf-8") + b"\x00"
+    return _U32.pack(len(raw)) + raw
+
+
+def write_joint_trajectory(stamp_ns: int, frame_id: str, joint_names: Sequence[str],
+                           time_from_start_ns: np.ndarray, positions: np.ndarray,
+                           velocities: np.ndarray, accelerations: np.ndarray) -> bytes:
+    """Return the CDR bytes of a trajectory_msgs/JointTrajectory of one-value points.
+
+    Point ``i`` holds ``positions[i]``, ``velocities[i]``, ``accelerations[i]`` (one
+    each), no effort, and ``time_from_start_ns[i]`` (signed: a negative Duration
+    has a negative ``sec`` and ``0 <= nanosec < 1e9``, as rclpy writes it).  rclpy
+    deserializes the bytes to that message (its own serializer leaves unset
+    padding and slack after the message, so the bytes themselves differ); written
+    with numpy, a ``reference_trajectory`` of 4,000 points takes about 1 ms,
+    against 30-80 ms for building the message and serializing it.  The inverse of
+    :func:`read_joint_trajectory` for such points.
+    """
+    tfs = np.asarray(time_from_start_ns, dtype=np.int64)
+    columns = [np.asarray(c, dtype=np.float64) for c in (positions, velocities, accelerations)]
+    points = len(tfs)
+    if any(len(c) != points for c in columns):
+        raise ValueError(f"{points} times_from_start but {[len(c) for c in columns]} values")
+    sec, nanosec = divmod(int(stamp_ns), 1_000_000_000)
+    head = bytearray(_LITTLE_ENDIAN + b"\x00\x00" + _I32_U32.pack(sec, nanosec)
+                     + _string_bytes(frame_id))
+    for chunk in [_U32.pack(len(joint_names))] + [_string_bytes(n) for n in joint_names]:
+        head += b"\x00" * (_align(len(head), 4) - len(head)) + chunk
+    head += b"\x00" * (_align(len(head), 4) - len(head)) + _U32.pack(points)
+    # A point's layout depends only on where it starts modulo 8 (relative to the origin):
+    # lay out both cases once, then place each point by its start.
+    layouts = {}
+    for residue in (0, 4):
+        offsets, cursor = [], _ORIGIN + residue
+        for _array in range(3):        # count 1, padding to 8, one double
+            count_at = _align(cursor, 4)
+            value_at = _align(count_at + 4, 8)
+            offsets.append((count_at - _ORIGIN - residue, value_at - _ORIGIN - residue))
+            cursor = value_at + 8
+        effort_at = _align(cursor, 4) - _ORIGIN - residue   # count 0: no padding after it
+        layouts[residue] = (offsets, effort_at, effort_at + 4, effort_at + 12)
+    starts = np.empty(points, dtype=np.int64)
+    at = len(head)
+    for i in range(points):
+        starts[i] = at
+        at += layouts[(at - _ORIGIN) % 8][3]
+    buffer = bytearray(head + bytes(at - len(head)))
+    words = np.frombuffer(buffer, dtype="<u4", count=at // 4)
+    signed = words.view("<i4")
+    doubles = np.frombuffer(buffer, dtype="<f8", offset=_ORIGIN, count=(at - _ORIGIN) // 8)
+    tfs_sec, tfs_nanosec = np.divmod(tfs, 1_000_000_000)
+    residues = (starts - _ORIGIN) % 8
+    for residue, (offsets, effort_at, tfs_at, _length) in layouts.items():
+        index = np.flatnonzero(residues == residue)
+        base = starts[index]
+        for (count_at, value_at), column in zip(offsets, columns):
+            words[(base + count_at) // 4] = 1
+            doubles[(base + value_at - _ORIGIN) // 8] = column[index]
+        signed[(base + tfs_at) // 4] = tfs_sec[index]
+        words[(base + tfs_at + 4) // 4] = tfs_nanosec[index]
+    return bytes(buffer)

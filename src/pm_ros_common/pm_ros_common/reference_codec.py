@@ -42,11 +42,12 @@ import numpy as np
 from trajectory_msgs.msg import JointTrajectory, JointTrajectoryPoint
 
 from pm_description.interface import JOINT_NAME, NANOSECONDS_PER_SECOND, sample_period_ns
-from pm_ros_common.cdr import TrajectoryColumns
+from pm_ros_common.cdr import TrajectoryColumns, write_joint_trajectory
 from pm_ros_common.stamps import set_stamp, stamp_ns
 from pm_description.trajectory import PeriodicReference, TrajectoryError
 
-__all__ = ["trajectory_to_message", "message_to_trajectory", "columns_to_trajectory",
+__all__ = ["trajectory_to_message", "trajectory_to_bytes", "message_to_trajectory",
+           "columns_to_trajectory",
            "reference_dt_ns",
            "check_reference", "REFERENCE_START_LEAD_NS"]
 
@@ -101,6 +102,32 @@ def trajectory_to_message(lead_in: PeriodicReference | None, reference: Periodic
         points.append(_point(x1, x2, acc, k * dt_ns))
     msg.points = points
     return msg
+
+
+def trajectory_to_bytes(lead_in: PeriodicReference | None, reference: PeriodicReference,
+                        t0_ns: int) -> bytes:
+    """Return the CDR bytes of :func:`trajectory_to_message`'s message, written with numpy.
+
+    The message rclpy deserializes from them is :func:`trajectory_to_message`'s,
+    field for field (:func:`pm_ros_common.cdr.write_joint_trajectory`): pm_reference
+    publishes these, so planning and sending a 4,000-point lead-in takes about a
+    millisecond, not 30-80 (in a composed host, at sample 0, on the loop's thread).
+    """
+    dt_ns = reference_dt_ns(reference)
+    parts = [reference]
+    m_total = 0
+    if lead_in is not None:
+        lead_dt_ns = reference_dt_ns(lead_in)
+        if lead_dt_ns != dt_ns:
+            raise TrajectoryError(f"lead-in sample period {lead_dt_ns} ns differs from the "
+                                  f"reference's {dt_ns} ns")
+        m_total = lead_in.samples
+        parts = [lead_in, reference]
+    tfs = (np.arange(m_total + reference.samples, dtype=np.int64) - m_total) * dt_ns
+    return write_joint_trajectory(int(t0_ns), "", [JOINT_NAME], tfs,
+                                  np.concatenate([p.x1 for p in parts]),
+                                  np.concatenate([p.x2 for p in parts]),
+                                  np.concatenate([p.x2_dot for p in parts]))
 
 
 def _scalar_column(counts: np.ndarray, firsts: np.ndarray, field: str) -> np.ndarray:
