@@ -166,6 +166,21 @@ def cpu_seconds(pid: int) -> float | None:
 
 # --- a ROS trial ----------------------------------------------------------------------
 
+#: ``pm_bringup --host``: every node its own process, or pm_sim + pm_ilc_controller in one
+HOSTS = ("separate", "composed")
+#: the composed host's process name (pm_bringup.bringup.LOOP_HOST)
+LOOP_HOST = "pm_loop_host"
+
+
+def hosts_argument(value: str) -> tuple[str, ...]:
+    """Return the hosts a ``--host separate|composed|both`` option names."""
+    if value == "both":
+        return HOSTS
+    if value not in HOSTS:
+        raise ValueError(f"--host {value!r} must be separate, composed or both")
+    return (value,)
+
+
 #: Controller parameters of every benchmark trial (see :func:`run_ros_trial`).
 BENCH_CONTROLLER_PARAMS = {"watchdog.timeout": 1.0}
 
@@ -213,8 +228,13 @@ def run_ros_trial(iterations: int, clock_mode: str = "lockstep", record: bool = 
                   prefix: dict[str, list[str]] | None = None,
                   controller_params: dict[str, Any] | None = None,
                   sim_params: dict[str, Any] | None = None,
-                  log: Any = sys.stderr) -> TrialResult:
+                  log: Any = sys.stderr, host: str = "separate") -> TrialResult:
     """One trial with every node its own process, like ``pm_bringup``.
+
+    ``host`` as ``pm_bringup --host``: 'separate' (every node its own process) or
+    'composed' (pm_sim and pm_ilc_controller as two nodes of one process,
+    :func:`pm_bringup.bringup.composed_host`, named ``pm_loop_host`` in ``prefix``
+    and ``cpu_percent``).
 
     The controller runs with ``watchdog.timeout:=1.0`` (default 0.1 s), which is
     also the liveliness lease it asks of pm_reference: on this loaded 2-core
@@ -234,6 +254,8 @@ def run_ros_trial(iterations: int, clock_mode: str = "lockstep", record: bool = 
     from pm_description.scenario import load_scenario, paper_scenario_path, parse_overrides
     from pm_bringup.bringup import NodeProcess, node_command
 
+    if host not in HOSTS:
+        raise ValueError(f"host {host!r} must be one of {', '.join(HOSTS)}")
     overrides = dict(overrides or {})
     if clock_mode == "realtime":
         overrides.setdefault("initial_state.mode", "rest")
@@ -249,23 +271,36 @@ def run_ros_trial(iterations: int, clock_mode: str = "lockstep", record: bool = 
     folder.mkdir(parents=True, exist_ok=True)
     params = folder / "params.yaml"
     params.write_text(scenario.to_yaml())
-    trial = f"bench_{clock_mode}_{'rec' if record else 'norec'}_{executor}"
+    trial = f"bench_{clock_mode}_{'rec' if record else 'norec'}_{executor}_{host}"
     nodes: list[NodeProcess] = []
     if record:
         nodes.append(NodeProcess("pm_recorder", node_command("pm_recorder", params, {
             "bag.folder": str(folder / "bag"), "bag.trial": trial,
             "scenario_file": str(params)}), folder / "logs" / "pm_recorder.log"))
-    nodes.append(NodeProcess("pm_ilc_controller", node_command("pm_ilc_controller", params, {
+    controller = {
         "trial.iterations": iterations, "start.min_command_subscribers": 1 + int(record),
         "start.min_state_subscribers": int(record), **BENCH_CONTROLLER_PARAMS,
-        **(controller_params or {})}),
-        folder / "logs" / "pm_ilc_controller.log"))
-    nodes.append(NodeProcess("pm_reference", node_command("pm_reference", params, {
-        "start.min_reference_subscribers": int(record)}), folder / "logs" / "pm_reference.log"))
-    nodes.append(NodeProcess("pm_sim", node_command("pm_sim", params, {
+        **(controller_params or {})}
+    plant = {
         "clock_mode": clock_mode, "start.min_subscribers": 2 + int(record),
         "start.min_pressure_subscribers": int(record), "start.min_command_publishers": 1,
-        "trial.iterations": iterations, **(sim_params or {})}), folder / "logs" / "pm_sim.log"))
+        "trial.iterations": iterations, **(sim_params or {})}
+    if host == "separate":
+        nodes.append(NodeProcess("pm_ilc_controller", node_command(
+            "pm_ilc_controller", params, controller), folder / "logs" / "pm_ilc_controller.log"))
+    nodes.append(NodeProcess("pm_reference", node_command("pm_reference", params, {
+        "start.min_reference_subscribers": int(record)}), folder / "logs" / "pm_reference.log"))
+    if host == "separate":
+        nodes.append(NodeProcess("pm_sim", node_command("pm_sim", params, plant),
+                                 folder / "logs" / "pm_sim.log"))
+    else:
+        try:
+            from pm_bringup.bringup import composed_host
+        except ImportError:  # a --before tree from before the composed host
+            raise RuntimeError("this tree has no composed loop host "
+                               "(pm_bringup.bringup.composed_host)") from None
+        (folder / "logs").mkdir(parents=True, exist_ok=True)
+        nodes.append(composed_host(controller, plant, folder, params, "/"))
     for node in nodes:
         if prefix and prefix.get(node.name):
             node.command = list(prefix[node.name]) + node.command
