@@ -1,7 +1,7 @@
 #!/usr/bin/env python3
 """The machine's floor at 1 kHz: a bare Python loop sleeping to monotonic deadlines.
 
-    .venv/bin/python bench/floor.py [--duration 30] [--priority 10] [--quick]
+    .venv/bin/python bench/floor.py [--duration 30] [--priorities 0,10] [--quick]
 
 What no stack on this machine can beat: a loop that does nothing but sleep to
 ``start + k * 1 ms`` (``time.monotonic_ns``, ``time.sleep``, 1 us timer slack:
@@ -11,7 +11,7 @@ counterpart of a late command of the realtime trial (a command not in by the
 next tick, ``late_commands_in_window`` in ``sim_status``), so the issue's
 target compares the two measured in the same run.
 
-Each scheduling runs in a fresh process: normal, and SCHED_FIFO ``--priority``
+Each scheduling runs in a fresh process: normal, and SCHED_FIFO N (``--priorities``)
 as the loop's nodes get it (``PM_ILC_RT_PRIORITY``,
 :func:`pm_ros_common.realtime.apply_realtime_priority`); the table says whether
 SCHED_FIFO was granted (it needs CAP_SYS_NICE or an rtprio limit).  No ROS.
@@ -103,7 +103,8 @@ def run(duration_s: float = 30.0, priorities: tuple[int, ...] = (0, 10), when: s
         markdown_table(["scheduling", "SCHED_FIFO granted", "ticks", "ticks > 1 ms late",
                         "ticks > 2 ms late", "lateness p50 us", "lateness p99 us",
                         "lateness max us", "load before", "load after"], rows),
-        [f"`.venv/bin/python bench/floor.py --duration {duration_s:g}`: sleep to "
+        [f"`.venv/bin/python bench/floor.py --duration {duration_s:g} --priorities "
+         f"{','.join(str(p) for p in priorities)}`: sleep to "
          "`start + k * 1 ms` (monotonic, 1 us timer slack, as pm_sim's tick thread), each "
          "scheduling in a fresh process; lateness = wake-up - deadline.  A tick > 1 ms "
          "late is what a late command is to the realtime trial."], data)]
@@ -116,15 +117,20 @@ def main(argv: list[str] | None = None) -> int:
         return 0
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--duration", type=float, default=30.0, help="seconds per scheduling")
-    parser.add_argument("--priority", type=int, default=10,
-                        help="the SCHED_FIFO priority measured beside normal (0: normal only)")
+    parser.add_argument("--priorities", default="0,10",
+                        help="the schedulings, comma-separated: 0 = normal, N = SCHED_FIFO N "
+                             "(0,10)")
     parser.add_argument("--quick", action="store_true", help="2 s per scheduling")
     args = parser.parse_args(argv)
-    if not 0 <= args.priority <= 99:
-        parser.error(f"--priority {args.priority} must be in 0..99")
+    try:
+        priorities = tuple(int(p) for p in args.priorities.split(","))
+    except ValueError:
+        parser.error(f"--priorities {args.priorities!r} must be integers separated by commas")
+    bad = [p for p in priorities if not 0 <= p <= 99]
+    if bad:
+        parser.error(f"--priorities: {bad[0]} must be in 0..99 (0 = normal scheduling)")
     if args.quick:
         args.duration = 2.0
-    priorities = (0, args.priority) if args.priority else (0,)
     print_sections(run(args.duration, priorities))
     return 0
 
