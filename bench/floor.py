@@ -80,7 +80,7 @@ def measure(duration_s: float, priority: int) -> dict:
 
 def run(duration_s: float = 30.0, priorities: tuple[int, ...] = (0, 10), when: str = "",
         log=sys.stderr) -> list[Section]:
-    """Measure the floor at each scheduling; ``when`` names the place in a run ('before')."""
+    """Measure the floor at each of ``priorities``; ``when`` names the place in a run."""
     rows = []
     data = {}
     for priority in priorities:

@@ -1,5 +1,5 @@
 #!/usr/bin/env python3
-"""Realtime trials beside a CPU hog: how many runs complete without a fault.
+r"""Realtime trials beside a CPU hog: how many runs complete without a fault.
 
     scripts/rosns .venv/bin/python bench/robustness.py [--runs 5] [--iterations 20]
         [--case both] [--host both] [--priority 10] [--no-hog] [--quick]
@@ -8,7 +8,7 @@ Each run is the command the docs tell a rig user to run (docs/rig.md, "The
 trial" and "Scheduling"; docs/running.md, "On a rig"), with the simulator in
 the board's place::
 
-    PM_ILC_RT_PRIORITY=10 .venv/bin/pm_bringup --case paper_case1 --iterations 20 \\
+    PM_ILC_RT_PRIORITY=10 .venv/bin/pm_bringup --case paper_case1 --iterations 20 \
         --clock-mode realtime [--host composed]
 
 every setting the default (the controller's faults on), while one CPU hog
