@@ -317,7 +317,8 @@ def run(samples: int = 20_000, repeat: int = 3) -> list[Section]:
         markdown_table(["writer", "chunks, compression", "messages/s", "CPU us/message",
                         "samples/s of CPU", "close ms", "bytes/message", "meets the bag contract",
                         "load after"], rows),
-        ["samples/s of CPU: the samples a second that one core spent on this path alone "
+        [f"`.venv/bin/python bench/bag_writer.py --samples {samples} --repeat {repeat}`.  "
+         "samples/s of CPU: the samples a second that one core spent on this path alone "
          "could record.  The contract column is contract_gaps(), the same checks on every "
          "writer's bag: file <folder>_0.mcap and ros_distro jazzy in metadata.yaml; each "
          "channel's offered QoS (the contract's) and topic_type_hash; a rosbag2 record at "
@@ -392,7 +393,9 @@ def profile(writer_us: float, iterations: int = 20) -> Section:
     return Section(
         "pm_recorder in a lockstep trial: CPU % of a core by thread",
         markdown_table(["thread", "CPU % (steady state)"], rows),
-        [f"{result.samples_per_second:,.0f} samples/s ({iterations} iterations, events "
+        [f"`scripts/rosns .venv/bin/python bench/bag_writer.py --profile` (a lockstep trial "
+         f"of {iterations} iterations, separate processes).  "
+         f"{result.samples_per_second:,.0f} samples/s ({iterations} iterations, events "
          f"executor), so ~{rate:,.0f} messages/s; load after {result.load_after}.  'python' "
          "is the executor's thread: rclpy's take and dispatch (C++), the callback and the "
          f"writer -- of which the callback and writer, at the {writer_us:.2f} us a message "

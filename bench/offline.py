@@ -49,7 +49,9 @@ def run(iterations: int = 20, sets: int = 100, repeat: int = 5,
         f"Offline: one run, {iterations} iterations (float law)",
         markdown_table(["scenario", "iterations", "simulated s", "wall s (best)",
                         "wall s (median)", "real-time factor (median)", "us per sample"], rows),
-        [f"Best and median of {repeat} runs; `simulate(load_scenario(paper_scenario_path(case)), "
+        [f"`.venv/bin/python bench/offline.py --iterations {iterations} --sets {sets} "
+         f"--repeat {repeat}`.  "
+         f"Best and median of {repeat} runs; `simulate(load_scenario(paper_scenario_path(case)), "
          f"{iterations}).wall_time`.  Load average after: {load_average()}."], data)
 
     scenario = load_scenario(paper_scenario_path("paper_case1"))
@@ -69,7 +71,9 @@ def run(iterations: int = 20, sets: int = 100, repeat: int = 5,
         markdown_table(["sets", "iterations", "wall s (loop)", "wall s (with set-up and checks)",
                         "simulated set-seconds per wall s", "set-samples per wall ms",
                         "us per sample step (all sets)"], sweep_rows),
-        [f"k2 = linspace(30, 70, {sets}) on paper_case1: `simulate(scenario, {iterations}, "
+        [f"`.venv/bin/python bench/offline.py --iterations {iterations} --sets {sets} "
+         f"--repeat {repeat}`.  "
+         f"k2 = linspace(30, 70, {sets}) on paper_case1: `simulate(scenario, {iterations}, "
          f"settings=settings_from_arrays(base, k2=...), batch_shape=({sets},))`.  "
          f"Load average after: {load_average()}."],
         {"wall_s": record.wall_time, "total_s": total, "sets": sets})

@@ -126,7 +126,8 @@ def run(count: int = 5000, executors: tuple[str, ...] = ("events", "single")) ->
         "Floor: bare rclpy ping-pong between two processes (no law, no plant)",
         markdown_table(["executor", "round trips", "round trips/s", "us per round trip",
                         "CPU % ping", "CPU % echo", "load after"], rows),
-        ["JointState out, FluidPressure back, contract QoS; the upper bound on lockstep samples/s "
+        [f"`scripts/rosns .venv/bin/python bench/pingpong.py --count {count}`.  "
+         "JointState out, FluidPressure back, contract QoS; the upper bound on lockstep samples/s "
          "for a plant and a controller in two processes with this rclpy and RMW."], data)]
 
 

@@ -197,7 +197,10 @@ def against_floor(trials: list[Section], before: list[Section], after: list[Sect
                         f"<= {LATE_OVER_FLOOR_TARGET:g} x floor", "latency p50 us",
                         "latency p99 us", "latency max us", f"p99 <= {P99_TARGET_US:g} us",
                         "fault"], rows),
-        ["Late commands: the trial's `late_commands_in_window` (a command not in by the next "
+        ["`scripts/rosns .venv/bin/python bench/realtime.py --floor --duration 30 --priority "
+         "10` makes this table for one scheduling (bench/run_all.py: both, the floor at both "
+         f"before and after all the trials).  Load average now: {load_average()}.  "
+         "Late commands: the trial's `late_commands_in_window` (a command not in by the next "
          "tick); floor late: the bare loop's ticks more than 1 ms late at the same scheduling "
          "(bench/floor.py) measured before and after the realtime trials, scaled to the "
          "trial's window; late / floor is against the mean of the two (a floor of 0 late "

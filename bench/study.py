@@ -93,8 +93,12 @@ def study(iterations: int, per_axis: int, workers: int, chunk: int, serial: bool
                      f"{result.cpu_time / count:.1f}", target, before, load_average()])
         data[scheduler] = {"wall_s": result.wall_time, "total_s": total, "workers": count,
                            "cpu_s": result.cpu_time}
+    data["sets"], data["iterations"] = plan.sets, iterations
     n = per_axis
-    notes = [f"paper_case1, {n} k2 (30..70) x {n} c x {n} stiffness_low_pressure_mean x {n} "
+    notes = [f"`.venv/bin/python bench/study.py --iterations {iterations} --per-axis {n} "
+             f"--workers {workers} --chunk {chunk}{'' if serial else ' --no-serial'}` (its "
+             "study table).  "
+             f"paper_case1, {n} k2 (30..70) x {n} c x {n} stiffness_low_pressure_mean x {n} "
              f"damping_inflation_mean scalings (0.8..1.2) = {plan.sets} sets: "
              f"`pm_ilc_study --grid k2=30:70:{per_axis} --scale c=0.8:1.2:{per_axis} "
              f"--scale stiffness_low_pressure_mean=0.8:1.2:{per_axis} --scale "
