@@ -136,8 +136,8 @@ class Section:
 
     def markdown(self) -> str:
         parts = [f"### {self.title}", "", self.table]
-        if self.notes:
-            parts += [""] + self.notes
+        for note in self.notes:   # each note its own paragraph
+            parts += ["", note]
         return "\n".join(parts) + "\n"
 
 

@@ -95,6 +95,8 @@ def one_run(case: str, iterations: int, host: str, priority: int, hog: bool, fol
         if hog_process is not None:
             hog_process.kill()       # by its PID (Popen.kill signals that process only)
             hog_process.wait()
+            print(f"[bench/robustness]   CPU hog pid {hog_process.pid} killed", file=sys.stderr,
+                  flush=True)
     wall = time.monotonic() - started
     faults = [m.group("kind") or "fault" for m in _FAULT.finditer(text)]
     late = _LATE.search(text)
@@ -105,6 +107,7 @@ def one_run(case: str, iterations: int, host: str, priority: int, hog: bool, fol
     shutil.rmtree(folder / trial, ignore_errors=True)
     return {"case": case, "host": host, "code": code, "faults": faults, "reason": reason,
             "completed": code == 0 and not faults, "wall_s": wall, "load_before": load,
+            "hog_pid": hog_process.pid if hog_process is not None else None,
             "load_after": load_average(),
             "late": int(late.group("late")) if late else None,
             "samples": int(late.group("samples")) if late else None}
