@@ -24,6 +24,7 @@ import json
 import os
 import subprocess
 import sys
+from typing import Any
 
 import common  # noqa: F401 - sets up the import path
 from common import Section, load_average, markdown_table, print_sections
@@ -37,8 +38,11 @@ def _loop(duration_s: float, priority: int) -> dict:
 
     import numpy as np
 
-    from pm_ros_common.realtime import (PRIORITY_ENV, apply_realtime_priority,
-                                        set_thread_timer_slack)
+    try:
+        from pm_ros_common.realtime import (PRIORITY_ENV, apply_realtime_priority,
+                                            set_thread_timer_slack)
+    except ImportError:   # a --before tree from before pm_ros_common.realtime: the same calls
+        PRIORITY_ENV, apply_realtime_priority, set_thread_timer_slack = _own_realtime()
 
     os.environ[PRIORITY_ENV] = str(priority)
     message = apply_realtime_priority() or "normal scheduling"
@@ -60,6 +64,26 @@ def _loop(duration_s: float, priority: int) -> dict:
             "late_p50_us": float(p50) / 1e3, "late_p99_us": float(p99) / 1e3,
             "late_max_us": float(late.max()) / 1e3, "priority": priority,
             "fifo_granted": granted, "scheduling_message": message}
+
+
+def _own_realtime() -> tuple[str, Any, Any]:
+    """Return what :mod:`pm_ros_common.realtime` gives the loop, for a tree without it."""
+    import ctypes
+
+    def apply() -> str | None:
+        priority = int(os.environ.get("PM_ILC_RT_PRIORITY", "0") or 0)
+        if not priority:
+            return None
+        try:
+            os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(priority))
+        except OSError as exc:
+            return f"SCHED_FIFO refused ({exc}); normal scheduling"
+        return f"running under SCHED_FIFO priority {priority}"
+
+    def slack(ns: int = 1_000) -> bool:
+        return ctypes.CDLL(None).prctl(29, ctypes.c_ulong(ns), 0, 0, 0) == 0  # TIMERSLACK
+
+    return "PM_ILC_RT_PRIORITY", apply, slack
 
 
 def scheduling_label(priority: int) -> str:
