@@ -362,10 +362,13 @@ def run_ros_trial(iterations: int, clock_mode: str = "lockstep", record: bool = 
             spinner.spin_once(timeout_sec=0.05)
             # The end: the last iteration's summary, or the plant's "trial complete" (a
             # controller that missed samples may merge iterations and never send the last).
-            if iterations in arrivals or result.sim_status.get("trial_complete") == "true":
+            # The plant's final status can come before the last summary (seen with the
+            # composed host): give the summaries still missing 2 s, as pm_bringup does.
+            complete = result.sim_status.get("trial_complete") == "true"
+            if iterations in arrivals or complete:
                 finished_at = finished_at or time.monotonic()
-                if (result.sim_status.get("trial_complete") == "true"
-                        or time.monotonic() - finished_at > 5.0):
+                if ((complete and iterations in arrivals)
+                        or time.monotonic() - finished_at > (2.0 if complete else 5.0)):
                     break
             failed = next((nd for nd in nodes if nd.poll() is not None), None)
             if failed is not None or result.fault:
