@@ -272,8 +272,8 @@ def _number(value: Any) -> float:
         return float("nan")
 
 
-def _fmt(value: float, spec: str) -> str:
-    return "n/a" if value != value else format(value, spec)
+def _fmt(value: float, spec: str, unit: str = "") -> str:
+    return "n/a" if value != value else format(value, spec) + unit
 
 
 #: (measured text, measured value, '>=' or '<=': how it compares with its goal)
@@ -296,7 +296,7 @@ def target_rows(sections: dict[str, list[Section]]) -> dict[str, Measured]:
         mean = (r["floor_before"] + r["floor_after"]) / 2.0
         rows[late_label] = (f"{_fmt(r['late'], '.0f')} late / {_fmt(mean, '.0f')} floor = "
                             f"{_fmt(r['ratio'], '.2f')} x", r["ratio"], "<=")
-        rows[p99_label] = (f"{_fmt(r['p99_us'], '.0f')} us", r["p99_us"], "<=")
+        rows[p99_label] = (_fmt(r["p99_us"], ".0f", " us"), r["p99_us"], "<=")
     robust = _data(sections, "robustness")
     for case in robustness.CASES:
         for host in HOSTS:
@@ -312,10 +312,10 @@ def target_rows(sections: dict[str, list[Section]]) -> dict[str, Measured]:
     lock = _data(sections, "lockstep")
     for host in HOSTS:
         v = _number(lock.get(f"{host}_events_rec"))
-        rows[f"lockstep with recording ({host})"] = (f"{_fmt(v, ',.0f')} samples/s", v, ">=")
+        rows[f"lockstep with recording ({host})"] = (_fmt(v, ",.0f", " samples/s"), v, ">=")
     v = _number(_data(sections, "offline").get("paper_case1", {}).get("realtime_factor"))
     rows["offline: one run of paper_case1, real-time factor (median)"] = (
-        f"{_fmt(v, '.0f')} x", v, ">=")
+        _fmt(v, ".0f", " x"), v, ">=")
     st = _data(sections, "study")
     v = _number(st.get("local", {}).get("wall_s"))
     if _number(st.get("sets")) < 10_000 or _number(st.get("iterations")) < 20:
@@ -323,8 +323,8 @@ def target_rows(sections: dict[str, list[Section]]) -> dict[str, Measured]:
     else:
         v_judged = v
     rows["study: parameter sets x iterations on 2 workers, wall"] = (
-        f"{_fmt(v, '.1f')} s ({st.get('sets', '?')} sets x {st.get('iterations', '?')} "
-        "iterations)", v_judged, "<=")
+        _fmt(v, ".1f", f" s ({st.get('sets', '?')} sets x {st.get('iterations', '?')} "
+                       "iterations)"), v_judged, "<=")
     return rows
 
 
