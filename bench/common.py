@@ -166,7 +166,8 @@ def cpu_seconds(pid: int) -> float | None:
 
 # --- a ROS trial ----------------------------------------------------------------------
 
-#: ``pm_bringup --host``: every node its own process, or pm_sim + pm_ilc_controller in one
+#: ``pm_bringup --host``: every node its own process, or pm_sim, pm_reference and
+#: pm_ilc_controller in one
 HOSTS = ("separate", "composed")
 #: the composed host's process name (pm_bringup.bringup.LOOP_HOST)
 LOOP_HOST = "pm_loop_host"
@@ -281,16 +282,18 @@ def run_ros_trial(iterations: int, clock_mode: str = "lockstep", record: bool = 
         "trial.iterations": iterations, "start.min_command_subscribers": 1 + int(record),
         "start.min_state_subscribers": int(record), **BENCH_CONTROLLER_PARAMS,
         **(controller_params or {})}
+    # composed: the controller and the reference take the states in-process (not on DDS)
     plant = {
-        "clock_mode": clock_mode, "start.min_subscribers": 2 + int(record),
+        "clock_mode": clock_mode,
+        "start.min_subscribers": (2 if host == "separate" else 0) + int(record),
         "start.min_pressure_subscribers": int(record), "start.min_command_publishers": 1,
         "trial.iterations": iterations, **(sim_params or {})}
+    reference = {"start.min_reference_subscribers": int(record)}
     if host == "separate":
         nodes.append(NodeProcess("pm_ilc_controller", node_command(
             "pm_ilc_controller", params, controller), folder / "logs" / "pm_ilc_controller.log"))
-    nodes.append(NodeProcess("pm_reference", node_command("pm_reference", params, {
-        "start.min_reference_subscribers": int(record)}), folder / "logs" / "pm_reference.log"))
-    if host == "separate":
+        nodes.append(NodeProcess("pm_reference", node_command("pm_reference", params, reference),
+                                 folder / "logs" / "pm_reference.log"))
         nodes.append(NodeProcess("pm_sim", node_command("pm_sim", params, plant),
                                  folder / "logs" / "pm_sim.log"))
     else:
@@ -299,8 +302,9 @@ def run_ros_trial(iterations: int, clock_mode: str = "lockstep", record: bool = 
         except ImportError:  # a --before tree from before the composed host
             raise RuntimeError("this tree has no composed loop host "
                                "(pm_bringup.bringup.composed_host)") from None
-        (folder / "logs").mkdir(parents=True, exist_ok=True)
-        nodes.append(composed_host(controller, plant, folder, params, "/"))
+        nodes.append(composed_host("sim", {"pm_ilc_controller": controller,
+                                           "pm_reference": reference, "pm_sim": plant},
+                                   [], folder, params, "/"))
     for node in nodes:
         if prefix and prefix.get(node.name):
             node.command = list(prefix[node.name]) + node.command

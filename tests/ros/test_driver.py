@@ -471,7 +471,8 @@ def test_a_trial_through_driver_and_emulator_learns_like_the_simulator(tmp_path)
     assert sim_rms[-1] / 4 < rig[-1]["rms_e1_m"] < 4 * sim_rms[-1], table
     assert rig[-1]["rms_e1_m"] < rig[0]["rms_e1_m"] / 2, table
     assert max(r["rms_e1_m"] for r in rig) < 4 * max(sim_rms), table
-    status = (tmp_path / "rig" / "logs" / "pm_rig_driver.log").read_text()
+    # realtime with the rig: the composed host by default (pm_bringup.bringup.default_host)
+    status = (tmp_path / "rig" / "logs" / "pm_loop_host.log").read_text()
     assert "trial complete after" in status
 
 

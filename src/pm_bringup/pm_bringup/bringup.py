@@ -83,7 +83,8 @@ NODE_MODULES = {
     "pm_rig_driver": "pm_rig_driver.driver_node",
 }
 PLANTS = ("sim", "rig")   # --plant: the simulator, or the rig driver (docs/rig.md)
-#: --host: every node its own process, or the plant and the controller in one (loop_host.py)
+#: --host: every node its own process, or the plant, the reference and the controller in one
+#: (loop_host.py)
 HOSTS = ("separate", "composed")
 #: the composed host's process (the plant, pm_reference and pm_ilc_controller on one executor)
 LOOP_HOST = "pm_loop_host"
@@ -649,6 +650,18 @@ def composed_host(plant: str, settings: dict[str, dict[str, Any]], files: list[P
     return NodeProcess(LOOP_HOST, command, folder / "logs" / f"{LOOP_HOST}.log")
 
 
+def default_host(clock_mode: str) -> str:
+    """Return ``--host``'s default: composed in realtime (the rig too), separate in lockstep.
+
+    Realtime, measured side by side (docs/performance.md, bench/realtime.py): the
+    composed host answers in-process (no late commands where separate processes had
+    131 in 20 s; latency p99 178 against 551 us) and takes over at the first sample.
+    Lockstep gives the same result either way; every node its own process keeps
+    each node's log and process apart, as a reproduction is read.
+    """
+    return "composed" if clock_mode == "realtime" else "separate"
+
+
 def _sigterm_as_interrupt(signum: int, frame: Any) -> None:
     """SIGTERM stops a trial as Ctrl-C does: every node stopped, the bag closed."""
     raise KeyboardInterrupt
@@ -952,11 +965,11 @@ def _build_parser() -> argparse.ArgumentParser:
     parser.add_argument("--plant", choices=PLANTS, default="sim",
                         help="sim: the simulator pm_sim (default); rig: the rig driver "
                              "pm_rig_driver talking to the board (docs/rig.md)")
-    parser.add_argument("--host", choices=HOSTS, default="separate",
-                        help="separate: every node its own process (default); composed: the "
-                        "plant (simulator or rig driver), the reference and the controller in "
-                        "one process, one executor, the loop in-process (pm_bringup.loop_host; "
-                        "topics published as before)")
+    parser.add_argument("--host", choices=HOSTS, default=None,
+                        help="separate: every node its own process (default in lockstep); "
+                        "composed: the plant (simulator or rig driver), the reference and the "
+                        "controller in one process, the loop in-process (pm_bringup.loop_host; "
+                        "topics published as before; default in realtime and with the rig)")
     parser.add_argument("--port", help="rig: the board's serial port (else serial.port of "
                                        "--rig-params, default /dev/ttyACM0)")
     parser.add_argument("--rig-params", type=Path,
@@ -1027,6 +1040,8 @@ def _main(argv: Sequence[str] | None = None) -> int:
                                 "(0 = normal scheduling)")
         if args.clock_mode is None:
             args.clock_mode = "realtime" if args.plant == "rig" else "lockstep"
+        if args.host is None:
+            args.host = default_host(args.clock_mode)
         if args.plant == "rig" and args.clock_mode != "realtime":
             raise ScenarioError("--plant rig runs in realtime only (the board is the clock); "
                                 f"drop --clock-mode {args.clock_mode}")
