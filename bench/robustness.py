@@ -9,7 +9,7 @@ trial" and "Scheduling"; docs/running.md, "On a rig"), with the simulator in
 the board's place::
 
     PM_ILC_RT_PRIORITY=10 .venv/bin/pm_bringup --case paper_case1 --iterations 20 \
-        --clock-mode realtime [--host composed]
+        --clock-mode realtime [--host separate]
 
 every setting the default (the controller's faults on), while one CPU hog
 (``python3 -c 'while 1: pass'``, normal scheduling) runs beside it: started by
@@ -43,26 +43,35 @@ _LATE = re.compile(r"\[pm_bringup\] plant: (?P<samples>\d+) samples, late comman
                    r"(?P<late>\d+)")
 
 
-def bringup_command(case: str, iterations: int, host: str, bags: Path, trial: str) -> list[str]:
-    """Return the docs' rig command for the simulator (the host's option only if composed).
+def _host_option(host: str) -> list[str]:
+    """Return ``--host`` as the docs' command needs it: only where it is not the default.
 
-    ``--host separate`` is ``pm_bringup``'s default and is left out, so that the same
-    command runs on a tree from before the option.
+    Realtime defaults to the composed host (``pm_bringup.bringup.default_host``); a
+    tree from before that (and before the option) runs separate processes by default.
     """
+    try:
+        from pm_bringup.bringup import default_host
+    except ImportError:
+        default = "separate"
+    else:
+        default = default_host("realtime")
+    return [] if host == default else ["--host", host]
+
+
+def bringup_command(case: str, iterations: int, host: str, bags: Path, trial: str) -> list[str]:
+    """Return the docs' rig command for the simulator (``--host`` only if not the default)."""
     program = Path(sys.executable).with_name("pm_bringup")
     cmd = [str(program)] if program.exists() else [sys.executable, "-m", "pm_bringup.bringup"]
     cmd += ["--case", case, "--iterations", str(iterations), "--clock-mode", "realtime",
             "--bags", str(bags), "--trial", trial]
-    if host != "separate":
-        cmd += ["--host", host]
-    return cmd
+    return cmd + _host_option(host)
 
 
 def quoted_command(case: str, iterations: int, host: str, priority: int) -> str:
     """Return the command of one run as the page quotes it."""
     env = f"PM_ILC_RT_PRIORITY={priority} " if priority else ""
     return (f"{env}scripts/rosns .venv/bin/pm_bringup --case {case} --iterations {iterations} "
-            f"--clock-mode realtime" + (f" --host {host}" if host != "separate" else ""))
+            "--clock-mode realtime" + "".join(f" {a}" for a in _host_option(host)))
 
 
 def one_run(case: str, iterations: int, host: str, priority: int, hog: bool, folder: Path,
