@@ -55,3 +55,13 @@ def test_controller_state_labels_are_unique_and_node_names_follow_rep144():
     assert len(labels) == len(set(labels))
     for node in (SIM_NODE, REFERENCE_NODE, CONTROLLER_NODE):
         assert node == node.lower() and node.replace("_", "").isalnum()
+
+
+def test_services_are_private_to_their_node_and_clients_name_the_node():
+    # ``~/`` would expand to the caller's own node name: a client must name the server.
+    for spec in api.SERVICES:
+        assert spec.name.startswith("~/") and "/" not in spec.name[2:], spec.name
+        assert spec.client_name() == f"{spec.server}/{spec.name[2:]}"
+    assert api.RESET_FAULT.server == CONTROLLER_NODE
+    assert api.RESET_FAULT.client_name() == "pm_ilc_controller/reset_fault"
+    assert api.RESET_FAULT.client_name("second_controller") == "second_controller/reset_fault"

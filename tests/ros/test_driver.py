@@ -515,7 +515,7 @@ def stack(context, tmp_path):
     node.create_subscription(DiagnosticArray, SIM_STATUS.name,
                              lambda m: seen["plant"].append(m.status[0].level[0]),
                              qos_profile(SIM_STATUS))
-    reset = node.create_client(Trigger, api.RESET_FAULT.name)
+    reset = node.create_client(Trigger, api.RESET_FAULT.client_name())
     procs: list = []
     emulator = Emulator(tmp_path)
     procs.append(emulator)

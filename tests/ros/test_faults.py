@@ -67,7 +67,7 @@ class ScriptedPlant:
                                  self._on_command, qos_profile(api.PRESSURE_COMMAND))
         node.create_subscription(DiagnosticArray, api.CONTROLLER_STATUS.name, self._on_status,
                                  qos_profile(api.CONTROLLER_STATUS), raw=True)
-        self.reset_client = node.create_client(Trigger, api.RESET_FAULT.name)
+        self.reset_client = node.create_client(Trigger, api.RESET_FAULT.client_name())
         self.param_client = node.create_client(SetParameters,
                                                f"/{CONTROLLER_NODE}/set_parameters")
         self.procs: tuple[Process, ...] = ()

@@ -145,7 +145,7 @@ class Attacker:
                                  self._on_controller, qos_profile(api.CONTROLLER_STATUS))
         node.create_subscription(DiagnosticArray, api.ITERATION_SUMMARY.name,
                                  self._on_summary, qos_profile(api.ITERATION_SUMMARY))
-        self.reset_client = node.create_client(Trigger, api.RESET_FAULT.name)
+        self.reset_client = node.create_client(Trigger, api.RESET_FAULT.client_name())
 
     # -- what the loop does ------------------------------------------------------------
     def _on_pressure(self, msg: Any) -> None:

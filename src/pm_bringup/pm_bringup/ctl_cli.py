@@ -3,7 +3,7 @@
 ::
 
     pm_ilc_ctl status                 # mode, reason and counts (controller_status)
-    pm_ilc_ctl reset                  # reset_fault: clear a latched fault
+    pm_ilc_ctl reset                  # <node>/reset_fault: clear a latched fault
     pm_ilc_ctl set gains.k2=60.0      # change gains/bounds; applied at the next iteration
 
 Run it in the same ROS graph as the controller (inside ``scripts/rosns`` with
@@ -35,7 +35,7 @@ def _build_parser() -> argparse.ArgumentParser:
                              "namespace /<trial>; without it, the root namespace")
     sub = parser.add_subparsers(dest="command", required=True)
     sub.add_parser("status", help="print controller_status")
-    sub.add_parser("reset", help="call reset_fault")
+    sub.add_parser("reset", help="call the controller's reset_fault (<node>/reset_fault)")
     setp = sub.add_parser("set", help="set controller parameters NAME=VALUE")
     setp.add_argument("assignments", nargs="+", metavar="NAME=VALUE")
     return parser
@@ -109,11 +109,12 @@ def main(argv: Sequence[str] | None = None) -> int:
                 print(f"  {kv.key}: {kv.value}")
             return 0
         if args.command == "reset":
-            client = node.create_client(srv_type(api.RESET_FAULT), api.RESET_FAULT.name)
+            reset = api.RESET_FAULT.client_name(args.node)   # the controller's, not ours
+            client = node.create_client(srv_type(api.RESET_FAULT), reset)
             if not client.wait_for_service(timeout_sec=args.timeout):
-                raise TimeoutError(f"no {api.RESET_FAULT.name} service: is the controller up?")
-            result = wait(client.call_async(srv_type(api.RESET_FAULT).Request()),
-                          api.RESET_FAULT.name)
+                raise TimeoutError(f"no {node.resolve_service_name(reset)} service: is the "
+                                   "controller up?")
+            result = wait(client.call_async(srv_type(api.RESET_FAULT).Request()), reset)
             print(result.message)
             return 0 if result.success else 1
         service = f"{namespace.rstrip('/')}/{args.node}/set_parameters"

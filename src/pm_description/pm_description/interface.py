@@ -3,7 +3,8 @@
 Imported by every node, the hardware driver and every tool.  No rclpy
 (:mod:`pm_ros_common` turns it into rclpy objects).
 
-Who publishes what (names are relative, so a namespace or remap moves them all)::
+Who publishes what (topic names are relative to the namespace, so a namespace or
+remap moves them all; services are private to their node, ``~/``)::
 
     plant (pm_sim, or a valve/sensor driver)
         pub  joint_states         sensor_msgs/JointState   1 kHz  x1 [m], x2 [m/s]
@@ -21,7 +22,8 @@ Who publishes what (names are relative, so a namespace or remap moves them all):
     pm_ilc_controller
         pub  pressure_command, controller_state (1 kHz), iteration_summary (per iteration)
         pub  controller_status    diagnostic_msgs/DiagnosticArray  on change + 1 Hz
-        srv  reset_fault          std_srvs/Trigger   clears a latched fault
+        srv  ~/reset_fault        std_srvs/Trigger   clears a latched fault (private:
+                                  <ns>/pm_ilc_controller/reset_fault)
         sub  joint_states, reference_trajectory, sim_status (plant faults)
 
 Faults: a plant (simulator or driver) reports a fault it cannot fix itself (a
@@ -84,10 +86,19 @@ class QosSpec:
 
 @dataclass(frozen=True)
 class ServiceSpec:
-    name: str
+    name: str               # private to the server node: "~/reset_fault"
     type_name: str          # rosidl form, e.g. "std_srvs/srv/Trigger"
-    server: str
+    server: str             # the server's node name (scenario.CONTROLLER_NODE)
     description: str
+
+    def client_name(self, server_node: str | None = None) -> str:
+        """Return the name a client in the server's namespace calls: ``<node>/<service>``.
+
+        ``~/`` expands to the *caller's* node name, so a client cannot use
+        :attr:`name` itself; ``server_node`` (default :attr:`server`) is the node
+        serving it, as ``<node>/set_parameters`` is addressed.
+        """
+        return f"{server_node or self.server}/{self.name.removeprefix('~/')}"
 
 
 @dataclass(frozen=True)
@@ -207,7 +218,7 @@ LEVEL_OK, LEVEL_WARN, LEVEL_ERROR = 0, 1, 2
 PLANT_FAULT_LEVEL = LEVEL_ERROR
 
 RESET_FAULT = ServiceSpec(
-    "reset_fault", "std_srvs/srv/Trigger", "pm_ilc_controller",
+    "~/reset_fault", "std_srvs/srv/Trigger", "pm_ilc_controller",
     "clear a latched fault; refused (success = false, with the reason) while its cause "
     "persists; then mode resuming")
 
@@ -274,6 +285,43 @@ def _qos_text(q: QosSpec) -> str:
     return f"{q.reliability}, {q.durability}, {q.history} {q.depth}{lease}"
 
 
+def _names_section() -> list[str]:
+    shared = (STATE, PRESSURE, PRESSURE_COMMAND, SIM_STATUS, REFERENCE_TRAJECTORY, REFERENCE)
+    contract = ", ".join(f"`{t.name}`" for t in shared)
+    own = ", ".join(f"`{t.name}`" for t in (CONTROLLER_STATE, CONTROLLER_STATUS,
+                                            ITERATION_SUMMARY))
+    return [
+        "## Names: shared in the namespace, or private to a node",
+        "",
+        "Every name is relative (`/clock` excepted): a node started in a namespace (bring-up "
+        "runs each trial in `/<trial>`) has all its topics and services there, so two "
+        "controllers in two namespaces never share a name.",
+        "",
+        f"* The contract topics {contract} stay relative to the namespace, with no node in "
+        "them: they join the plant and the controller whichever node is the plant (`pm_sim`, "
+        "`pm_rig_driver`, your driver), so a driver replaces the simulator without a remap. "
+        f"`{SIM_STATUS.name}` is one of them: the controller reads it from whichever plant "
+        "runs.",
+        f"* The controller's own topics {own} stay relative to the namespace too. One "
+        "namespace holds one loop: the plant refuses every command while two commanders are "
+        f"matched on `{PRESSURE_COMMAND.name}` (rule 6 of the plant, above) and bring-up "
+        "refuses a trial whose namespace is in use, so each of these topics has one "
+        "publisher in its namespace and its name says whose it is. A private name "
+        f"(`{RESET_FAULT.server}/{CONTROLLER_STATUS.name}`) would make no second controller "
+        "in one namespace work, and would tie every reader (bring-up, `pm_ilc_ctl`, the "
+        "recorder, the analysis of the bags already recorded) to the controller's node name.",
+        f"* `{TRUE_STATE.name}` is private to the simulator (`~/true_joint_states` of "
+        "`pm_sim`): no other plant has it.",
+        f"* Services are private to their node: `{RESET_FAULT.name}` is "
+        f"`/<namespace>/{RESET_FAULT.client_name()}`, beside the node's parameter services "
+        f"(`/<namespace>/{RESET_FAULT.server}/set_parameters`). A service is a request to one "
+        "node; two servers of one name would answer in no defined order. A client in the "
+        f"namespace calls `{RESET_FAULT.client_name()}` (`pm_ilc_ctl --trial T reset`; "
+        "`--node` for a controller of another name).",
+        "",
+    ]
+
+
 def markdown() -> str:
     """Return the contract as a Markdown page (``docs/interface.md`` is this output)."""
     lines = [
@@ -338,8 +386,7 @@ def markdown() -> str:
     ]
     for v in SERVICES:
         lines.append(f"| `{v.name}` | `{v.type_name}` | {v.server} | {v.description} |")
-    lines += [
-        "",
+    lines += [""] + _names_section() + [
         f"## Controller modes (`{CONTROLLER_STATUS.name}`)",
         "",
         "| mode | what the controller commands |",

@@ -15,7 +15,8 @@ calls the supervisor and publishes what it returns.  See
   the state's stamp) and ``controller_state`` (labelled law internals); per
   iteration ``iteration_summary``; ``controller_status`` at every change of mode
   and once a second;
-* serves ``reset_fault``; runtime changes of the law's parameters go through
+* serves ``~/reset_fault`` (private: ``<ns>/pm_ilc_controller/reset_fault``);
+  runtime changes of the law's parameters go through
   the supervisor's checks (applied at the next iteration boundary);
 * saves each finished iteration's learning buffers (``buffers.directory``) from
   a worker thread, so a trial can continue where it stopped (``buffers.resume``).
