@@ -140,3 +140,27 @@ def test_a_recorded_profile_is_replayed_with_the_contract_s_nearest_qos():
     assert note == ("reliability 'best_available' -> reliable; history 'system_default' -> "
                     "keep_last; depth 0 -> 10")
     assert replay_spec([]) == (QosSpec(), "no recorded QoS: reliable, volatile, keep_last 10")
+
+
+def test_a_contract_topic_recorded_without_history_is_replayed_with_the_contract_s_depth():
+    """A publisher's history and depth are not discovered: the loop's topics keep 10 s."""
+    from pm_bag.qos import contract_qos, replay_spec
+    from pm_description import interface as api
+
+    assert contract_qos("/example/joint_states") == api.STATE.qos
+    assert contract_qos("/joint_states") == api.STATE.qos
+    assert contract_qos("/example/pm_sim/true_joint_states") == api.TRUE_STATE.qos
+    assert contract_qos("/example/reference_trajectory") == api.REFERENCE_TRAJECTORY.qos
+    assert contract_qos("/example/xjoint_states") is None
+    assert contract_qos("/rosout") is None
+    offered = {"reliability": "reliable", "durability": "volatile", "history": "unknown",
+               "depth": 0}
+    spec, note = replay_spec([offered], contract_qos("/example/joint_states"))
+    assert (spec.history, spec.depth) == ("keep_last", api.LOOP_HISTORY_DEPTH)
+    assert note == f"history 'unknown' -> keep_last; depth 0 -> {api.LOOP_HISTORY_DEPTH}"
+    latched = {**offered, "durability": "transient_local"}
+    spec, _ = replay_spec([latched], contract_qos("/t/reference_trajectory"))
+    assert (spec.durability, spec.depth) == ("transient_local", 1)
+    # a depth the bag knows is the bag's
+    assert replay_spec([{**offered, "history": "keep_last", "depth": 7}],
+                       api.STATE.qos)[0].depth == 7

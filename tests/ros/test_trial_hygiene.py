@@ -301,6 +301,67 @@ def test_the_recorder_drains_what_dds_holds_for_it_when_it_closes(tmp_path: Path
     assert bag_info(bag)["topics"]["/joint_states"]["message_count"] == 300
 
 
+def test_the_recorder_stores_what_the_publishers_offer_the_lease_included(tmp_path: Path):
+    """As ``ros2 bag record``: offered_qos_profiles from the graph, not the subscription's.
+
+    pm_reference offers reference_trajectory with a liveliness lease (bring-up: 1 s);
+    the recorder asks for none (it must match any).  The bag keeps the offer, as rmw
+    reports it (history and depth are not discovered: ``unknown``, 0).  A topic no one
+    published is still listed, with the contract's profile.
+    """
+    from rclpy.context import Context
+
+    from pm_bag import bag_info
+    from pm_bag.recorder_node import RecorderNode
+    from pm_ros_common.qos import msg_type, qos_profile, with_liveliness
+    from pm_ros_common.reference_codec import trajectory_to_message
+
+    bag = tmp_path / "offered"
+    context = Context()
+    rclpy.init(context=context, args=["--ros-args", "-p", f"bag.folder:={bag}"])
+    publisher_node = Node("pm_reference", context=context)
+    executor = SingleThreadedExecutor(context=context)
+    try:
+        recorder = RecorderNode(context=context)
+        executor.add_node(recorder)
+        pub = publisher_node.create_publisher(
+            msg_type(api.REFERENCE_TRAJECTORY), api.REFERENCE_TRAJECTORY.name,
+            with_liveliness(qos_profile(api.REFERENCE_TRAJECTORY), 1.0))
+        states = publisher_node.create_publisher(msg_type(api.STATE), api.STATE.name,
+                                                 qos_profile(api.STATE))
+        deadline = time.monotonic() + 30.0
+        while pub.get_subscription_count() < 1 or states.get_subscription_count() < 1:
+            assert time.monotonic() < deadline, "not matched"
+            time.sleep(0.02)
+        pub.publish(trajectory_to_message(
+            None, load_scenario(paper_scenario_path("paper_case1")).reference(), 0))
+        states.publish(_state(0))
+        counts = recorder.writer.topic_message_counts
+        while counts().get("/reference_trajectory", 0) < 1 or \
+                counts().get("/joint_states", 0) < 1:
+            assert time.monotonic() < deadline, counts()
+            executor.spin_once(timeout_sec=0.05)
+        recorder.close()
+        recorder.destroy_node()
+    finally:
+        executor.shutdown(timeout_sec=1.0)
+        publisher_node.destroy_node()
+        rclpy.try_shutdown(context=context)
+    topics = bag_info(bag)["topics"]
+    (offered,) = topics["/reference_trajectory"]["offered_qos_profiles"]
+    assert offered["liveliness"] == "automatic"
+    assert offered["liveliness_lease_duration"] == {"sec": 1, "nsec": 0}
+    assert (offered["reliability"], offered["durability"]) == ("reliable", "transient_local")
+    assert (offered["history"], offered["depth"]) == ("unknown", 0)   # as rmw reports it
+    (state,) = topics["/joint_states"]["offered_qos_profiles"]
+    assert state["liveliness_lease_duration"] == {"sec": 9223372036, "nsec": 854775807}
+    assert (state["durability"], state["depth"]) == ("volatile", 0)
+    # no one published sim_status: listed, empty, with the contract's profile
+    assert topics["/sim_status"]["message_count"] == 0
+    (status,) = topics["/sim_status"]["offered_qos_profiles"]
+    assert (status["history"], status["depth"]) == ("keep_last", api.SIM_STATUS.qos.depth)
+
+
 def test_a_learning_buffer_save_on_a_full_disk_is_a_fault_and_bring_up_exits_1_naming_it(
         tmp_path: Path):
     """The loop's buffer_save fault (issue 13) meets bring-up's exit code and the hold.

@@ -37,7 +37,7 @@ from pm_description import interface as api
 from .yaml_style import dump_yaml
 
 __all__ = ["INFINITE_DURATION_NS", "QosProfile", "parse_qos_yaml", "qos_profiles", "qos_yaml",
-           "replay_spec"]
+           "contract_qos", "replay_spec"]
 
 #: ``RMW_DURATION_INFINITE`` (2**63 - 1 ns), as rmw reports unset deadlines and lifespans.
 INFINITE_DURATION_NS = 2**63 - 1
@@ -234,15 +234,32 @@ def parse_qos_yaml(text: str) -> list[dict[str, Any]]:
 _REPLAY_DEFAULT_DEPTH = 10
 
 
-def replay_spec(profiles: Sequence[Mapping[str, Any]]) -> tuple[api.QosSpec, str]:
+def contract_qos(topic: str) -> api.QosSpec | None:
+    """Return the contract QoS of a recorded topic (``/<trial>/joint_states``), or None.
+
+    The trial's namespace is any prefix: the contract topic whose (relative) name
+    ends the recorded name at a ``/`` -- the longest, so ``pm_sim/true_joint_states``
+    is not ``joint_states``.
+    """
+    matches = [spec for spec in api.TOPICS
+               if topic == spec.name or topic.endswith("/" + spec.name.lstrip("/"))]
+    return max(matches, key=lambda spec: len(spec.name)).qos if matches else None
+
+
+def replay_spec(profiles: Sequence[Mapping[str, Any]],
+                contract: api.QosSpec | None = None) -> tuple[api.QosSpec, str]:
     """Return the contract QoS to republish a channel with, from its offered profiles.
 
     The first recorded profile (rosbag2 dicts), as a contract
     :class:`~pm_description.interface.QosSpec`; policies the contract has no name
-    for (``system_default``, ``best_available``) fall back to its defaults.
+    for (``system_default``, ``best_available``) fall back to its defaults, or to
+    ``contract`` (the topic's contract QoS, when it is a contract topic).  rmw
+    reports no history nor depth of a remote publisher (``unknown``, 0), so a bag
+    recorded from the graph -- by ``ros2 bag record`` or pm_recorder -- has none:
+    the contract's depth then keeps the loop's 10 s history on replay.
     Returns the spec and a note of what was changed ('' if exact).
     """
-    default = api.QosSpec()
+    default = contract if contract is not None else api.QosSpec()
     if not profiles:
         return default, "no recorded QoS: reliable, volatile, keep_last 10"
     p = profiles[0]
@@ -251,7 +268,8 @@ def replay_spec(profiles: Sequence[Mapping[str, Any]]) -> tuple[api.QosSpec, str
              "history": ("keep_last", "keep_all")}
     chosen = {name: p.get(name) if p.get(name) in allowed else getattr(default, name)
               for name, allowed in known.items()}
-    depth = int(p.get("depth") or _REPLAY_DEFAULT_DEPTH)
+    depth = int(p.get("depth") or (contract.depth if contract is not None
+                                   else _REPLAY_DEFAULT_DEPTH))
     notes = [f"{name} {p.get(name)!r} -> {chosen[name]}" for name in known
              if chosen[name] != p.get(name)]
     if not p.get("depth"):

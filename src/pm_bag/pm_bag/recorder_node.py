@@ -3,7 +3,16 @@ r"""``pm_recorder`` node: records every topic of the contract to a rosbag2 MCAP 
 Subscribes to every topic of :data:`pm_description.interface.TOPICS` with its
 contract QoS and ``raw=True``, so what is written is exactly what went over
 the wire (CDR bytes, never deserialized), through
-:class:`pm_bag.Rosbag2Writer`.  The scenario file is
+:class:`pm_bag.Rosbag2Writer`.  Each topic's channel stores what its publishers
+*offer* (``offered_qos_profiles``), as ``ros2 bag record`` does (rosbag2's
+recorder reads ``get_publishers_info_by_topic`` when it subscribes): the
+subscriptions exist from the start (the trial's nodes wait for them), so the
+channel is registered when the graph first knows a publisher of the topic
+(looked for every :data:`DISCOVERY_PERIOD_S`, as rosbag2 polls), or at its first
+message if that comes sooner -- pm_reference's liveliness lease (bring-up: 1 s) is in the
+bag, not the subscription's infinite one.  A topic with no publisher is listed
+at the close with the contract's profile (rosbag2 would leave it out; tools look
+every contract topic up by name).  The scenario file is
 stored in the bag as an MCAP metadata record ``pm_ilc.scenario`` (and in
 ``metadata.yaml``'s ``custom_data``), with the trial's name and clock mode.
 
@@ -56,6 +65,8 @@ from .writer import DEFAULT_CHUNK_SIZE, Rosbag2Writer
 __all__ = ["RecorderNode", "main", "SCENARIO_METADATA", "TRIAL_METADATA"]
 
 SCENARIO_METADATA = "pm_ilc.scenario"
+#: how often the recorder looks for publishers of the topics it has not registered [s]
+DISCOVERY_PERIOD_S = 0.5
 TRIAL_METADATA = "pm_ilc.trial"
 
 
@@ -103,29 +114,67 @@ class RecorderNode(Node):
         self.writer.set_custom_data("pm_ilc.scenario_path", scenario_file)
         namespace = self.get_namespace()
         self._recorded: list[tuple[Any, Callable[[bytes], None]]] = []
+        #: topic -> its channel, once registered (at its first message, or at the close)
+        self._channels: dict[str, int] = {}
+        self._specs: dict[str, api.TopicSpec] = {}
         for spec in api.TOPICS:
             if spec is api.CLOCK and not record_clock:
                 continue
             topic = _absolute(spec.name, namespace)
-            channel = self.writer.add_topic(topic, spec.type_name, qos_profile(spec))
-            callback = self._writer_for(channel, spec is api.STATE)
+            self._specs[topic] = spec
+            callback = self._writer_for(topic, spec is api.STATE)
             self._recorded.append((self.create_subscription(
                 msg_type(spec), spec.name, callback, qos_profile(spec), raw=True), callback))
-        self.get_logger().info(f"recording {len(self.writer.topic_message_counts())} topics to "
-                               f"{folder}")
+        # Discovery, as rosbag2 polls it; the first message registers a topic sooner.
+        self._discovery = self.create_timer(DISCOVERY_PERIOD_S, self._register_discovered)
+        self.get_logger().info(f"recording {len(self._specs)} topics to {folder}")
 
-    def _writer_for(self, channel: int, clock_source: bool) -> Callable[[bytes], None]:
+    def offered_profiles(self, topic: str) -> list[Any]:
+        """Return what the publishers of ``topic`` offer (graph), or the contract's profile.
+
+        As rosbag2 records ``offered_qos_profiles``: one profile per publisher the
+        graph knows, each with its own lease and policies.
+        """
+        offered = [info.qos_profile for info in self.get_publishers_info_by_topic(topic)] \
+            if self.context.ok() else []    # at the close after a shutdown: no graph left
+        return offered or [qos_profile(self._specs[topic])]
+
+    def _register_discovered(self) -> None:
+        """Register the topics whose publishers the graph now knows, as rosbag2 does."""
+        try:
+            for topic in self._specs:
+                if topic not in self._channels and self.get_publishers_info_by_topic(topic):
+                    self._register(topic)
+        except OSError as exc:
+            self._stop_recording(exc)
+        if len(self._channels) == len(self._specs):
+            self._discovery.cancel()
+
+    def _register(self, topic: str) -> int:
+        """Add ``topic``'s channel with its publishers' offered profiles (once per topic)."""
+        channel = self._channels.get(topic)
+        if channel is None:
+            spec = self._specs[topic]
+            channel = self.writer.add_topic(topic, spec.type_name, self.offered_profiles(topic))
+            self._channels[topic] = channel
+        return channel
+
+    def _writer_for(self, topic: str, clock_source: bool) -> Callable[[bytes], None]:
         """Return the callback that logs one topic; ``clock_source``: it moves the clock."""
         write = self.writer.write_channel
         now = time.time_ns
         log_time = (lambda data: self.clock.on_sample(read_stamp(data))) if clock_source \
             else (lambda data: self.clock.now())
+        channel = -1
 
         def record(data: bytes) -> None:
+            nonlocal channel
             if self.failed:
                 self.dropped += 1
                 return
             try:
+                if channel < 0:      # the first message: its publisher is in the graph now
+                    channel = self._register(topic)
                 write(channel, data, log_time(data), now())
             except OSError as exc:
                 self._stop_recording(exc)
@@ -164,6 +213,8 @@ class RecorderNode(Node):
         """Drain, then finish the bag (summary, footer, metadata.yaml)."""
         drained = self.drain()
         try:
+            for topic in self._specs:    # the topics no message came on: listed, empty
+                self._register(topic)
             self.writer.close()
         except OSError as exc:
             self.failed = self.failed or _describe(exc, self._bag_file())

@@ -56,7 +56,7 @@ from pm_ros_common.qos import qos_profile, unacknowledged
 from pm_ros_common.serialization import message_class
 from pm_description.scenario import ScenarioError
 
-from .qos import replay_spec
+from .qos import contract_qos, replay_spec
 from .reader import bag_info, read_bag
 
 __all__ = ["ReplayNode", "main", "NODE_NAME"]
@@ -149,7 +149,8 @@ class ReplayNode(Node):
         self._replay_publishers: dict[str, Any] = {}
         latched: set[str] = set()
         for name in names:
-            spec, note = replay_spec(info["topics"][name]["offered_qos_profiles"])
+            spec, note = replay_spec(info["topics"][name]["offered_qos_profiles"],
+                                     contract_qos(name))
             qos = qos_profile(spec)
             if note:
                 self.get_logger().info(f"{name}: {note}")
