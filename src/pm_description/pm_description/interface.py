@@ -285,6 +285,105 @@ def _qos_text(q: QosSpec) -> str:
     return f"{q.reliability}, {q.durability}, {q.history} {q.depth}{lease}"
 
 
+def _driver_section() -> list[str]:
+    state, pressure, command = STATE.name, PRESSURE.name, PRESSURE_COMMAND.name
+    trajectory = REFERENCE_TRAJECTORY.name
+    return [
+        "## Writing a plant: the rules in full",
+        "",
+        "What `pm_sim` and `pm_rig_driver` do (`pm_sim_node/plant_loop.py`, `plant_side.py`, "
+        "`sim_node.py`); `tests/ros/test_minimal_plant.py` is a plant written from this "
+        "section alone, and its lockstep trial equals the offline run.",
+        "",
+        f"**Start gates (`start.*`).** Publish sample 0 only once matched: "
+        f"`start.min_subscribers` readers on `{state}` (bring-up: controller, reference, "
+        f"recorder), `start.min_pressure_subscribers` on `{pressure}` (and on "
+        f"`{TRUE_STATE.name}`; the recorder) and `start.min_command_publishers` writers on "
+        f"`{command}` (the controller). A volatile sample published before its reader is "
+        "matched reaches no one: without the command condition the first answer can be lost "
+        "(a lockstep plant then waits for ever); without the pressure condition the recorder "
+        "can miss the first samples, and a driver written without it saw the controller take "
+        "over 1,370 and 2,628 samples late. The controller opens its own gate "
+        "(`start.min_command_subscribers`, "
+        f"`start.min_state_subscribers`) once `{trajectory}` is known and answers the newest "
+        "state it holds; pm_reference waits for `start.min_reference_subscribers`.",
+        "",
+        "**Stamps.** Sample k is stamped epoch + k dt (integer ns). Lockstep: epoch 0, the "
+        "stamps are the trial's own time (`/clock` carries them). Realtime: epoch = the ROS "
+        "clock at the start rounded up to the dt grid, at least one dt ahead (wall time). "
+        "Every loop topic's header stamp is a sample stamp.",
+        "",
+        f"**Lockstep protocol.** Publish `{pressure}` (the held pressure) and then `{state}` of "
+        f"sample k, and wait. The answer is the `{command}` whose stamp equals the awaited "
+        "stamp epoch + k dt exactly: apply it, step the plant one dt, publish sample k+1. "
+        "Every other stamp is stale (counted, ignored): an older one, a stamp from the "
+        "future, and the replacement command the controller sends for the sample it answered "
+        "last (its watchdog and faults re-command the safe pressure so), which arrives after "
+        "the plant stepped on the first. Resend the awaited sample (the same bytes) when it "
+        "is unanswered for `lockstep.stall_warning` (5 s) past sample 0, or when a new "
+        f"`{command}` publisher appears during a stall of at least 1 s (a restarted "
+        "controller); the controller answers a repeated stamp again.",
+        "",
+        "**Realtime.** A clock ticks the samples; hold the newest answer (zero-order hold). "
+        "An answer to sample j is taken when j is on the grid, not after the last published "
+        "sample (a stamp from the future is stale) and not older than the newest answer; a "
+        "second command for the newest answered sample replaces its value. Until the first "
+        "answer the plant waits at rest. With no new answer for `realtime.command_timeout` "
+        "(the board's 50 ms) hold the safe pressure.",
+        "",
+        f"**The command subscriber's depth.** Lockstep: subscribe `{command}` with the "
+        f"contract's depth ({LOOP_HISTORY_DEPTH}), not 1: at depth 1 the stale replacement "
+        "command for sample k can overwrite the answer to sample k+1 in the queue before it "
+        "is taken, and the plant stalls until its resend. Realtime: depth 1 (the newest "
+        "only) is right, a replacement replaces.",
+        "",
+        f"**Trial end.** t0 is the `header.stamp` of `{trajectory}` and N its points with "
+        "`time_from_start` >= 0: the trial ends at t_end = t0 + `trial.iterations` N dt, and "
+        "no sample stamped at or after t_end is published; then a `sim_status` with "
+        "`trial_complete` true. Without the reference the plant cannot know the end.",
+        "",
+        f"**`{SIM_STATUS.name}`.** One `DiagnosticStatus` named after the node, 1 Hz and at "
+        "once on a fault and at the end. The controller reads only its level and message: "
+        f"level ERROR ({PLANT_FAULT_LEVEL}) latches a plant fault (with the message as the "
+        "reason), and `reset_fault` is refused until a status below ERROR. WARN: late, "
+        "missing or non-finite commands. Keys: `clock_mode`, `samples_published`, "
+        "`commands_received`, `stale_commands`, `malformed_commands`, `foreign_commands` "
+        "(refused while two commanders were matched), `non_finite_commands`, "
+        "`references_refused`, `late_commands` (realtime: a sample not answered when the "
+        "next was due), `missing_commands` (realtime: published samples never answered by "
+        "the time a newer one was, or the end), `sim_time`, `trial_complete`, "
+        "`samples_before_first_command`; pm_sim adds `tick_overruns` and loop statistics. "
+        "Bring-up compares `samples_published` of the final status with the bag's count.",
+        "",
+        f"**Frames and names.** `{state}`: `name` = [`{JOINT_NAME}`], `frame_id` empty; "
+        f"`{pressure}`: `frame_id` `{PRESSURE_FRAME}`.",
+        "",
+        "**Initial state.** x(0) by `initial_state.mode`: `on_orbit` (the paper's, the "
+        "default) the reference's first point x_r(0), x2_r(0); `rest` (0, 0); otherwise "
+        "`initial_state.position`, `initial_state.velocity`. The valve starts at P0 (u = 0), "
+        "published as the pressure until the first command.",
+        "",
+        "**The simulated plant** (`plant.model: benchmark`, the paper's (2)): "
+        "x1' = x2, x2' = -K(t) x1 - B(t) x2 + (a x2 + b x1 + c) u with the scenario's "
+        "`plant.benchmark.*` coefficients; u [kPa] = clip(P, `valve.min_pressure`, "
+        "`valve.max_pressure`) / 1000 - P0 / 1000 (P0 = `nominal_pressure`, Pa). "
+        "B(t) = mean + amplitude sin(2 pi f t) on the inflation branch when u_k > u_(k-1), "
+        "deflation when u_k < u_(k-1), unchanged when equal (start: inflation, u_(-1) = 0); "
+        "K(t) likewise on the high-pressure branch when P0/1000 + u > "
+        "`stiffness_switch_pressure_kpa`, else the low-pressure one. **Time base of B(t) and "
+        "K(t):** t = k dt in seconds from sample 0 (the plant's own sample count, exact, not "
+        "accumulated), in both modes; not the stamp (a realtime stamp carries the wall "
+        "epoch). Integration over [k dt, (k+1) dt) with u_k held and the branches fixed: "
+        "classical RK4, `plant.substeps` steps of h = dt / substeps, with the stages "
+        "a1 = f(t, x1, x2), y2 = x2 + h/2 a1, a2 = f(t + h/2, x1 + h/2 x2, y2), "
+        "z2 = x2 + h/2 a2, a3 = f(t + h/2, x1 + h/2 y2, z2), w2 = x2 + h a3, "
+        "a4 = f(t + h, x1 + h z2, w2); x1 += h/6 (x2 + 2 y2 + 2 z2 + w2), "
+        "x2 += h/6 (a1 + 2 a2 + 2 a3 + a4), t += h. This is the offline run's plant "
+        "(`pm_description.plant.PlantSimulator`).",
+        "",
+    ]
+
+
 def _names_section() -> list[str]:
     shared = (STATE, PRESSURE, PRESSURE_COMMAND, SIM_STATUS, REFERENCE_TRAJECTORY, REFERENCE)
     contract = ", ".join(f"`{t.name}`" for t in shared)
@@ -379,6 +478,7 @@ def markdown() -> str:
         "every point inside the constraints and finite, its start not ahead of the plant's "
         "clock; the first valid one is the trial's.",
         "",
+    ] + _driver_section() + [
         "## Services",
         "",
         "| service | type | server | meaning |",
