@@ -16,7 +16,7 @@ PYTHON="${PYTHON:-python3.11}"
 VENV="$ROOT/.venv"
 PIP_VERSION="26.3"   # >= 25.3: `pip install -e` is always PEP 660 (see src/*/setup.cfg)
 # Dependency order (package.xml): each package after the ones it depends on.
-PACKAGES=(pm_description pm_ros_common pm_reference pm_ilc_controller pm_sim_node pm_rig_driver pm_bag pm_ilc_tools pm_bringup)
+PACKAGES=(pm_description pm_ros_common pm_reference pm_ilc_controller pm_sim_node pm_rig_driver pm_bag pm_foxglove_bridge pm_ilc_tools pm_bringup)
 STAMP="$VENV/.pm-ilc-setup-stamp"
 
 export PIP_DISABLE_PIP_VERSION_CHECK=1 PIP_NO_INPUT=1

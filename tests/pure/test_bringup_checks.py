@@ -138,6 +138,8 @@ def test_every_node_s_own_parameters_are_the_ones_its_source_declares():
                "pm_ilc_controller": [("pm_ilc_controller/pm_ilc_controller/controller_node.py",
                                       None)],
                "pm_reference": [("pm_reference/pm_reference/reference_node.py", None)],
+               "pm_foxglove_bridge": [("pm_foxglove_bridge/pm_foxglove_bridge/bridge_node.py",
+                                       None)],
                "pm_sim": [("pm_sim_node/pm_sim_node/sim_node.py", None),
                           (plant_side, "declare_sim_settings"),
                           (plant_side, "declare_plant_start")],

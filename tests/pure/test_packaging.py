@@ -34,6 +34,7 @@ ROSDEP_KEY = {
     "matplotlib": "python3-matplotlib",
     "mcap": "python3-mcap-pip",
     "serial": "python3-serial",   # pyserial
+    "foxglove": "python3-foxglove-sdk-pip",   # foxglove-sdk
 }
 # Imports a package may make without an <exec_depend>: lazy, optional back-ends only.
 OPTIONAL_IMPORTS = {
@@ -49,6 +50,7 @@ ROS_MODULES = {
     "pm_sim_node.plant_side", "pm_rig_driver.driver_node", "pm_bag.recorder_node",
     "pm_bag.replay_node", "pm_bringup.bringup", "pm_bringup.ctl_cli",
     "pm_bag.rclpy_decode",  # decoding into rclpy message classes
+    "pm_foxglove_bridge.bridge_node",
 }
 
 

@@ -78,7 +78,10 @@ NODE_MODULES = {
     "pm_reference": "pm_reference.reference_node",
     "pm_sim": "pm_sim_node.sim_node",
     "pm_rig_driver": "pm_rig_driver.driver_node",
+    "pm_foxglove_bridge": "pm_foxglove_bridge.bridge_node",
 }
+#: nodes that stay on the normal scheduler under --rt-priority: they are not the loop
+_OFF_LOOP_NODES = ("pm_recorder", "pm_foxglove_bridge")
 PLANTS = ("sim", "rig")   # --plant: the simulator, or the rig driver (docs/rig.md)
 _PLANT_NODES = ("pm_sim", "pm_rig_driver", "pm_board_emulator")
 #: Safety settings for lockstep trials: a simulated plant waits for its command, so a
@@ -237,7 +240,7 @@ class TrialProcesses:
         """
         for node in self.nodes:
             node_env = env
-            if rt_priority and node.name != "pm_recorder":
+            if rt_priority and node.name not in _OFF_LOOP_NODES:
                 node_env = {**env, PRIORITY_ENV: str(rt_priority)}
             node.start(node_env)
 
@@ -639,8 +642,8 @@ def run_trial(scenario: Scenario, scenario_path: Path, iterations: int, clock_mo
               log: Any = sys.stderr, plant: str = "sim",
               rig: dict[str, Any] | None = None,
               node_params: dict[str, dict[str, Any]] | None = None,
-              rt_priority: int = 0, losses: list[str] | None = None
-              ) -> tuple[Path, list[dict[str, Any]]]:
+              rt_priority: int = 0, losses: list[str] | None = None,
+              foxglove_port: int | None = None) -> tuple[Path, list[dict[str, Any]]]:
     """Run one trial; returns its folder and the per-iteration rows.
 
     ``losses`` (if given) receives one line for each thing the trial lost that its
@@ -649,7 +652,8 @@ def run_trial(scenario: Scenario, scenario_path: Path, iterations: int, clock_mo
 
     ``node_params`` (node name -> {parameter: value}) are passed as ``-p`` to that
     node after bring-up's own settings (so they win); in lockstep
-    :data:`LOCKSTEP_SAFETY` comes first.
+    :data:`LOCKSTEP_SAFETY` comes first.  ``foxglove_port``: also start the live view
+    (pm_foxglove_bridge) on that port (docs/live_view.md).
     """
     extra: dict[str, dict[str, Any]] = {}
     for source in ((LOCKSTEP_SAFETY if clock_mode == "lockstep" else {}), node_params or {}):
@@ -678,6 +682,11 @@ def run_trial(scenario: Scenario, scenario_path: Path, iterations: int, clock_mo
             "scenario_file": str(scenario_file),
             "clock_mode": clock_mode, **extra.get("pm_recorder", {})}, namespace),
             folder / "logs" / "pm_recorder.log"))
+    if foxglove_port is not None:
+        nodes.append(NodeProcess("pm_foxglove_bridge", node_command("pm_foxglove_bridge", params, {
+            "port": foxglove_port, "scenario_file": str(scenario_file),
+            **extra.get("pm_foxglove_bridge", {})}, namespace),
+            folder / "logs" / "pm_foxglove_bridge.log"))
     nodes.append(NodeProcess("pm_ilc_controller", node_command("pm_ilc_controller", params, {
         "trial.iterations": iterations, "buffers.directory": str(buffers),
         "start.min_command_subscribers": 1 + int(record),
@@ -914,6 +923,11 @@ def _build_parser() -> argparse.ArgumentParser:
                              "recorder) under SCHED_FIFO priority N (1-99; needs CAP_SYS_NICE): "
                              "what a realtime trial on a shared machine needs "
                              "(docs/performance.md); 0 = normal scheduling (default)")
+    parser.add_argument("--foxglove", type=int, nargs="?", const=8765, default=None,
+                        metavar="PORT",
+                        help="also serve the trial live to Foxglove (pm_foxglove_bridge) on "
+                             "ws://127.0.0.1:PORT (default 8765); layout: "
+                             "docs/foxglove/pm_ilc.json (docs/live_view.md)")
     parser.add_argument("--no-record", action="store_true", help="run without recording a bag")
     parser.add_argument("--timeout", type=float, default=None,
                         help="wall-clock limit in s (default: generous for the mode)")
@@ -960,6 +974,8 @@ def _main(argv: Sequence[str] | None = None) -> int:
     args = _build_parser().parse_args(argv)
     losses: list[str] = []
     try:
+        if args.foxglove is not None and not 0 <= args.foxglove <= 65535:
+            raise ScenarioError(f"--foxglove {args.foxglove} must be a port in 0..65535")
         if not 0 <= args.rt_priority <= 99:
             raise ScenarioError(f"--rt-priority {args.rt_priority} must be in 0..99 "
                                 "(0 = normal scheduling)")
@@ -1000,7 +1016,7 @@ def _main(argv: Sequence[str] | None = None) -> int:
                                  plant=args.plant, rig={"port": args.port, "emulate": args.emulate,
                                                         "params": args.rig_params},
                                  node_params=node_params, rt_priority=args.rt_priority,
-                                 losses=losses)
+                                 losses=losses, foxglove_port=args.foxglove)
     except (ScenarioError, TrajectoryError) as exc:
         print(f"pm_bringup: error: {exc}", file=sys.stderr)
         return 2

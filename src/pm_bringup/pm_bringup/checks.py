@@ -43,6 +43,8 @@ NODE_OWN_PARAMETERS: dict[str, dict[str, Any]] = {
     "pm_ilc_controller": _own(("trial.iterations", 0), ("buffers.directory", ""),
                               ("buffers.resume", False), ("start.min_command_subscribers", 0),
                               ("start.min_state_subscribers", 0)),
+    "pm_foxglove_bridge": _own(("port", 0), ("host", ""), ("decimation", 0),
+                               ("bridge.clock", False), ("scenario_file", "")),
     "pm_reference": _own(("liveliness.lease", 0.0), ("start.min_reference_subscribers", 0)),
     "pm_sim": _own(("clock_mode", ""), ("lockstep.stall_warning", 0.0),
                    ("realtime.spin_window", 0.0), ("safe_pressure", 0.0),
