@@ -213,7 +213,8 @@ def run_ros_trial(iterations: int, clock_mode: str = "lockstep", record: bool = 
                   prefix: dict[str, list[str]] | None = None,
                   controller_params: dict[str, Any] | None = None,
                   sim_params: dict[str, Any] | None = None,
-                  log: Any = sys.stderr) -> TrialResult:
+                  log: Any = sys.stderr, foxglove: dict[str, Any] | None = None,
+                  after_start: Any = None) -> TrialResult:
     """One trial with every node its own process, like ``pm_bringup``.
 
     The controller runs with ``watchdog.timeout:=1.0`` (default 0.1 s), which is
@@ -225,7 +226,10 @@ def run_ros_trial(iterations: int, clock_mode: str = "lockstep", record: bool = 
     The throughput and CPU shares are taken between the end of the first
     learning iteration and the end of the last (start-up, the lead-in and
     iteration 1 excluded, as ``pm_bringup``'s "loop throughput").  ``wrap`` is
-    a command prefix for every node (e.g. a profiler).
+    a command prefix for every node (e.g. a profiler).  ``foxglove``: also run
+    pm_foxglove_bridge with these parameters (normal scheduling, counted in the
+    start gates as bring-up does); ``after_start(nodes, folder)`` is called once
+    every node was started.
     """
     import rclpy
     from diagnostic_msgs.msg import DiagnosticArray
@@ -255,16 +259,21 @@ def run_ros_trial(iterations: int, clock_mode: str = "lockstep", record: bool = 
         nodes.append(NodeProcess("pm_recorder", node_command("pm_recorder", params, {
             "bag.folder": str(folder / "bag"), "bag.trial": trial,
             "scenario_file": str(params)}), folder / "logs" / "pm_recorder.log"))
+    if foxglove is not None:
+        nodes.append(NodeProcess("pm_foxglove_bridge", node_command("pm_foxglove_bridge", params, {
+            "scenario_file": str(params), **foxglove}),
+            folder / "logs" / "pm_foxglove_bridge.log"))
+    watchers = int(record) + int(foxglove is not None)
     nodes.append(NodeProcess("pm_ilc_controller", node_command("pm_ilc_controller", params, {
-        "trial.iterations": iterations, "start.min_command_subscribers": 1 + int(record),
-        "start.min_state_subscribers": int(record), **BENCH_CONTROLLER_PARAMS,
+        "trial.iterations": iterations, "start.min_command_subscribers": 1 + watchers,
+        "start.min_state_subscribers": watchers, **BENCH_CONTROLLER_PARAMS,
         **(controller_params or {})}),
         folder / "logs" / "pm_ilc_controller.log"))
     nodes.append(NodeProcess("pm_reference", node_command("pm_reference", params, {
-        "start.min_reference_subscribers": int(record)}), folder / "logs" / "pm_reference.log"))
+        "start.min_reference_subscribers": watchers}), folder / "logs" / "pm_reference.log"))
     nodes.append(NodeProcess("pm_sim", node_command("pm_sim", params, {
-        "clock_mode": clock_mode, "start.min_subscribers": 2 + int(record),
-        "start.min_pressure_subscribers": int(record), "start.min_command_publishers": 1,
+        "clock_mode": clock_mode, "start.min_subscribers": 2 + watchers,
+        "start.min_pressure_subscribers": watchers, "start.min_command_publishers": 1,
         "trial.iterations": iterations, **(sim_params or {})}), folder / "logs" / "pm_sim.log"))
     for node in nodes:
         if prefix and prefix.get(node.name):
@@ -323,6 +332,8 @@ def run_ros_trial(iterations: int, clock_mode: str = "lockstep", record: bool = 
     try:
         for nd in nodes:
             nd.start(env)
+        if after_start is not None:
+            after_start(nodes, folder)
         while True:
             spinner.spin_once(timeout_sec=0.05)
             # The end: the last iteration's summary, or the plant's "trial complete" (a

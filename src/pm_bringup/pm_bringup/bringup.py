@@ -674,7 +674,12 @@ def run_trial(scenario: Scenario, scenario_path: Path, iterations: int, clock_mo
     params.write_text(f"# pm_bringup: params.yaml for the nodes in {namespace}\n"
                       + namespaced_params(scenario.to_yaml(), namespace))
     buffers = folder / "buffers"
-    subscribers = 2 + (1 if record else 0)  # controller, reference (+ recorder) on joint_states
+    # The start gates count every subscriber of the loop's topics, the bridge's too: a gate
+    # that counted only the recorder would open as soon as the bridge matched, and the
+    # recorder would miss the first samples (seen: 156 joint_states lost).
+    bridge = int(foxglove_port is not None)
+    watchers = int(record) + bridge                     # recorder and bridge, on every topic
+    subscribers = 2 + watchers  # controller, reference (+ recorder, bridge) on joint_states
     nodes: list[NodeProcess] = []
     if record:
         nodes.append(NodeProcess("pm_recorder", node_command("pm_recorder", params, {
@@ -689,17 +694,17 @@ def run_trial(scenario: Scenario, scenario_path: Path, iterations: int, clock_mo
             folder / "logs" / "pm_foxglove_bridge.log"))
     nodes.append(NodeProcess("pm_ilc_controller", node_command("pm_ilc_controller", params, {
         "trial.iterations": iterations, "buffers.directory": str(buffers),
-        "start.min_command_subscribers": 1 + int(record),
-        "start.min_state_subscribers": int(record), **extra.get("pm_ilc_controller", {})},
+        "start.min_command_subscribers": 1 + watchers,
+        "start.min_state_subscribers": watchers, **extra.get("pm_ilc_controller", {})},
         namespace),
         folder / "logs" / "pm_ilc_controller.log"))
     nodes.append(NodeProcess("pm_reference", node_command("pm_reference", params, {
-        "start.min_reference_subscribers": int(record), **extra.get("pm_reference", {})},
+        "start.min_reference_subscribers": watchers, **extra.get("pm_reference", {})},
         namespace),
         folder / "logs" / "pm_reference.log"))
     nodes += _plant_nodes(plant, folder, params, {
         "start.min_subscribers": subscribers,
-        "start.min_pressure_subscribers": int(record),
+        "start.min_pressure_subscribers": watchers,
         "start.min_command_publishers": 1,
         "trial.iterations": iterations,
         **extra.get("pm_sim" if plant == "sim" else "pm_rig_driver", {})}, clock_mode, rig or {},
