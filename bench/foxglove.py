@@ -1,7 +1,7 @@
 #!/usr/bin/env python3
 """The live view's cost to the 1 kHz loop: a realtime trial without and with the bridge.
 
-    /work/shared/rosns .venv/bin/python bench/foxglove.py [--duration 60] [--decimation 10]
+    scripts/rosns .venv/bin/python bench/foxglove.py [--duration 60] [--decimation 10]
 
 Two realtime trials of paper_case1 (recording, EventsExecutor, the loop's nodes under
 SCHED_FIFO ``--priority``, as bench/realtime.py runs them), the second with

@@ -66,9 +66,9 @@ def _time_plot(title: str, unit: str, series: list[fl.PlotSeries]) -> fl.PlotPan
 
 
 def layout() -> fl.Layout:
-    """Return the live view's layout (see the module docstring)."""
-    e1 = _time_plot("e1 against ±kb1", "m", [_labelled("e1_m", "e1", "#1f77b4"),
-                                              *_limit("kb1", "kb1")])
+    """Return the live view: six plots (see the module docstring)."""
+    e1 = _time_plot("e1 against ±kb1", "m",
+                    [_labelled("e1_m", "e1", "#1f77b4"), *_limit("kb1", "kb1")])
     gamma2 = _time_plot("gamma2 against ±kb2", "m/s",
                         [_labelled("gamma2_m_per_s", "gamma2", "#1f77b4"), *_limit("kb2", "kb2")])
     inputs = _time_plot("u = u_ilc + u_r", "kPa", [
