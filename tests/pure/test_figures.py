@@ -116,3 +116,22 @@ def test_the_energy_figure_draws_e_and_the_bound_of_26(drawn):
     np.testing.assert_array_equal(bound.get_ydata(), -energy.dissipation[1:])
     _iteration_ticks_are_integers(bottom)
     _legends_clear_of_axes(fig)
+
+
+def test_the_energy_change_panel_keeps_every_point_inside_its_frame(drawn):
+    """On the symlog axis of (b) the extreme points are not cut by the frame."""
+    scenario = load_scenario(paper_scenario_path("paper_case1"))
+    record = simulate(scenario, 4)
+    energy = trial_energy(scenario, range(1, 5), record.signals)
+    figures.energy({"case1": energy}, Path("x.png"))
+    (fig,) = drawn
+    bottom = fig.axes[1]
+    points = np.concatenate([line.get_ydata() for line in bottom.get_lines()
+                             if len(line.get_xdata()) > 2])
+    points = points[np.isfinite(points)]
+    assert points.size >= 6
+    # where each point is, as a share of the panel's height (0: bottom frame, 1: top)
+    shown = bottom.transLimits.transform(
+        np.column_stack([np.full(points.size, 2.0), bottom.transScale.transform(
+            np.column_stack([np.zeros(points.size), points]))[:, 1]]))[:, 1]
+    assert shown.min() >= 0.04 and shown.max() <= 0.96, shown

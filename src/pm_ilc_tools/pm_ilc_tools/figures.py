@@ -65,6 +65,22 @@ def _integer_iterations(ax: plt.Axes) -> None:
     ax.set_xlabel("iteration")
 
 
+def _fit_y_in_scale(ax: plt.Axes, values: Sequence[np.ndarray], fraction: float = 0.06) -> None:
+    """Set the y-limits around ``values`` (and 0) with a margin in the axis' own scale.
+
+    Matplotlib's margins are a share of the data range; on a symlog axis that is a
+    sliver of the outermost decade, and the extreme points sit on the frame, their
+    markers cut in half.  Here the margin is ``fraction`` of the transformed span.
+    """
+    finite = np.concatenate([np.ravel(np.asarray(v, dtype=float)) for v in values] + [[0.0]])
+    finite = finite[np.isfinite(finite)]
+    scale = ax.yaxis.get_transform()
+    shown = scale.transform(finite)
+    low, high = float(shown.min()), float(shown.max())
+    pad = fraction * ((high - low) or 1.0)
+    ax.set_ylim(*scale.inverted().transform(np.array([low - pad, high + pad])))
+
+
 def _barrier(ax: plt.Axes, t: np.ndarray, bound: float, label: str) -> None:
     ax.plot(t, np.full_like(t, bound), "k--", lw=1, label=label)
     ax.plot(t, np.full_like(t, -bound), "k--", lw=1)
@@ -192,6 +208,8 @@ def energy(series: Mapping[str, Any], path: Path, title: str = "composite energy
     from .energy import ENERGY_PARTS
 
     fig, (ax, ax_d) = plt.subplots(2, 1, figsize=(9, 7.5), sharex=True)
+    ax_d.set_yscale("symlog", linthresh=1e-6)
+    drawn_changes: list[np.ndarray] = []
     for j, (label, values) in enumerate(series.items()):
         it = np.asarray(values.iterations)
         total = np.asarray(values.total, dtype=float)
@@ -206,6 +224,7 @@ def energy(series: Mapping[str, Any], path: Path, title: str = "composite energy
                                 marker=".", lw=1.0, color=f"C{k + 1}", label=text)
         change = np.diff(total)
         bound = -np.asarray(values.dissipation, dtype=float)[1:]
+        drawn_changes += [change, bound]
         ax_d.plot(it[1:], change, "o-", color=f"C{j}", ms=4,
                   label="$E_i(T) - E_{i-1}(T)$" if len(series) == 1 else f"{label}: change")
         ax_d.plot(it[1:], bound, "k--", lw=1.0,
@@ -222,7 +241,7 @@ def energy(series: Mapping[str, Any], path: Path, title: str = "composite energy
     ax.set_title(f"(a) {title}")
     ax.grid(alpha=0.3, which="both")
     ax_d.axhline(0.0, color="0.5", lw=0.8)
-    ax_d.set_yscale("symlog", linthresh=1e-6)
+    _fit_y_in_scale(ax_d, drawn_changes)
     ax_d.set_ylabel("change per iteration")
     ax_d.set_title("(b) change of $E_i(T)$ against Theorem 1's bound (26)")
     ax_d.grid(alpha=0.3)
