@@ -1,7 +1,8 @@
 """The live view's layout and channel plan, against the interface contract (no rclpy).
 
-* docs/foxglove/pm_ilc.json is what ``pm_foxglove_layout`` writes (a changed layout
-  is written again, not edited by hand);
+* docs/foxglove/pm_ilc.json (the import file) and pm_ilc.sdk.json (the SDK form) are
+  what ``pm_foxglove_layout`` writes (a changed layout is written again, not edited
+  by hand), and the import file is the SDK form's panels in the app's saved state;
 * every message path of it names a channel the bridge serves, and every
   ``controller_state`` index is the index of the label its series names, in
   :data:`pm_description.interface.CONTROLLER_STATE_FIELDS`;
@@ -28,6 +29,7 @@ from pm_foxglove_bridge.channels import LIMITS_CHANNEL, LIMITS_SCHEMA, RMS_E1_CH
 
 ROOT = Path(__file__).resolve().parents[2]
 LAYOUT = ROOT / fl_layout.LAYOUT_FILE
+SDK_LAYOUT = fl_layout.sdk_path(LAYOUT)
 LABELS = [name for name, _unit, _meaning in api.CONTROLLER_STATE_FIELDS]
 _PATH = re.compile(r"^(/[A-Za-z0-9_/]+?)\.([a-z0-9_]+)(?:\[(\d+)\])?$")
 
@@ -36,11 +38,53 @@ def _series() -> list[dict]:
     return fl_layout.series_paths(json.loads(LAYOUT.read_text()))
 
 
-def test_the_layout_file_is_what_pm_foxglove_layout_writes(tmp_path):
-    assert LAYOUT.read_text() == fl_layout.layout_json()
+def test_the_layout_files_are_what_pm_foxglove_layout_writes(tmp_path):
+    assert LAYOUT.read_text() == fl_layout.import_json()
+    assert SDK_LAYOUT.read_text() == fl_layout.layout_json()
     out = tmp_path / "layout.json"
     assert fl_layout.main([str(out)]) == 0
     assert out.read_text() == LAYOUT.read_text()
+    assert (tmp_path / "layout.sdk.json").read_text() == SDK_LAYOUT.read_text()
+
+
+def _leaves(tree) -> list[str]:
+    if isinstance(tree, str):
+        return [tree]
+    assert set(tree) == {"direction", "first", "second", "splitPercentage"}, tree
+    assert tree["direction"] in ("row", "column") and 0 < tree["splitPercentage"] < 100
+    return _leaves(tree["first"]) + _leaves(tree["second"])
+
+
+def _sdk_panels(node) -> list[dict]:
+    if node["type"] == "panel":
+        return [node]
+    return [p for item in node["items"] for p in _sdk_panels(item["content"])]
+
+
+def test_the_import_file_is_the_sdk_panels_in_the_apps_saved_state():
+    """The form Foxglove exports and *Import from file* reads (docs/live_view.md)."""
+    state = json.loads(LAYOUT.read_text())
+    assert set(state) == {"configById", "globalVariables", "userNodes", "playbackConfig",
+                          "layout"}
+    leaves = _leaves(state["layout"])
+    assert sorted(leaves) == sorted(state["configById"]) and len(set(leaves)) == 6
+    sdk = json.loads(SDK_LAYOUT.read_text())
+    assert sdk["version"] == 1
+    panels = _sdk_panels(sdk["content"])
+    assert [p["panelType"] for p in panels] == ["Plot"] * 6
+    # reading order: the left column top to bottom, then the right one
+    assert leaves == [f"Plot!{p['config']['paths'][0]['id']}" for p in panels]
+    for name, panel in zip(leaves, panels):
+        assert state["configById"][name] == {**panel["config"],
+                                             "foxglovePanelTitle": panel["title"]}
+    # the app's plot draws only a series whose `enabled` is true
+    for config in state["configById"].values():
+        assert all(series["enabled"] is True for series in config["paths"]), config
+        if config["xAxisVal"] == "timestamp":
+            assert {s["timestampMethod"] for s in config["paths"]} == {"receiveTime"}
+            assert config["followingViewWidth"] > 0
+        else:
+            assert config["xAxisVal"] == "custom" and config["xAxisPath"]["enabled"] is True
 
 
 def test_every_path_names_a_served_channel_and_a_field_of_its_message():
