@@ -5,12 +5,17 @@ Chromium is Debian's ``chromium`` package. ``.ci/run`` installs it
 fails this module; elsewhere it is skipped with the reason and the command
 that installs it. The screenshot a person can look at is written to
 ``results/browser/report.png`` (and its path printed).
+
+The committed example, docs/analysis/report.html, is opened the same way, and its
+screenshot docs/analysis/report.png (made by ``tests/support/browser.py``, the
+command docs/analysis.md gives) must be of that page as it renders now.
 """
 
 from __future__ import annotations
 
 import os
 import shutil
+import struct
 from pathlib import Path
 
 import pytest
@@ -19,10 +24,19 @@ from pm_description.scenario import load_scenario, paper_scenario_path
 from pm_ilc_tools.analyze_cli import main as analyze
 from pm_ilc_tools.report import FIGURE_TITLES, section_id
 from support.browser import HeadlessChromium, find_chromium
+from support.browser import main as screenshot
 from support.offline_bag import write_offline_bag
 
 ROOT = Path(__file__).resolve().parents[2]
 SCREENSHOT = ROOT / "results" / "browser" / "report.png"
+EXAMPLE = ROOT / "docs" / "analysis" / "report.html"
+EXAMPLE_SCREENSHOT = ROOT / "docs" / "analysis" / "report.png"
+
+
+def _png_size(path: Path) -> tuple[int, int]:
+    head = path.read_bytes()[:24]
+    assert head[:8] == b"\x89PNG\r\n\x1a\n" and head[12:16] == b"IHDR", f"{path} is no PNG"
+    return struct.unpack(">II", head[16:24])
 
 
 @pytest.fixture(scope="module")
@@ -82,3 +96,23 @@ def test_the_harness_sees_a_console_error_and_an_outside_fetch(chromium, tmp_pat
         errors = browser.console_errors()
         assert any("boom" in e for e in errors), errors
         assert any(url.endswith("/missing.png") for url in browser.requested_urls())
+
+
+def test_the_committed_example_renders_and_its_screenshot_is_of_it(chromium, tmp_path):
+    fresh = tmp_path / "report.png"
+    assert screenshot([str(EXAMPLE), str(fresh)]) == 0  # no console error, nothing fetched
+    width, height = _png_size(fresh)
+    committed_width, committed_height = _png_size(EXAMPLE_SCREENSHOT)
+    assert committed_width == width == 1280
+    # fonts may differ by a few pixels between Chromium builds; a screenshot of another
+    # page (a 2-iteration trial, a report without a section) is thousands of pixels off
+    assert abs(committed_height - height) <= 0.02 * height, (committed_height, height)
+    assert "analysis/report.png" in (ROOT / "docs" / "analysis.md").read_text()
+
+
+def test_the_screenshot_command_refuses_a_page_with_a_console_error(chromium, tmp_path):
+    page = tmp_path / "broken.html"
+    page.write_text('<!DOCTYPE html><html><head><link rel="icon" href="data:,"></head>'
+                    '<body><script>console.error("boom")</script></body></html>')
+    assert screenshot([str(page), str(tmp_path / "broken.png")]) == 1
+    assert not (tmp_path / "broken.png").exists()

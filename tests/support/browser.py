@@ -9,10 +9,19 @@ Chromium is Debian's ``chromium`` package (``scripts/install_browser.sh``).
 :func:`find_chromium` returns its path or None; the process is started with
 its own profile folder, listens for DevTools on a port the kernel picks
 (read back from ``DevToolsActivePort``) and is ended by its PID.
+
+Run as a script it writes the screenshot of a page that a person looks at (the
+one docs/analysis.md shows is made so)::
+
+    .venv/bin/python tests/support/browser.py docs/analysis/report.html docs/analysis/report.png
+
+It fails (exit 1, the errors named) when the page logs a console error or
+fetches anything but ``data:`` URLs, and writes no screenshot then.
 """
 
 from __future__ import annotations
 
+import argparse
 import base64
 import contextlib
 import json
@@ -20,11 +29,12 @@ import os
 import shutil
 import signal
 import subprocess
+import sys
 import tempfile
 import time
 import urllib.request
 from pathlib import Path
-from typing import Any
+from typing import Any, Sequence
 
 CANDIDATES = ("chromium", "chromium-browser", "google-chrome")
 FLAGS = ("--headless=new", "--disable-gpu", "--no-first-run", "--no-default-browser-check",
@@ -194,3 +204,42 @@ class HeadlessChromium:
 
     def __exit__(self, *exc: Any) -> None:
         self.close()
+
+
+def page_problems(browser: HeadlessChromium) -> list[str]:
+    """Return what is wrong with an opened page: console errors, fetches from outside it."""
+    problems = list(browser.console_errors())
+    problems += [f"fetched {url}" for url in browser.requested_urls()[1:]
+                 if not url.startswith("data:")]
+    return problems
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    """Open PAGE in headless Chromium and write its full-page screenshot to PNG."""
+    parser = argparse.ArgumentParser(prog="tests/support/browser.py", description=main.__doc__)
+    parser.add_argument("page", type=Path, help="an HTML file (opened as file://)")
+    parser.add_argument("png", type=Path, help="where the screenshot goes")
+    args = parser.parse_args(argv)
+    executable = find_chromium()
+    if executable is None:
+        print("no Chromium on PATH: scripts/install_browser.sh (or PM_CHROMIUM=/path)",
+              file=sys.stderr)
+        return 2
+    if not args.page.is_file():
+        print(f"{args.page}: no such file", file=sys.stderr)
+        return 2
+    page = args.page.resolve()
+    with HeadlessChromium(executable) as browser:
+        browser.open(page.as_uri())
+        problems = page_problems(browser)
+        if problems:
+            print(f"{args.page}: not written, the page has problems:", *problems,
+                  sep="\n  ", file=sys.stderr)
+            return 1
+        browser.screenshot(args.png)
+    print(f"wrote {args.png}", file=sys.stderr)
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
