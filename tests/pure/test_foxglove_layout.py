@@ -23,15 +23,15 @@ import pytest
 
 from pm_description import interface as api
 from pm_foxglove_bridge import layout as fl_layout
-from pm_foxglove_bridge.channels import LIMITS_CHANNEL, LIMITS_SCHEMA, RMS_E1_CHANNEL, \
-    RMS_E1_SCHEMA, SAMPLE_RATE_TOPICS, bridged_topics, check_decimation, limits_message, \
-    rms_e1_messages
+from pm_foxglove_bridge.channels import RMS_E1_CHANNEL, \
+    RMS_E1_SCHEMA, RMS_HISTORY_CHANNEL, RMS_HISTORY_SCHEMA, SAMPLE_RATE_TOPICS, RmsHistory, \
+    bridged_topics, check_decimation, derived_channels, limits_message, rms_e1_messages
 
 ROOT = Path(__file__).resolve().parents[2]
 LAYOUT = ROOT / fl_layout.LAYOUT_FILE
 SDK_LAYOUT = fl_layout.sdk_path(LAYOUT)
 LABELS = [name for name, _unit, _meaning in api.CONTROLLER_STATE_FIELDS]
-_PATH = re.compile(r"^(/[A-Za-z0-9_/]+?)\.([a-z0-9_]+)(?:\[(\d+)\])?$")
+_PATH = re.compile(r"^(/[A-Za-z0-9_/]+?)\.([a-z0-9_]+)(?:\[(\d+|:)\])?$")
 
 
 def _series() -> list[dict]:
@@ -84,12 +84,13 @@ def test_the_import_file_is_the_sdk_panels_in_the_apps_saved_state():
             assert {s["timestampMethod"] for s in config["paths"]} == {"receiveTime"}
             assert config["followingViewWidth"] > 0
         else:
-            assert config["xAxisVal"] == "custom" and config["xAxisPath"]["enabled"] is True
+            # x and y: the arrays of the latest message, paired by index
+            assert config["xAxisVal"] == "currentCustom" and config["xAxisPath"]["enabled"]
 
 
 def test_every_path_names_a_served_channel_and_a_field_of_its_message():
     channels = {t.channel: t for t in bridged_topics()}
-    schemas = {LIMITS_CHANNEL: LIMITS_SCHEMA, RMS_E1_CHANNEL: RMS_E1_SCHEMA}
+    schemas = derived_channels()
     series = _series()
     assert len(series) >= 15
     for item in series:
@@ -97,7 +98,9 @@ def test_every_path_names_a_served_channel_and_a_field_of_its_message():
         assert match, f"{item['value']!r} is not a /topic.field[index] path"
         topic, fieldname, index = match.groups()
         if topic in schemas:
-            assert fieldname in schemas[topic]["properties"], item
+            field = schemas[topic]["properties"][fieldname]
+            # an array is plotted whole ([:]), a number as it is
+            assert (field["type"] == "array") == (index == ":"), item
             continue
         assert topic in channels, f"{item['value']}: no channel {topic}"
         assert re.search(rf"^\S+\s+{fieldname}\s*$", channels[topic].schema_text, re.M), item
@@ -115,7 +118,8 @@ def test_the_plots_the_live_view_needs_are_there():
         assert {key, f"minus_{key}"} <= ids
     values = {item["value"] for item in _series()}
     assert {"/joint_states.position[0]", "/joint_states.velocity[0]",
-            f"{RMS_E1_CHANNEL}.iteration"} <= values
+            f"{RMS_HISTORY_CHANNEL}.iteration[:]", f"{RMS_HISTORY_CHANNEL}.log10_rms_e1[:]"} \
+        <= values
 
 
 def test_a_label_that_is_not_in_the_interface_is_refused():
@@ -154,3 +158,17 @@ def test_the_derived_messages():
     out = [json.loads(m) for m in rms_e1_messages(rows)]
     assert [m["iteration"] for m in out] == [1, 4]
     assert math.isclose(out[0]["log10_rms_e1"], -4.0) and out[1]["rms_e1"] == 2e-5
+
+
+def test_the_rms_history_holds_every_iteration_so_far_in_order():
+    history = RmsHistory()
+    assert history.add([]) is None
+    first = json.loads(history.add(rms_e1_messages([{"iteration": 2.0, "rms_e1": 1e-5}])))
+    assert first == {"iteration": [2], "rms_e1": [1e-5], "log10_rms_e1": [-5.0]}
+    # a latched summary seen again replaces its iteration; an earlier one goes before it
+    both = json.loads(history.add(rms_e1_messages([{"iteration": 1.0, "rms_e1": 1e-4},
+                                                   {"iteration": 2.0, "rms_e1": 2e-5}])))
+    assert both["iteration"] == [1, 2] and both["rms_e1"] == [1e-4, 2e-5]
+    assert both["log10_rms_e1"] == [math.log10(1e-4), math.log10(2e-5)]
+    assert set(both) == set(RMS_HISTORY_SCHEMA["properties"]) == set(RMS_E1_SCHEMA["properties"])
+    assert RMS_HISTORY_CHANNEL in derived_channels() and RMS_E1_CHANNEL in derived_channels()

@@ -8,8 +8,9 @@ its ``ros2msg`` schema (name and text as rosbag2 stores them, the bag's own
 schemas), the derived JSON channels; the subscribed 1 kHz channels carry every
 7th sample exactly (stamps 7 ms apart, counted on the stamps inside the CDR, not
 on the wall clock), each message byte for byte the one the recorder wrote to the
-bag; ``/pm_ilc/limits`` carries the scenario's kb1, kb2, ks1, ks2 and
-``/pm_ilc/rms_e1`` the controller's per-iteration RMS.
+bag; ``/pm_ilc/limits`` carries the scenario's kb1, kb2, ks1, ks2,
+``/pm_ilc/rms_e1`` the controller's per-iteration RMS and ``/pm_ilc/rms_e1_history``
+all of it so far after each iteration (its last message: every iteration).
 """
 
 from __future__ import annotations
@@ -26,7 +27,8 @@ import pytest
 
 from pm_bag.reader import iter_with_schemas
 from pm_description.scenario import load_scenario, paper_scenario_path
-from pm_foxglove_bridge.channels import LIMITS_CHANNEL, RMS_E1_CHANNEL, bridged_topics
+from pm_foxglove_bridge.channels import LIMITS_CHANNEL, RMS_E1_CHANNEL, RMS_HISTORY_CHANNEL, \
+    bridged_topics, derived_channels
 from pm_ros_common.cdr import read_stamp
 from support.foxglove_client import SUBPROTOCOL, collect
 from support.node_processes import DT_NS, child_env
@@ -70,8 +72,8 @@ def test_a_lockstep_trial_is_served_decimated_as_the_bag_recorded_it(tmp_path):
         _wait(lambda: _port(log) is not None, 60, "bridge port in its log", proc)
         names = {t.channel for t in bridged_topics()}
         session, stop, thread = collect(f"ws://127.0.0.1:{_port(log)}",
-                                        set(CHECKED) | {LIMITS_CHANNEL, RMS_E1_CHANNEL},
-                                        names | {LIMITS_CHANNEL, RMS_E1_CHANNEL})
+                                        set(CHECKED) | set(derived_channels()),
+                                        names | set(derived_channels()))
         _wait(session.subscribed.is_set, 30, "advertisement of every channel", proc)
         out, _ = proc.communicate(timeout=300)
         assert proc.returncode == 0, out
@@ -93,7 +95,7 @@ def test_a_lockstep_trial_is_served_decimated_as_the_bag_recorded_it(tmp_path):
     assert session.server_info["name"] == "pm_ilc /fox", session.server_info
     bag_schemas = {m.topic.removeprefix("/fox"): (s.name, s.encoding, s.data.decode())
                    for m, s in iter_with_schemas(tmp_path / trial)}
-    assert set(session.channels) == names | {LIMITS_CHANNEL, RMS_E1_CHANNEL}
+    assert set(session.channels) == names | set(derived_channels())
     for topic in bridged_topics():
         channel = session.channels[topic.channel]
         assert channel["encoding"] == "cdr" and channel["schemaEncoding"] == "ros2msg", channel
@@ -105,7 +107,7 @@ def test_a_lockstep_trial_is_served_decimated_as_the_bag_recorded_it(tmp_path):
     print(f"[foxglove] {len(session.channels)} channels: " + ", ".join(
         f"{c['topic']} ({c['schemaName'] or c['encoding']})"
         for c in sorted(session.channels.values(), key=lambda c: c["topic"])))
-    for name in (LIMITS_CHANNEL, RMS_E1_CHANNEL):
+    for name in derived_channels():
         assert session.channels[name]["encoding"] == "json"
         assert session.channels[name]["schemaEncoding"] == "jsonschema"
 
@@ -145,5 +147,13 @@ def test_a_lockstep_trial_is_served_decimated_as_the_bag_recorded_it(tmp_path):
     for i, row in rms.items():
         assert math.isclose(row["rms_e1"], summary[i], rel_tol=1e-9), (i, row, summary[i])
         assert math.isclose(row["log10_rms_e1"], math.log10(summary[i]), rel_tol=1e-9)
+    histories = [json.loads(p) for p in session.messages[RMS_HISTORY_CHANNEL]]
+    assert histories, "no /pm_ilc/rms_e1_history"
+    last = histories[-1]
+    assert last["iteration"] == sorted(summary) == list(range(1, ITERATIONS + 1)), last
+    assert all(math.isclose(v, summary[i], rel_tol=1e-9)
+               for i, v in zip(last["iteration"], last["rms_e1"])), last
+    assert [h["iteration"] for h in histories] == \
+        [last["iteration"][:len(h["iteration"])] for h in histories]   # it only grows
     print(f"[foxglove] {LIMITS_CHANNEL}: {len(session.messages[LIMITS_CHANNEL])} messages; "
           f"{RMS_E1_CHANNEL}: iterations {min(rms)}..{max(rms)} of {ITERATIONS}")

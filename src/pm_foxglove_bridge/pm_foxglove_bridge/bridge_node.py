@@ -9,7 +9,8 @@ the contract name from ``/``, ``cdr`` messages, ``ros2msg`` schemas) through
 go out decimated (``decimation``: every N-th message, a countdown per topic, no
 allocation per message); the others every message.  Two derived JSON channels:
 ``/pm_ilc/rms_e1`` per finished iteration (the only message the bridge decodes,
-``iteration_summary``, once per iteration) and ``/pm_ilc/limits`` (kb1, kb2, ks1, ks2
+``iteration_summary``, once per iteration), ``/pm_ilc/rms_e1_history`` (every
+iteration so far, after each) and ``/pm_ilc/limits`` (kb1, kb2, ks1, ks2
 of ``scenario_file``, the same bytes with every ``controller_state`` that goes out).
 
 It is its own process, on the normal scheduler: the loop (plant, controller,
@@ -39,8 +40,9 @@ from pm_ros_common.parameters import declare_extra, freeze_parameters
 from pm_ros_common.qos import msg_type, qos_profile
 from pm_ros_common.serialization import deserialize_or_none
 
-from .channels import DEFAULT_DECIMATION, LIMITS_CHANNEL, RMS_E1_CHANNEL, BridgedTopic, \
-    bridged_topics, check_decimation, derived_channels, limits_message, rms_e1_messages
+from .channels import DEFAULT_DECIMATION, LIMITS_CHANNEL, RMS_E1_CHANNEL, \
+    RMS_HISTORY_CHANNEL, BridgedTopic, RmsHistory, bridged_topics, check_decimation, \
+    derived_channels, limits_message, rms_e1_messages
 
 __all__ = ["FoxgloveBridgeNode", "main", "DEFAULT_PORT", "DEFAULT_HOST"]
 
@@ -92,6 +94,8 @@ class FoxgloveBridgeNode(Node):
                                                 context=self.foxglove_context)
                          for name, schema in derived_channels().items()}
         self._log_rms = json_channels[RMS_E1_CHANNEL].base.log
+        self._log_history = json_channels[RMS_HISTORY_CHANNEL].base.log
+        self._history = RmsHistory()
         self._log_limits = json_channels[LIMITS_CHANNEL].base.log
         self._summary_type = msg_type(api.ITERATION_SUMMARY)
         self._raw_subscriptions = []
@@ -141,8 +145,12 @@ class FoxgloveBridgeNode(Node):
         if msg is None:
             self.rejected_summaries += 1
             return
-        for payload in rms_e1_messages(summary_rows(msg.status)):
+        rows = rms_e1_messages(summary_rows(msg.status))
+        for payload in rows:
             self._log_rms(payload)
+        history = self._history.add(rows)
+        if history is not None:
+            self._log_history(history)
 
     def close(self) -> None:
         """Stop the WebSocket server (clients see the connection close)."""

@@ -17,6 +17,11 @@ layout and its tests read the same names.
   iteration, from ``iteration_summary`` (a DiagnosticArray of key/values, which a plot
   cannot index by key).  Foxglove's plot has no log axis: ``log10_rms_e1`` is the
   log-scale series.
+* ``/pm_ilc/rms_e1_history`` (JSON): the same three as arrays over every iteration
+  so far, after each finished one (:class:`RmsHistory`).  The server keeps no
+  message for a client that connects later, so the layout plots the latest history
+  (x: iteration, y: log10 RMS e1): a Foxglove opened mid-trial still shows the
+  iterations before it.
 * ``/pm_ilc/limits`` (JSON): the trial's barriers and constraints ``kb1, kb2, ks1,
   ks2`` and their negatives, sent with every ``controller_state`` that goes out, so a
   plot draws them as lines beside e1, gamma2, x1 and x2.
@@ -35,12 +40,13 @@ from pm_description import interface as api
 __all__ = ["BridgedTopic", "bridged_topics", "channel_name", "RMS_E1_CHANNEL",
            "LIMITS_CHANNEL", "RMS_E1_SCHEMA", "LIMITS_SCHEMA", "limits_message",
            "rms_e1_messages", "DEFAULT_DECIMATION", "check_decimation", "derived_channels",
-           "SAMPLE_RATE_TOPICS"]
+           "SAMPLE_RATE_TOPICS", "RMS_HISTORY_CHANNEL", "RMS_HISTORY_SCHEMA", "RmsHistory"]
 
 #: the display decimation of the 1 kHz topics by default: 100 Hz in Foxglove
 DEFAULT_DECIMATION = 10
 RMS_E1_CHANNEL = "/pm_ilc/rms_e1"
 LIMITS_CHANNEL = "/pm_ilc/limits"
+RMS_HISTORY_CHANNEL = "/pm_ilc/rms_e1_history"
 #: the topics with one message per sample (1 kHz): the ones decimated
 SAMPLE_RATE_TOPICS: tuple[api.TopicSpec, ...] = (*api.LOOP_TOPICS, api.TRUE_STATE, api.CLOCK)
 RMS_E1_SCHEMA: dict[str, Any] = {
@@ -51,6 +57,14 @@ RMS_E1_SCHEMA: dict[str, Any] = {
         "rms_e1": {"type": "number", "description": "RMS of e1 over the iteration [m]"},
         "log10_rms_e1": {"type": "number", "description": "log10 of rms_e1 [log10 m]"},
     },
+}
+RMS_HISTORY_SCHEMA: dict[str, Any] = {
+    "type": "object",
+    "title": "pm_ilc/RmsE1History",
+    "properties": {
+        name: {"type": "array", "items": {"type": spec["type"]},
+               "description": f"per iteration so far, in order: {spec['description']}"}
+        for name, spec in RMS_E1_SCHEMA["properties"].items()},
 }
 _LIMIT_KEYS = ("kb1", "kb2", "ks1", "ks2")
 LIMITS_SCHEMA: dict[str, Any] = {
@@ -103,7 +117,8 @@ def bridged_topics(decimation: int = DEFAULT_DECIMATION, clock: bool = False
 
 def derived_channels() -> dict[str, dict[str, Any]]:
     """Return the derived JSON channels: name -> JSON schema."""
-    return {RMS_E1_CHANNEL: RMS_E1_SCHEMA, LIMITS_CHANNEL: LIMITS_SCHEMA}
+    return {RMS_E1_CHANNEL: RMS_E1_SCHEMA, RMS_HISTORY_CHANNEL: RMS_HISTORY_SCHEMA,
+            LIMITS_CHANNEL: LIMITS_SCHEMA}
 
 
 def limits_message(kb1: float, kb2: float, ks1: float, ks2: float) -> bytes:
@@ -132,3 +147,29 @@ def rms_e1_messages(rows: Iterable[Mapping[str, float]]) -> list[bytes]:
         out.append(json.dumps({"iteration": int(iteration), "rms_e1": rms,
                                "log10_rms_e1": math.log10(rms)}).encode())
     return out
+
+
+class RmsHistory:
+    """RMS e1 of every finished iteration so far: the ``/pm_ilc/rms_e1_history`` JSON.
+
+    Fed the ``/pm_ilc/rms_e1`` messages of each ``iteration_summary``; an iteration
+    seen again (a latched summary received twice) replaces its value.  Once per
+    iteration, never per sample.
+    """
+
+    def __init__(self) -> None:
+        self._by_iteration: dict[int, tuple[float, float]] = {}
+
+    def add(self, messages: Iterable[bytes]) -> bytes | None:
+        """Take one summary's rms_e1 messages; return the history's JSON (None: nothing new)."""
+        changed = False
+        for payload in messages:
+            row = json.loads(payload)
+            self._by_iteration[row["iteration"]] = (row["rms_e1"], row["log10_rms_e1"])
+            changed = True
+        if not changed:
+            return None
+        order = sorted(self._by_iteration)
+        return json.dumps({"iteration": order,
+                           "rms_e1": [self._by_iteration[i][0] for i in order],
+                           "log10_rms_e1": [self._by_iteration[i][1] for i in order]}).encode()

@@ -6,8 +6,9 @@ Six plots, on the bridge's channels (:mod:`pm_foxglove_bridge.channels`):
   ``controller_state`` labels ``e1_m`` and ``gamma2_m_per_s``, ``/pm_ilc/limits``;
 * u, u_ilc and u_r [kPa] (``u_kpa``, ``u_ilc_kpa``, ``u_r_kpa``, (4)-(5));
 * x1 against +-ks1 and x2 against +-ks2 (``joint_states`` position[0], velocity[0]);
-* RMS e1 per iteration (``/pm_ilc/rms_e1``: x = iteration, y = log10 RMS e1 --
-  Foxglove's plot has no log axis, so the axis is log10 of the value).
+* RMS e1 per iteration (``/pm_ilc/rms_e1_history``, the latest message's arrays: x =
+  iteration, y = log10 RMS e1 -- Foxglove's plot has no log axis, so the axis is
+  log10 of the value; the whole history, also for a Foxglove opened mid-trial).
 
 ``controller_state`` is a labelled vector (name[i] labels position[i]); a message
 path cannot select by name, so each series reads the index of its label in
@@ -42,7 +43,7 @@ import foxglove.layouts as fl
 
 from pm_description import interface as api
 
-from .channels import LIMITS_CHANNEL, RMS_E1_CHANNEL, channel_name
+from .channels import LIMITS_CHANNEL, RMS_HISTORY_CHANNEL, channel_name
 
 __all__ = ["layout", "layout_json", "import_json", "import_state", "controller_state_path",
            "series_paths", "sdk_path", "main", "LAYOUT_FILE"]
@@ -101,11 +102,11 @@ def layout() -> fl.Layout:
         _series(f"{_STATE}.velocity[0]", "x2", "x2", "#1f77b4"),
         *_limit("ks2", "ks2")])
     rms = fl.PlotPanel(title="RMS e1 per iteration (log10)", config=fl.PlotConfig(
-        paths=[fl.PlotSeries(value=f"{RMS_E1_CHANNEL}.log10_rms_e1", id="log10_rms_e1",
+        paths=[fl.PlotSeries(value=f"{RMS_HISTORY_CHANNEL}.log10_rms_e1[:]", id="log10_rms_e1",
                              label="log10 RMS e1 [log10 m]", color="#9467bd", enabled=True)],
-        x_axis_val="custom",
-        x_axis_path=fl.PlotXAxisPath(value=f"{RMS_E1_CHANNEL}.iteration", enabled=True),
-        time_range="all", x_axis_label="iteration", y_axis_label="log10 m", show_legend=True))
+        x_axis_val="currentCustom",
+        x_axis_path=fl.PlotXAxisPath(value=f"{RMS_HISTORY_CHANNEL}.iteration[:]", enabled=True),
+        x_axis_label="iteration", y_axis_label="log10 m", show_legend=True))
 
     def column(*panels: fl.PlotPanel) -> fl.SplitContainer:
         return fl.SplitContainer(direction="column",
