@@ -231,3 +231,17 @@ def test_a_bring_up_bag_in_its_trial_s_namespace_gives_the_same_page(tmp_path):
     assert ["faults_latched", "1"] in page.tables[section_id("spaced", "counts")]
     rows = page.tables[section_id("spaced", "iterations")]
     assert len(rows) == 1 + ITERATIONS
+
+
+def test_a_lockstep_bag_s_start_is_said_as_sample_time_and_the_trial_s_date_is_shown(report):
+    from pm_ilc_tools.report import describe_log_start
+
+    assert describe_log_start(0) == "0 ns (sample time: a lockstep trial's clock starts at 0)"
+    assert "1970" not in describe_log_start(1_000_000)
+    assert describe_log_start(1_700_000_000_000_000_000) == \
+        "1700000000000000000 ns (2023-11-14T22:13:20.000+00:00)"
+    assert describe_log_start(None) == "unknown"
+    text = report.read_text()
+    # the offline bag: started_unix_ns and its stamps' epoch are both 1.7e18 ns
+    assert "<dt>trial started (wall clock)</dt><dd>1700000000000000000 ns " \
+        "(2023-11-14T22:13:20.000+00:00)</dd>" in text

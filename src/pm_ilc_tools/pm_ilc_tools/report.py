@@ -34,7 +34,7 @@ from pm_description import interface as api
 from pm_ilc_controller.metrics import COUNTS, table_columns
 
 __all__ = ["StatusEvent", "TrialStatus", "TrialSection", "read_status", "render_report",
-           "FIGURE_TITLES", "section_id", "iteration_table"]
+           "FIGURE_TITLES", "section_id", "iteration_table", "describe_log_start"]
 
 #: figure file -> caption, in the order the page shows them.
 FIGURE_TITLES = (
@@ -369,11 +369,32 @@ def _date(ns: Any) -> str:
     return f"{int(ns)} ns ({when.isoformat(timespec='milliseconds')})"
 
 
+#: log times before this are no date: a lockstep trial logs on its sample time, from 0
+_SAMPLE_TIME_BEFORE_NS = 365 * 86_400 * 10**9
+
+
+def describe_log_start(ns: Any) -> str:
+    """Return the bag's first log time as the page shows it: a date, or a lockstep sample time.
+
+    A lockstep trial's recorder logs on the trial's own clock, the sample time from 0
+    (pm_bag.trial_clock), so its bag starts "at 1970"; that is said as what it is.
+    """
+    if ns is not None and 0 <= int(ns) < _SAMPLE_TIME_BEFORE_NS:
+        return f"{int(ns)} ns (sample time: a lockstep trial's clock starts at 0)"
+    return _date(ns)
+
+
 def _bag(section: TrialSection, info: Mapping[str, Any]) -> str:
+    started = info.get("metadata", {}).get("pm_ilc.trial", {}).get("started_unix_ns")
+    try:
+        started_text = _date(int(started))
+    except (TypeError, ValueError):   # absent (not a pm_recorder bag), or not a number
+        started_text = "not recorded" if started is None else f"{started!r} (not a time)"
     items = [("file", info.get("path")), ("complete", info.get("complete")),
              ("profile", info.get("profile")), ("library", info.get("library")),
              ("messages", info.get("message_count")),
-             ("start (log time)", _date(info.get("start_time_ns"))),
+             ("trial started (wall clock)", started_text),
+             ("start (log time)", describe_log_start(info.get("start_time_ns"))),
              ("duration", f"{(info.get('duration_ns') or 0) * 1e-9:.3f} s")]
     topics = [(name, t["type"], t["message_count"], _qos(t.get("offered_qos_profiles")))
               for name, t in info["topics"].items()]
