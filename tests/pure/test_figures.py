@@ -135,3 +135,13 @@ def test_the_energy_change_panel_keeps_every_point_inside_its_frame(drawn):
         np.column_stack([np.full(points.size, 2.0), bottom.transScale.transform(
             np.column_stack([np.zeros(points.size), points]))[:, 1]]))[:, 1]
     assert shown.min() >= 0.04 and shown.max() <= 0.96, shown
+
+
+def test_the_energy_figure_of_a_single_iteration_has_no_change_to_draw(drawn):
+    """One iteration (a bag cut in the second): panel (b) is empty, and drawn."""
+    scenario = load_scenario(paper_scenario_path("paper_case1"))
+    energy = trial_energy(scenario, range(1, 2), simulate(scenario, 1).signals)
+    figures.energy({"case1": energy}, Path("x.png"))
+    (fig,) = drawn
+    low, high = fig.axes[1].get_ylim()
+    assert np.isfinite(low) and np.isfinite(high) and low < 0.0 < high

@@ -77,7 +77,9 @@ def _fit_y_in_scale(ax: plt.Axes, values: Sequence[np.ndarray], fraction: float 
     scale = ax.yaxis.get_transform()
     shown = scale.transform(finite)
     low, high = float(shown.min()), float(shown.max())
-    pad = fraction * ((high - low) or 1.0)
+    if high <= low:   # nothing but 0 (one iteration: no change): matplotlib's own limits
+        return
+    pad = fraction * (high - low)
     ax.set_ylim(*scale.inverted().transform(np.array([low - pad, high + pad])))
 
 
