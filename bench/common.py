@@ -229,7 +229,9 @@ def run_ros_trial(iterations: int, clock_mode: str = "lockstep", record: bool = 
                   prefix: dict[str, list[str]] | None = None,
                   controller_params: dict[str, Any] | None = None,
                   sim_params: dict[str, Any] | None = None,
-                  log: Any = sys.stderr, host: str = "separate") -> TrialResult:
+                  log: Any = sys.stderr, host: str = "separate",
+                  foxglove: dict[str, Any] | None = None,
+                  after_start: Any = None) -> TrialResult:
     """One trial with every node its own process, like ``pm_bringup``.
 
     ``host`` as ``pm_bringup --host``: 'separate' (every node its own process) or
@@ -246,7 +248,10 @@ def run_ros_trial(iterations: int, clock_mode: str = "lockstep", record: bool = 
     The throughput and CPU shares are taken between the end of the first
     learning iteration and the end of the last (start-up, the lead-in and
     iteration 1 excluded, as ``pm_bringup``'s "loop throughput").  ``wrap`` is
-    a command prefix for every node (e.g. a profiler).
+    a command prefix for every node (e.g. a profiler).  ``foxglove``: also run
+    pm_foxglove_bridge with these parameters (normal scheduling, counted in the
+    start gates as bring-up does); ``after_start(nodes, folder)`` is called once
+    every node was started.
     """
     import rclpy
     from diagnostic_msgs.msg import DiagnosticArray
@@ -278,17 +283,22 @@ def run_ros_trial(iterations: int, clock_mode: str = "lockstep", record: bool = 
         nodes.append(NodeProcess("pm_recorder", node_command("pm_recorder", params, {
             "bag.folder": str(folder / "bag"), "bag.trial": trial,
             "scenario_file": str(params)}), folder / "logs" / "pm_recorder.log"))
+    if foxglove is not None:
+        nodes.append(NodeProcess("pm_foxglove_bridge", node_command("pm_foxglove_bridge", params, {
+            "scenario_file": str(params), **foxglove}),
+            folder / "logs" / "pm_foxglove_bridge.log"))
+    watchers = int(record) + int(foxglove is not None)
     controller = {
-        "trial.iterations": iterations, "start.min_command_subscribers": 1 + int(record),
-        "start.min_state_subscribers": int(record), **BENCH_CONTROLLER_PARAMS,
+        "trial.iterations": iterations, "start.min_command_subscribers": 1 + watchers,
+        "start.min_state_subscribers": watchers, **BENCH_CONTROLLER_PARAMS,
         **(controller_params or {})}
     # composed: the controller and the reference take the states in-process (not on DDS)
     plant = {
         "clock_mode": clock_mode,
-        "start.min_subscribers": (2 if host == "separate" else 0) + int(record),
-        "start.min_pressure_subscribers": int(record), "start.min_command_publishers": 1,
+        "start.min_subscribers": (2 if host == "separate" else 0) + watchers,
+        "start.min_pressure_subscribers": watchers, "start.min_command_publishers": 1,
         "trial.iterations": iterations, **(sim_params or {})}
-    reference = {"start.min_reference_subscribers": int(record)}
+    reference = {"start.min_reference_subscribers": watchers}
     if host == "separate":
         nodes.append(NodeProcess("pm_ilc_controller", node_command(
             "pm_ilc_controller", params, controller), folder / "logs" / "pm_ilc_controller.log"))
@@ -362,6 +372,8 @@ def run_ros_trial(iterations: int, clock_mode: str = "lockstep", record: bool = 
     try:
         for nd in nodes:
             nd.start(env)
+        if after_start is not None:
+            after_start(nodes, folder)
         while True:
             spinner.spin_once(timeout_sec=0.05)
             # The end: the last iteration's summary, or the plant's "trial complete" (a

@@ -51,11 +51,34 @@ class Recording:
         self._on_failure = on_failure
         self._wall_ns = wall_ns
 
-    def callback(self, channel: int, clock_source: bool) -> Callable[[bytes], None]:
+    def callback(self, channel: int, clock_source: bool,
+                 register: Callable[[], int] | None = None) -> Callable[[bytes], None]:
         """Return the callback that writes one topic's messages to ``channel``.
 
         ``clock_source``: the topic is ``joint_states``, whose stamps move the clock.
+        With ``register``, ``channel`` is not known yet: ``register()`` returns it at
+        the first message (the recorder registers a topic with what its publishers
+        offer, which the graph knows once one has sent something).
         """
+        if register is None:
+            return self._for_channel(channel, clock_source)
+        record: Callable[[bytes], None] | None = None
+
+        def first(data: bytes) -> None:
+            nonlocal record
+            if record is None:
+                if self.failed:
+                    self.dropped += 1
+                    return
+                try:
+                    record = self._for_channel(register(), clock_source)
+                except OSError as exc:
+                    self.fail(exc)
+                    return
+            record(data)
+        return first
+
+    def _for_channel(self, channel: int, clock_source: bool) -> Callable[[bytes], None]:
         write = self.writer.write_channel
         now = self._wall_ns
         clock = self.clock
@@ -69,7 +92,7 @@ class Recording:
                 try:
                     write(channel, data, on_sample(read_stamp(data)), now())
                 except OSError as exc:
-                    self._fail(exc)
+                    self.fail(exc)
         elif clock.sample_time:
             def record(data: bytes) -> None:
                 if self.failed:
@@ -78,7 +101,7 @@ class Recording:
                 try:
                     write(channel, data, clock.now_ns, now())
                 except OSError as exc:
-                    self._fail(exc)
+                    self.fail(exc)
         else:
             def record(data: bytes) -> None:
                 if self.failed:
@@ -88,10 +111,10 @@ class Recording:
                 try:
                     write(channel, data, wall, wall)
                 except OSError as exc:
-                    self._fail(exc)
+                    self.fail(exc)
         return record
 
-    def _fail(self, exc: OSError) -> None:
+    def fail(self, exc: OSError) -> None:
         """Stop the recording at the first failed write; count the message as dropped."""
         self.dropped += 1
         if self.failed:

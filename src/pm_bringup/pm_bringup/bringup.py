@@ -81,7 +81,10 @@ NODE_MODULES = {
     "pm_reference": "pm_reference.reference_node",
     "pm_sim": "pm_sim_node.sim_node",
     "pm_rig_driver": "pm_rig_driver.driver_node",
+    "pm_foxglove_bridge": "pm_foxglove_bridge.bridge_node",
 }
+#: nodes that stay on the normal scheduler under --rt-priority: they are not the loop
+_OFF_LOOP_NODES = ("pm_recorder", "pm_foxglove_bridge")
 PLANTS = ("sim", "rig")   # --plant: the simulator, or the rig driver (docs/rig.md)
 #: --host: every node its own process, or the plant, the reference and the controller in one
 #: (loop_host.py)
@@ -245,7 +248,7 @@ class TrialProcesses:
         """
         for node in self.nodes:
             node_env = env
-            if rt_priority and node.name != "pm_recorder":
+            if rt_priority and node.name not in _OFF_LOOP_NODES:
                 node_env = {**env, PRIORITY_ENV: str(rt_priority)}
             node.start(node_env)
 
@@ -700,7 +703,8 @@ def run_trial(scenario: Scenario, scenario_path: Path, iterations: int, clock_mo
               rig: dict[str, Any] | None = None,
               node_params: dict[str, dict[str, Any]] | None = None,
               rt_priority: int = 0, losses: list[str] | None = None,
-              host: str = "separate") -> tuple[Path, list[dict[str, Any]]]:
+              host: str = "separate", foxglove_port: int | None = None
+              ) -> tuple[Path, list[dict[str, Any]]]:
     """Run one trial; returns its folder and the per-iteration rows.
 
     ``losses`` (if given) receives one line for each thing the trial lost that its
@@ -711,6 +715,8 @@ def run_trial(scenario: Scenario, scenario_path: Path, iterations: int, clock_mo
     node after bring-up's own settings (so they win); in lockstep
     :data:`LOCKSTEP_SAFETY` comes first.  ``host`` 'composed' runs the plant (simulator
     or rig driver), the reference and the controller in one process (:func:`composed_host`).
+    ``foxglove_port``: also start the live view (pm_foxglove_bridge) on that port
+    (docs/live_view.md).
     """
     if host not in HOSTS:
         raise ScenarioError(f"--host {host!r} must be one of {', '.join(HOSTS)}")
@@ -733,9 +739,14 @@ def run_trial(scenario: Scenario, scenario_path: Path, iterations: int, clock_mo
     params.write_text(f"# pm_bringup: params.yaml for the nodes in {namespace}\n"
                       + namespaced_params(scenario.to_yaml(), namespace))
     buffers = folder / "buffers"
-    # controller, reference (+ recorder) on joint_states; composed, the first two take the
-    # states in-process
-    subscribers = (2 if host == "separate" else 0) + (1 if record else 0)
+    # The start gates count every subscriber of the loop's topics, the bridge's too: a gate
+    # that counted only the recorder would open as soon as the bridge matched, and the
+    # recorder would miss the first samples (seen: 156 joint_states lost).
+    bridge = int(foxglove_port is not None)
+    watchers = int(record) + bridge                     # recorder and bridge, on every topic
+    # controller, reference (+ recorder, bridge) on joint_states; composed, the first two
+    # take the states in-process
+    subscribers = (2 if host == "separate" else 0) + watchers
     nodes: list[NodeProcess] = []
     if record:
         nodes.append(NodeProcess("pm_recorder", node_command("pm_recorder", params, {
@@ -743,21 +754,26 @@ def run_trial(scenario: Scenario, scenario_path: Path, iterations: int, clock_mo
             "scenario_file": str(scenario_file),
             "clock_mode": clock_mode, **extra.get("pm_recorder", {})}, namespace),
             folder / "logs" / "pm_recorder.log"))
+    if foxglove_port is not None:
+        nodes.append(NodeProcess("pm_foxglove_bridge", node_command("pm_foxglove_bridge", params, {
+            "port": foxglove_port, "scenario_file": str(scenario_file),
+            **extra.get("pm_foxglove_bridge", {})}, namespace),
+            folder / "logs" / "pm_foxglove_bridge.log"))
     controller = {
         "trial.iterations": iterations, "buffers.directory": str(buffers),
-        "start.min_command_subscribers": 1 + int(record),
-        "start.min_state_subscribers": int(record), **extra.get("pm_ilc_controller", {})}
+        "start.min_command_subscribers": 1 + watchers,
+        "start.min_state_subscribers": watchers, **extra.get("pm_ilc_controller", {})}
     if host == "separate":
         nodes.append(NodeProcess("pm_ilc_controller", node_command(
             "pm_ilc_controller", params, controller, namespace),
             folder / "logs" / "pm_ilc_controller.log"))
-    reference = {"start.min_reference_subscribers": int(record), **extra.get("pm_reference", {})}
+    reference = {"start.min_reference_subscribers": watchers, **extra.get("pm_reference", {})}
     if host == "separate":
         nodes.append(NodeProcess("pm_reference", node_command(
             "pm_reference", params, reference, namespace), folder / "logs" / "pm_reference.log"))
     plant_settings = {
         "start.min_subscribers": subscribers,
-        "start.min_pressure_subscribers": int(record),
+        "start.min_pressure_subscribers": watchers,
         "start.min_command_publishers": 1,
         "trial.iterations": iterations,
         **extra.get("pm_sim" if plant == "sim" else "pm_rig_driver", {})}
@@ -989,6 +1005,11 @@ def _build_parser() -> argparse.ArgumentParser:
                              "recorder) under SCHED_FIFO priority N (1-99; needs CAP_SYS_NICE): "
                              "what a realtime trial on a shared machine needs "
                              "(docs/performance.md); 0 = normal scheduling (default)")
+    parser.add_argument("--foxglove", type=int, nargs="?", const=8765, default=None,
+                        metavar="PORT",
+                        help="also serve the trial live to Foxglove (pm_foxglove_bridge) on "
+                             "ws://127.0.0.1:PORT (default 8765); layout: "
+                             "docs/foxglove/pm_ilc.json (docs/live_view.md)")
     parser.add_argument("--no-record", action="store_true", help="run without recording a bag")
     parser.add_argument("--timeout", type=float, default=None,
                         help="wall-clock limit in s (default: generous for the mode)")
@@ -1035,6 +1056,8 @@ def _main(argv: Sequence[str] | None = None) -> int:
     args = _build_parser().parse_args(argv)
     losses: list[str] = []
     try:
+        if args.foxglove is not None and not 0 <= args.foxglove <= 65535:
+            raise ScenarioError(f"--foxglove {args.foxglove} must be a port in 0..65535")
         if not 0 <= args.rt_priority <= 99:
             raise ScenarioError(f"--rt-priority {args.rt_priority} must be in 0..99 "
                                 "(0 = normal scheduling)")
@@ -1077,8 +1100,8 @@ def _main(argv: Sequence[str] | None = None) -> int:
                                  plant=args.plant, rig={"port": args.port, "emulate": args.emulate,
                                                         "params": args.rig_params},
                                  node_params=node_params, rt_priority=args.rt_priority,
-                                 host=args.host,
-                                 losses=losses)
+                                 host=args.host, losses=losses,
+                                 foxglove_port=args.foxglove)
     except (ScenarioError, TrajectoryError) as exc:
         print(f"pm_bringup: error: {exc}", file=sys.stderr)
         return 2

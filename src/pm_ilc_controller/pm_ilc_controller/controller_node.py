@@ -8,16 +8,17 @@ and the iteration boundaries.  Topics (:mod:`pm_description.interface`): sub
 ``sim_status``; pub per sample ``pressure_command`` (absolute Pa, the state's stamp)
 and ``controller_state`` (labelled law internals), per iteration
 ``iteration_summary``, ``controller_status`` at each change of mode and at 1 Hz.
-Serves ``reset_fault``; law parameters set at run time pass the supervisor's checks
-(applied at the next iteration boundary); each finished iteration's learning buffers
-are saved from a worker thread (``buffers.directory``, ``buffers.resume``).
+Serves ``~/reset_fault`` (``<ns>/pm_ilc_controller/reset_fault``); law parameters set
+at run time pass the supervisor's checks (applied at the next iteration boundary);
+each finished iteration's learning buffers are saved from a worker thread
+(``buffers.directory``, ``buffers.resume``).
 
 Start gate: until the reference is known and ``pressure_command`` /
 ``controller_state`` have ``start.min_command_subscribers`` /
 ``start.min_state_subscribers`` matched subscribers, the newest state sample is
-held and answered as the gate opens (lockstep: the simulator waits; realtime:
-older samples go unanswered, counted).  A composed host (:mod:`pm_bringup.loop_host`)
-hands the states in and takes the commands in-process (:meth:`IlcControllerNode.compose`).
+held and answered as the gate opens (lockstep: the simulator waits; realtime: older
+samples go unanswered, counted).  Composed (:mod:`pm_bringup.loop_host`): states in and
+commands out in-process (:meth:`IlcControllerNode.compose`).
 
 Start alone: ``python -m pm_ilc_controller.controller_node --ros-args --params-file
 src/pm_description/config/paper_case1.yaml``.
@@ -223,9 +224,8 @@ class IlcControllerNode(Node):
     def compose(self, command_sink: Any) -> None:
         """Composed host: commands also to ``command_sink``; states come to take_state.
 
-        The ``joint_states`` subscription goes (its law answers its own plant only), and
-        the reference's liveliness is not watched (it is in this process); a caller on
-        another thread holds :attr:`serial` around take_state.
+        No ``joint_states`` subscription (the law answers its own plant), no watch on the
+        reference's liveliness (in this process); another thread holds :attr:`serial`.
         """
         self._publish_command = tee(self._command_pub.publish, command_sink)
         self.destroy_subscription(self._state_sub)
