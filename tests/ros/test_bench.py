@@ -98,12 +98,13 @@ def test_ros_benches_print_their_tables():
 def test_robustness_bench_runs_the_docs_command_beside_a_hog_it_kills():
     env = dict(os.environ, PYTHONUNBUFFERED="1")
     proc = subprocess.run([sys.executable, str(BENCH / "robustness.py"), "--quick", "--case",
-                           "paper_case1", "--host", "separate"], capture_output=True, text=True,
+                           "paper_case1", "--host", "composed"], capture_output=True, text=True,
                           timeout=300, env=env, cwd=ROOT)
     assert proc.returncode == 0, proc.stdout + proc.stderr[-3000:]
     assert "### Robustness: 2 realtime iterations, one CPU hog" in proc.stdout
     (row,) = [cells for cells in _rows(proc.stdout) if cells[0] == "paper_case1"]
-    assert row[1] == "separate" and re.fullmatch(r"[01] / 1", row[2]), row
+    # composed: realtime's default host, so the docs' command carries no --host
+    assert row[1] == "composed" and re.fullmatch(r"[01] / 1", row[2]), row
     assert row[-1] == ("`PM_ILC_RT_PRIORITY=10 scripts/rosns .venv/bin/pm_bringup --case "
                        "paper_case1 --iterations 2 --clock-mode realtime`")
     pids = [int(p) for p in re.findall(r"CPU hog pid (\d+) killed", proc.stderr)]
