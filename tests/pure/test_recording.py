@@ -69,13 +69,13 @@ def test_lockstep_logs_every_topic_at_the_newest_sample_time_and_publishes_on_th
 
     def feed(cb):
         for k in range(50):
-            stamp = k * 1_000_000
+            stamp = WALL0 + k * 1_000_000     # pm_sim's lockstep epoch: the wall clock's
             sent.append(("/joint_states", joint_state(stamp, 1e-3 * k)))
             cb["/joint_states"](sent[-1][1])
             sent.append(("/pressure", pressure(stamp, 2e5 + k)))
             cb["/pressure"](sent[-1][1])
         # A stamp from the future moves no clock: it and the pressure after it log at 49 ms.
-        sent.append(("/joint_states", joint_state(49_000_000 + 2 * MAX_STEP_NS, 0.0)))
+        sent.append(("/joint_states", joint_state(WALL0 + 49_000_000 + 2 * MAX_STEP_NS, 0.0)))
         cb["/joint_states"](sent[-1][1])
         sent.append(("/pressure", pressure(0, 0.0)))
         cb["/pressure"](sent[-1][1])
@@ -84,7 +84,8 @@ def test_lockstep_logs_every_topic_at_the_newest_sample_time_and_publishes_on_th
     recording = _record(folder, "lockstep", feed)
     times = _times(folder)
     assert [(topic, data) for topic, _l, _p, data in times] == sent
-    expected_log = [k * 1_000_000 for k in range(50) for _ in (0, 1)] + [49_000_000] * 2
+    expected_log = ([WALL0 + k * 1_000_000 for k in range(50) for _ in (0, 1)]
+                    + [WALL0 + 49_000_000] * 2)
     assert [log for _t, log, _p, _d in times] == expected_log
     publish = [p for _t, _l, p, _d in times]
     assert publish == sorted(publish) and len(set(publish)) == len(publish)  # one wall call each

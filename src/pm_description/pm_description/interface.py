@@ -310,10 +310,14 @@ def _driver_section() -> list[str]:
         f"`start.min_state_subscribers`) once `{trajectory}` is known and answers the newest "
         "state it holds; pm_reference waits for `start.min_reference_subscribers`.",
         "",
-        "**Stamps.** Sample k is stamped epoch + k dt (integer ns). Lockstep: epoch 0, the "
-        "stamps are the trial's own time (`/clock` carries them). Realtime: epoch = the ROS "
-        "clock at the start rounded up to the dt grid, at least one dt ahead (wall time). "
-        "Every loop topic's header stamp is a sample stamp.",
+        "**Stamps.** Sample k is stamped epoch + k dt (integer ns); pm_sim's epoch, in both "
+        "modes, is the ROS clock at sample 0 rounded up to the dt grid, at least one dt ahead "
+        "(wall time), so a trial's stamps and its bag carry the time it ran. Realtime, the "
+        "stamps then follow the wall clock; lockstep, they are the trial's own time from "
+        "there, advancing one dt per answered sample (`/clock` carries them). Nothing "
+        "downstream needs a particular epoch on the grid (the reference and the controller "
+        "count from t0; the plant's B(t), K(t) from sample 0). Every loop topic's header "
+        "stamp is a sample stamp.",
         "",
         f"**Lockstep protocol.** Publish `{pressure}` (the held pressure) and then `{state}` of "
         f"sample k, and wait. The answer is the `{command}` whose stamp equals the awaited "

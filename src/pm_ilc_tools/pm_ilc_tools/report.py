@@ -369,15 +369,17 @@ def _date(ns: Any) -> str:
     return f"{int(ns)} ns ({when.isoformat(timespec='milliseconds')})"
 
 
-#: log times before this are no date: a lockstep trial logs on its sample time, from 0
+#: log times before this are no date: a lockstep plant stamping from 0 (sample time)
 _SAMPLE_TIME_BEFORE_NS = 365 * 86_400 * 10**9
 
 
 def describe_log_start(ns: Any) -> str:
     """Return the bag's first log time as the page shows it: a date, or a lockstep sample time.
 
-    A lockstep trial's recorder logs on the trial's own clock, the sample time from 0
-    (pm_bag.trial_clock), so its bag starts "at 1970"; that is said as what it is.
+    A lockstep trial's recorder logs on the trial's own clock (pm_bag.trial_clock):
+    since pm_sim's lockstep epoch is the wall clock's, that is the date it ran; a bag
+    of a plant stamping from 0 (or from before that) starts "at 1970", which is said
+    as what it is.
     """
     if ns is not None and 0 <= int(ns) < _SAMPLE_TIME_BEFORE_NS:
         return f"{int(ns)} ns (sample time: a lockstep trial's clock starts at 0)"

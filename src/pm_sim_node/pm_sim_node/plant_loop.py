@@ -320,13 +320,13 @@ class PlantLoop:
         self._sent_ns[k % SENT_RING] = now_ns
 
     def clock_ns(self, ros_now_ns: int) -> int:
-        """Return this plant's clock: the last published stamp; before sample 0 the start's.
+        """Return this plant's clock: the last published stamp; before sample 0 ``ros_now_ns``.
 
-        Before sample 0: 0 in lockstep (the simulator's epoch), ``ros_now_ns`` in realtime.
+        (The epoch of both modes is the start's ROS time on the grid.)
         """
         if self.k >= 0:
             return self.epoch_ns + self.k * self.dt_ns
-        return 0 if self.mode == "lockstep" else ros_now_ns
+        return ros_now_ns
 
     def set_trial_end(self, end: TrialEnd) -> None:
         """Take t0 and t_end; the statistics window starts at t0 (counted again from there)."""

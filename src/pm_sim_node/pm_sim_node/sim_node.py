@@ -16,9 +16,9 @@ pressure instead) and ``sim_status`` is ERROR naming the publishers; a non-finit
 command is refused and counted. The loop's decisions and counts are :mod:`.plant_loop`'s
 (pure). The plant steps as the offline run (:func:`pm_ilc_controller.simulation.simulate`):
 ``PlantSimulator`` with ``dt = reference.dt``, one noise draw per sample from the same
-seeded generator. Stamps ``epoch + k dt_ns``: lockstep epoch 0 (the answer to ``t_k``
-steps the plant and publishes k+1); realtime, the start's wall time rounded up to the
-grid (a thread ticks on monotonic deadlines, holds the newest).
+seeded generator. Stamps ``epoch + k dt_ns``, the epoch the start's wall time rounded up
+to the grid; lockstep: the answer to ``t_k`` steps the plant and publishes k+1; realtime:
+a thread ticks on monotonic deadlines, holds the newest.
 
 Start it alone: ``python -m pm_sim_node.sim_node --ros-args --params-file
 src/pm_description/config/paper_case1.yaml -p clock_mode:=realtime``; composed with the
@@ -125,16 +125,15 @@ class PmSimNode(Node):
         if not self._topics.gate_open(self._start):
             return
         self._start_timer.cancel()
-        if not self._realtime:
-            self._loop.start(0)
-            self._publish_sample(0)
-            return
-        # CPython's default GIL switch interval (5 ms) is kept: 100 us made ticks far later.
         ros_now = self.get_clock().now().nanoseconds
         mono_now = time.monotonic_ns()
         dt = self._dt_ns
         epoch = -(-ros_now // dt) * dt + dt   # next grid point, at least one dt ahead
-        self._loop.start(epoch)
+        self._loop.start(epoch)    # lockstep too: the trial's time, so its bag is dated
+        if not self._realtime:
+            self._publish_sample(0)
+            return
+        # CPython's default GIL switch interval (5 ms) is kept: 100 us made ticks far later.
         self._thread = threading.Thread(target=self._realtime_loop,
                                         args=(mono_now + (epoch - ros_now),),
                                         name="pm_sim_realtime", daemon=True)
