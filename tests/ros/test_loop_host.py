@@ -42,12 +42,12 @@ def trials(tmp_path_factory):
     for host in ("composed", "separate"):
         proc = run_bringup(bags, f"host_{host}", "--iterations", str(ITERATIONS),
                            "--host", host)
-        out[host] = (decode(bags / f"host_{host}"), proc)
+        out[host] = (decode(bags / f"host_{host}"), proc, bags / f"host_{host}")
     return out
 
 
 def test_a_composed_lockstep_trial_is_the_offline_run(trials):
-    topics, _proc = trials["composed"]
+    topics, _proc, _bag = trials["composed"]
     scenario = load_scenario(paper_scenario_path("paper_case1"))
     offline = simulate(scenario, ITERATIONS)
     check_against_offline(topics, offline, api.sample_period_ns(scenario.sample_rate),
@@ -58,23 +58,46 @@ def test_a_composed_lockstep_trial_is_the_offline_run(trials):
         assert counts[name] == "0", f"{name} = {counts[name]} in a composed trial"
 
 
+def _since_start(topics: dict[str, list], topic: str) -> dict[int, object]:
+    """Return a topic's messages by stamp less the trial's first state stamp (its epoch).
+
+    Each trial's epoch is the wall clock at its start: the samples are compared by
+    their place on the grid.
+    """
+    epoch = min(by_stamp(topics["/" + api.STATE.name]))
+    return {t - epoch: m for t, m in by_stamp(topics["/" + topic]).items()}
+
+
 def test_composed_and_separate_trials_give_the_same_commands(trials):
-    composed, _ = trials["composed"]
-    separate, _ = trials["separate"]
+    composed = trials["composed"][0]
+    separate = trials["separate"][0]
     for topic in (api.PRESSURE_COMMAND.name, api.STATE.name):
-        a, b = by_stamp(composed["/" + topic]), by_stamp(separate["/" + topic])
+        a, b = _since_start(composed, topic), _since_start(separate, topic)
         assert sorted(a) == sorted(b), f"{topic}: other stamps"
-    a = by_stamp(composed["/" + api.PRESSURE_COMMAND.name])
-    b = by_stamp(separate["/" + api.PRESSURE_COMMAND.name])
+    a = _since_start(composed, api.PRESSURE_COMMAND.name)
+    b = _since_start(separate, api.PRESSURE_COMMAND.name)
     diff = max(abs(a[t].fluid_pressure - b[t].fluid_pressure) for t in a)
     assert diff == 0.0, f"commands differ by up to {diff} Pa"
     for topic in (api.CONTROLLER_STATE.name, api.ITERATION_SUMMARY.name, api.REFERENCE.name,
                   api.PRESSURE.name):
         assert len(composed["/" + topic]) == len(separate["/" + topic]), topic
-    la = by_stamp(composed["/" + api.CONTROLLER_STATE.name])
-    lb = by_stamp(separate["/" + api.CONTROLLER_STATE.name])
+    la = _since_start(composed, api.CONTROLLER_STATE.name)
+    lb = _since_start(separate, api.CONTROLLER_STATE.name)
     assert max(np.max(np.abs(np.asarray(la[t].position) - np.asarray(lb[t].position)))
                for t in la) == 0.0
+
+
+def test_a_lockstep_trial_s_stamps_and_bag_carry_the_time_it_ran(trials):
+    """pm_sim's lockstep epoch is the wall clock at sample 0: the bag is not dated 1970."""
+    import time
+    from pm_bag import read_bag
+    for host in ("composed", "separate"):
+        topics, _proc, bag = trials[host]
+        first = min(by_stamp(topics["/" + api.STATE.name]))
+        assert abs(first - time.time_ns()) < 3600 * 10**9, (host, first)
+        assert first % api.sample_period_ns(1000.0) == 0, "the epoch is on the dt grid"
+        logs = [m.log_time_ns for m in read_bag(bag, log_time_order=False)]
+        assert min(logs) > time.time_ns() - 3600 * 10**9, f"{host}: the bag starts {min(logs)}"
 
 
 #: realtime trials here test the take-over, not learning: the latches that a late command
