@@ -700,7 +700,7 @@ def test_a_hostile_reference_is_refused_with_the_reason_and_the_good_one_is_take
     assert sup.t0_ns == 0 and sup.reference is not None and sup.samples == N
 
 
-def test_a_reference_is_judged_against_the_newest_state_or_the_clock_of_its_mode():
+def test_a_reference_is_judged_against_the_newest_state_or_the_node_s_clock():
     from pm_ros_common.reference_codec import message_to_trajectory, trajectory_to_message
 
     def offer(t0_s: float, newest: int | None, ros_now: int, **safety: Any) -> bool:
@@ -712,9 +712,11 @@ def test_a_reference_is_judged_against_the_newest_state_or_the_clock_of_its_mode
     day = 86_400 * 10**9
     assert offer(2.0, 0, 0) and not offer(20.0, 0, 0)               # the newest state seen
     assert offer(20.0, 15 * 10**9, 0)
-    assert offer(2.0, None, 0, clock_mode="lockstep")                 # no state yet: 0
-    assert not offer(1000.0, None, day, clock_mode="lockstep")
-    assert offer(86_402.0, None, day) and not offer(87_400.0, None, day)   # realtime: now
+    # no state yet: the node's clock, in both modes (pm_sim's epoch is the ROS clock's)
+    for mode in ("lockstep", "realtime"):
+        assert offer(86_402.0, None, day, clock_mode=mode), mode
+        assert not offer(87_400.0, None, day, clock_mode=mode), mode
+        assert not offer(2.0 + 1000.0, None, 0, clock_mode=mode), mode
 
 
 def test_in_lockstep_the_sample_answered_last_coming_again_is_answered_again():

@@ -203,10 +203,13 @@ def test_lockstep_reproduces_the_offline_plant(launch, graph):
     spin_until(lambda: len(pressures) >= answered + 1, 2.0, "every pressure sample", (sim,))
     print(f"lockstep: {answered} samples in {elapsed:.2f} s = {answered / elapsed:.0f} Hz")
 
-    # exactly one state per answered command (plus sample 0), stamps k dt
+    # exactly one state per answered command (plus sample 0), stamps epoch + k dt: the epoch
+    # the wall clock at sample 0 on the grid (a lockstep trial carries the time it ran)
     assert len(states) == answered + 1
     stamps = [s[0] for s in states]
-    assert stamps == [k * DT_NS for k in range(answered + 1)]
+    epoch = stamps[0]
+    assert stamps == [epoch + k * DT_NS for k in range(answered + 1)]
+    assert epoch % DT_NS == 0 and abs(epoch - time.time_ns()) < 600 * 10**9
 
     # the states are the offline plant under the same commands, plus the same noise draws
     x1, x2 = offline(scenario, sent_kpa)
@@ -247,38 +250,46 @@ def test_lockstep_trial_iterations_ends_at_t_end(launch, graph):
     sim = launch("pm_sim_node.sim_node",
                  *sim_args("clock_mode:=lockstep", "trial.iterations:=2"))
     p0_kpa = 338.536
-    # the test plays pm_reference: t0 = 300 ms, T = 0.1 s  ->  t_end = 500 ms
+    # The test plays pm_reference: planned from the first state (t_first, the plant's epoch),
+    # t0 = t_first + 300 ms, T = 0.1 s  ->  t_end = t_first + 500 ms.
     traj_pub = node.create_publisher(msg_type(REFERENCE_TRAJECTORY), REFERENCE_TRAJECTORY.name,
                                      qos_profile(REFERENCE_TRAJECTORY))
-    # (0.002 m: a 0.1 s period stays inside the constraints, as the plant now checks)
-    traj_pub.publish(trajectory_to_message(None, sinusoid(0.002, 0.1, 1000.0), 300 * DT_NS))
-    # Matched is not delivered: the latched trajectory can reach the sim after the first
-    # samples (then the trial ends late); the loop starts once the sim says it has t_end.
-    spin_until(lambda: "trial ends at t_end" in sim.output(), 15.0,
-               "the sim's reading of reference_trajectory", (sim,))
-
     cmd_type = msg_type(PRESSURE_COMMAND)
     pub = node.create_publisher(cmd_type, PRESSURE_COMMAND.name, qos_profile(PRESSURE_COMMAND))
     cmd = cmd_type()
     states: list[int] = []
     statuses: list[dict[str, str]] = []
 
+    def answer(t: int) -> None:
+        set_stamp(cmd.header.stamp, t)
+        cmd.fluid_pressure = command_to_pressure(command_sequence(len(states)), p0_kpa)
+        pub.publish(cmd)
+
     def on_state(msg) -> None:
         t = stamp_ns(msg.header.stamp)
         states.append(t)
-        cmd.header.stamp = msg.header.stamp
-        cmd.fluid_pressure = command_to_pressure(command_sequence(len(states)), p0_kpa)
-        pub.publish(cmd)
+        if len(states) == 1:   # plan from it; answered once the sim has read the trajectory
+            # (0.002 m: a 0.1 s period stays inside the constraints, as the plant checks)
+            traj_pub.publish(trajectory_to_message(None, sinusoid(0.002, 0.1, 1000.0),
+                                                   t + 300 * DT_NS))
+            return
+        answer(t)
 
     node.create_subscription(msg_type(SIM_STATUS), SIM_STATUS.name,
                              lambda m: statuses.append(status_values(m)), qos_profile(SIM_STATUS))
     node.create_subscription(msg_type(STATE), STATE.name, on_state, qos_profile(STATE))
+    spin_until(lambda: bool(states), 15.0, "sample 0", (sim,))
+    # Matched is not delivered: the latched trajectory can reach the sim after the first
+    # samples (then the trial ends late); sample 0 is answered once the sim has t_end.
+    spin_until(lambda: "trial ends at t_end" in sim.output(), 15.0,
+               "the sim's reading of reference_trajectory", (sim,))
+    answer(states[0])
     spin_until(lambda: any(s["trial_complete"] == "true" for s in statuses), 15.0,
                "sim_status trial_complete", (sim,))
     final = next(s for s in statuses if s["trial_complete"] == "true")
     assert final["samples_published"] == "500"
-    # the answer to the last sample (499 ms) is received; nothing at or after t_end follows
-    assert states == [k * DT_NS for k in range(500)]
+    # the answer to the last sample (t_first + 499 ms) is received; nothing at or after t_end
+    assert states == [states[0] + k * DT_NS for k in range(500)]
     assert final["commands_received"] == "500" and final["stale_commands"] == "0"
     assert "trial complete after 500 samples" in sim.output()
 

@@ -179,8 +179,8 @@ class ControllerSupervisor:
 
         ``decoded`` is :func:`~pm_ros_common.reference_codec.message_to_trajectory`'s
         result, or why the message does not decode; ``newest_stamp_ns`` the newest
-        state stamp seen, or None: then the plant's clock is taken as at its start
-        (lockstep: 0; realtime: the node's clock, ``ros_now_ns``).  Judged by
+        state stamp seen, or None: then the plant's clock is taken as at its start, the
+        node's clock ``ros_now_ns`` (pm_sim's epoch in both modes).  Judged by
         :func:`~pm_ros_common.reference_codec.check_reference` and
         :meth:`set_reference`; a refused reference leaves the controller waiting for a
         valid one, and the first valid one is the trial's for good.
@@ -192,7 +192,7 @@ class ControllerSupervisor:
                 raise TrajectoryError(decoded)
             lead, reference, t0_ns, dt_ns = decoded
             if newest_stamp_ns is None:
-                newest_stamp_ns = 0 if self.lockstep else ros_now_ns
+                newest_stamp_ns = ros_now_ns
             check_reference(lead, reference, t0_ns, dt_ns, self.dt_ns,
                             self.scenario.position_limit, self.scenario.velocity_limit,
                             newest_stamp_ns)
