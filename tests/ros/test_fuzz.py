@@ -337,7 +337,9 @@ def test_hostile_input_on_every_topic_crashes_nothing_moves_nothing_and_the_tria
 
     phase("controller and simulator up")
     # 1. hostile references before the real one: each refused, nothing crashes
-    messages = hostile_messages()
+    # stamped at the trial's time (pm_sim's epoch is the wall clock's): "t0 + 1000 s" is ahead
+    dt_ns = api.sample_period_ns(scenario.sample_rate)
+    messages = hostile_messages(time.time_ns() // dt_ns * dt_ns)
     for variant in HOSTILE_REFERENCES:     # one at a time: the latched reader keeps the last
         for proc in procs:
             before = proc.output().count("refused reference_trajectory")

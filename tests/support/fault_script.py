@@ -61,30 +61,33 @@ HOSTILE_REFERENCES = ("amplitude x100", "empty points", "NaN position", "t0 + 10
                       "inconsistent dt", "another dt")
 
 
-def hostile_messages() -> dict[str, Any]:
-    """Return a hostile ``reference_trajectory`` message per variant (HOSTILE_REFERENCES)."""
+def hostile_messages(t0_ns: int = 0) -> dict[str, Any]:
+    """Return a hostile ``reference_trajectory`` message per variant (HOSTILE_REFERENCES).
+
+    ``t0_ns``: the stamp they carry (a trial's time; "t0 + 1000 s" is 1000 s after it).
+    """
     from pm_description.trajectory import PeriodicReference
     from pm_ros_common.reference_codec import trajectory_to_message
     from pm_ros_common.stamps import set_stamp
 
     big = PeriodicReference(REFERENCE.x1 * 100, REFERENCE.x2 * 100, REFERENCE.x2_dot * 100,
                             REFERENCE.period, tuple(v * 100 for v in REFERENCE.end_state))
-    empty = trajectory_to_message(None, REFERENCE, 0)
+    empty = trajectory_to_message(None, REFERENCE, t0_ns)
     empty.points = []
-    nan = trajectory_to_message(None, REFERENCE, 0)
+    nan = trajectory_to_message(None, REFERENCE, t0_ns)
     nan.points[7].positions = [math.nan]
-    uneven = trajectory_to_message(None, REFERENCE, 0)
+    uneven = trajectory_to_message(None, REFERENCE, t0_ns)
     dt_ns = api.sample_period_ns(SCENARIO.sample_rate)
     set_stamp(uneven.points[9].time_from_start, 9 * dt_ns + 1)    # off the grid by 1 ns
-    return {"amplitude x100": trajectory_to_message(None, big, 0),
+    return {"amplitude x100": trajectory_to_message(None, big, t0_ns),
             "empty points": empty,
             "NaN position": nan,
-            "t0 + 1000 s": trajectory_to_message(None, REFERENCE, 1000 * 10**9),
+            "t0 + 1000 s": trajectory_to_message(None, REFERENCE, t0_ns + 1000 * 10**9),
             "inconsistent dt": uneven,
             "another dt": trajectory_to_message(
                 None, PeriodicReference(REFERENCE.x1[::2], REFERENCE.x2[::2],
                                         REFERENCE.x2_dot[::2], REFERENCE.period,
-                                        REFERENCE.end_state), 0)}
+                                        REFERENCE.end_state), t0_ns)}
 
 
 def hostile_references() -> dict[str, Any]:

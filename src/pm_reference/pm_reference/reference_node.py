@@ -59,6 +59,10 @@ from pm_ros_common.reference_codec import reference_dt_ns, trajectory_to_bytes
 
 __all__ = ["PmReferenceNode", "main"]
 
+#: the range of ``time_from_start`` (builtin_interfaces/Duration: int32 seconds) [ns]
+_DURATION_MIN_NS = -(2**31) * 1_000_000_000
+_DURATION_MAX_NS = (2**31 - 1) * 1_000_000_000 + 999_999_999
+
 
 class PmReferenceNode(Node):
     """The reference node ``pm_reference`` (see the module docstring)."""
@@ -202,6 +206,9 @@ class PmReferenceNode(Node):
             self._gate_timer.cancel()
             self._plan(*first, t)
         since = t - self._t0_ns
+        if not _DURATION_MIN_NS <= since <= _DURATION_MAX_NS:   # a stamp from elsewhere
+            self._skip(f"{STATE.name} stamp {t} ns: {since} ns from t0 is no Duration")
+            return
         n, rem = divmod(since, self._dt_ns)
         if rem:
             self._off_grid += 1
