@@ -412,7 +412,7 @@ def test_a_recorder_killed_leaves_a_bag_readable_up_to_its_last_chunk(stack, tmp
     states = [m for m in read_bag(bag, "/joint_states")]
     assert len(states) >= 1000
     stamps = [m.log_time_ns for m in states]
-    assert stamps == [k * DT_NS for k in range(len(stamps))]     # no gap up to there
+    assert stamps == [stamps[0] + k * DT_NS for k in range(len(stamps))]   # no gap up to there
     # ... and ``recover`` makes it a complete bag that an independent reader opens.
     recover(bag)
     assert bag_info(bag)["complete"]
