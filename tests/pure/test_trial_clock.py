@@ -44,9 +44,9 @@ def test_a_stamp_from_outside_cannot_stretch_a_lockstep_bag():
 
 
 def test_a_first_stamp_far_from_the_wall_clock_does_not_anchor_the_clock():
-    """A stray `stamp: 0` or one a year ahead, before the trial's first sample."""
+    """A stray stamp a year ahead or years back, before the trial's first sample."""
     clock = lockstep_clock()
-    assert clock.on_sample(0) == WALL
+    assert clock.on_sample(WALL // 2) == WALL
     assert clock.on_sample(WALL + 365 * 86_400 * 10**9) == WALL
     assert clock.on_sample(WALL + ANCHOR_WINDOW_NS + 10**9) == WALL
     assert not clock.anchored and clock.ignored_stamps == 3
@@ -65,13 +65,21 @@ def test_a_stream_of_consistent_samples_far_ahead_re_anchors_the_clock():
     assert times[REANCHOR_RUN - 1:] == [start + k * DT for k in anchored]
 
 
-def test_a_plant_whose_epoch_is_not_the_wall_clock_anchors_the_clock_by_its_stream():
-    """A plant stamping from 0 (any epoch on the grid is allowed): its stream anchors it."""
+def test_a_plant_stamping_from_0_anchors_the_clock_at_its_first_sample():
+    """Any epoch on the grid is allowed: a plant stamping from 0 logs on its sample time."""
     clock = lockstep_clock()
-    times = [clock.on_sample(k * DT) for k in range(REANCHOR_RUN + 3)]
+    assert clock.now() == WALL                 # (a message before its first sample)
+    assert [clock.on_sample(k * DT) for k in range(5)] == [k * DT for k in range(5)]
+    assert clock.anchored and clock.ignored_stamps == 0
+
+
+def test_a_plant_of_another_epoch_anchors_the_clock_by_its_stream():
+    clock = lockstep_clock()
+    other = WALL // 2
+    times = [clock.on_sample(other + k * DT) for k in range(REANCHOR_RUN + 3)]
     assert times[:REANCHOR_RUN - 1] == [WALL] * (REANCHOR_RUN - 1)
     later = range(REANCHOR_RUN - 1, REANCHOR_RUN + 3)
-    assert times[REANCHOR_RUN - 1:] == [k * DT for k in later]
+    assert times[REANCHOR_RUN - 1:] == [other + k * DT for k in later]
 
 
 def test_alternating_far_stamps_never_re_anchor():

@@ -8,13 +8,14 @@ trial has two time bases (pm_description.interface, "Timing"):
   recorder's clock is the newest ``joint_states`` stamp it has accepted: pm_sim
   stamps sample k with ``epoch + k dt``, the epoch the trial's start on the wall
   clock, so the clock is anchored by the first sample within
-  :data:`ANCHOR_WINDOW_NS` of the wall clock (until then, the time the recording
-  started) and moves forward by small steps.  A stamp more than
+  :data:`ANCHOR_WINDOW_NS` of the wall clock, or within a step of 0 (a plant
+  whose epoch is 0); until then it is the time the recording started.  It then
+  moves forward by small steps.  A stamp more than
   :data:`MAX_STEP_NS` ahead of the clock is not taken (one stamp far ahead from
   outside would otherwise stretch a lockstep bag over years); a stream of
   :data:`REANCHOR_RUN` consecutive samples, each within a step of the one before,
   moves the clock to them (a recorder started by hand beside a loop that was
-  already running, a plant whose epoch is not the wall clock's).
+  already running, a plant of another epoch).
 * realtime: the wall clock (``time.time_ns()`` at receive), as the samples' own
   stamps are.
 
@@ -61,7 +62,7 @@ class TrialClock:
         if stamp_ns is None or stamp_ns < 0:
             return self.now_ns
         if not self.anchored:
-            if abs(stamp_ns - self._wall_ns()) <= ANCHOR_WINDOW_NS:
+            if stamp_ns <= MAX_STEP_NS or abs(stamp_ns - self._wall_ns()) <= ANCHOR_WINDOW_NS:
                 return self._anchor(stamp_ns)
         elif stamp_ns <= self.now_ns:     # a resend, or a late sample: the clock stays
             return self.now_ns
