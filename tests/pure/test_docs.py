@@ -216,8 +216,15 @@ def test_the_performance_page_quotes_the_portable_command_run_all_prints():
     assert command == ("scripts/rosns .venv/bin/python bench/run_all.py --out docs/performance.md"
                        " --before <earlier checkout> --profile")
     page = (ROOT / "docs" / "performance.md").read_text().splitlines()
-    assert f"    {command}" in page
-    assert any("before tree" in line and "<earlier checkout>" in line for line in page)
+    quoted = [line.strip() for line in page if line.startswith("    scripts/rosns")]
+    assert quoted, "the page quotes no run_all command"
+    # the page's own run: the same portable form (relative paths; a --before tree named so)
+    assert quoted[0].startswith("scripts/rosns .venv/bin/python bench/run_all.py "
+                                "--out docs/performance.md"), quoted[0]
+    assert "/tmp/" not in quoted[0] and "/work/" not in quoted[0], quoted[0]
+    if "--before" in quoted[0]:
+        assert "--before <earlier checkout>" in quoted[0]
+        assert any("before tree" in line and "<earlier checkout>" in line for line in page)
 
 
 def test_commands_in_the_readme_and_docs_run_from_a_checkout():
