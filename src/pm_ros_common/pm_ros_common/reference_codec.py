@@ -75,6 +75,15 @@ def _point(x1: float, x2: float, acc: float, tfs_ns: int) -> JointTrajectoryPoin
     return point
 
 
+def _common_dt_ns(lead_in: PeriodicReference | None, reference: PeriodicReference) -> int:
+    """Return the reference's sample period [ns]; refuse a lead-in of another one."""
+    dt_ns = reference_dt_ns(reference)
+    if lead_in is not None and reference_dt_ns(lead_in) != dt_ns:
+        raise TrajectoryError(f"lead-in sample period {reference_dt_ns(lead_in)} ns differs "
+                              f"from the reference's {dt_ns} ns")
+    return dt_ns
+
+
 def trajectory_to_message(lead_in: PeriodicReference | None, reference: PeriodicReference,
                           t0_ns: int) -> JointTrajectory:
     """Build the ``reference_trajectory`` message of a lead-in (or None) and one period.
@@ -83,16 +92,12 @@ def trajectory_to_message(lead_in: PeriodicReference | None, reference: Periodic
     lead-in).  Raises :class:`TrajectoryError` when the lead-in's sample period
     differs from the reference's.
     """
-    dt_ns = reference_dt_ns(reference)
+    dt_ns = _common_dt_ns(lead_in, reference)
     msg = JointTrajectory()
     set_stamp(msg.header.stamp, int(t0_ns))
     msg.joint_names = [JOINT_NAME]
     points: list[JointTrajectoryPoint] = []
     if lead_in is not None:
-        lead_dt_ns = reference_dt_ns(lead_in)
-        if lead_dt_ns != dt_ns:
-            raise TrajectoryError(f"lead-in sample period {lead_dt_ns} ns differs from the "
-                                  f"reference's {dt_ns} ns")
         m_total = lead_in.samples
         for m, (x1, x2, acc) in enumerate(zip(lead_in.x1.tolist(), lead_in.x2.tolist(),
                                               lead_in.x2_dot.tolist())):
@@ -113,16 +118,9 @@ def trajectory_to_bytes(lead_in: PeriodicReference | None, reference: PeriodicRe
     publishes these, so planning and sending a 4,000-point lead-in takes about a
     millisecond, not 30-80 (in a composed host, at sample 0, on the loop's thread).
     """
-    dt_ns = reference_dt_ns(reference)
-    parts = [reference]
-    m_total = 0
-    if lead_in is not None:
-        lead_dt_ns = reference_dt_ns(lead_in)
-        if lead_dt_ns != dt_ns:
-            raise TrajectoryError(f"lead-in sample period {lead_dt_ns} ns differs from the "
-                                  f"reference's {dt_ns} ns")
-        m_total = lead_in.samples
-        parts = [lead_in, reference]
+    dt_ns = _common_dt_ns(lead_in, reference)
+    parts = [reference] if lead_in is None else [lead_in, reference]
+    m_total = 0 if lead_in is None else lead_in.samples
     tfs = (np.arange(m_total + reference.samples, dtype=np.int64) - m_total) * dt_ns
     return write_joint_trajectory(int(t0_ns), "", [JOINT_NAME], tfs,
                                   np.concatenate([p.x1 for p in parts]),
