@@ -338,15 +338,19 @@ def test_run_trial_gives_every_node_the_trial_namespace(monkeypatch: pytest.Monk
 
 def test_the_bag_s_counts_are_checked_against_the_plant_s_final_count():
     final = {"trial_complete": "true", "samples_published": "5000"}
-    full = {"/t/joint_states": 5000, "/t/pressure": 5000, "/t/reference": 5000}
+    full = {"/t/joint_states": 5000, "/t/pressure": 5000, "/t/reference": 5000,
+            "/t/reference_trajectory": 1}
     assert bringup.bag_losses(full, final, "/t") == []
+    # the latched trajectory, sent once: a bag without it is a loss (the trial's t0)
+    (line,) = bringup.bag_losses(dict(full, **{"/t/reference_trajectory": 0}), final, "/t")
+    assert line.startswith("the bag lacks /t/reference_trajectory")
     short = dict(full, **{"/t/joint_states": 4751})
     (line,) = bringup.bag_losses(short, final, "/t")
     assert line == ("the bag lost 249 of the 5000 /t/joint_states messages the plant published "
                     "(it holds 4751)")
     (line,) = bringup.bag_losses(dict(full, **{"/t/pressure": 10000}), final, "/t")
     assert "5000 more than the 5000 the plant published: a second publisher?" in line
-    assert len(bringup.bag_losses({}, final, "/t")) == 2
+    assert len(bringup.bag_losses({}, final, "/t")) == 3
     # no final status (an interrupted trial): nothing to compare with
     assert bringup.bag_losses(short, {"samples_published": "5000"}, "/t") == []
     assert bringup.bag_losses(short, {"trial_complete": "true"}, "/t") == []

@@ -311,6 +311,10 @@ def bag_losses(counts: Mapping[str, int], status: Mapping[str, str], namespace: 
     from pm_description import interface as api
 
     out = []
+    trajectory = f"{namespace.rstrip('/')}/{api.REFERENCE_TRAJECTORY.name}"
+    if counts.get(trajectory, 0) < 1:
+        out.append(f"the bag lacks {trajectory} (the trial's t0 and reference; the analysis "
+                   "needs it)")
     for spec in (api.STATE, api.PRESSURE):
         topic = f"{namespace.rstrip('/')}/{spec.name}"
         got = counts.get(topic, 0)
@@ -767,7 +771,10 @@ def run_trial(scenario: Scenario, scenario_path: Path, iterations: int, clock_mo
         nodes.append(NodeProcess("pm_ilc_controller", node_command(
             "pm_ilc_controller", params, controller, namespace),
             folder / "logs" / "pm_ilc_controller.log"))
-    reference = {"start.min_reference_subscribers": watchers, **extra.get("pm_reference", {})}
+    # reference_trajectory is sent once: every reader of it (the controller, the plant, the
+    # recorder, the bridge) matched first, or a fast trial ends before a late one gets it
+    reference = {"start.min_reference_subscribers": watchers,
+                 "start.min_trajectory_subscribers": 2 + watchers, **extra.get("pm_reference", {})}
     if host == "separate":
         nodes.append(NodeProcess("pm_reference", node_command(
             "pm_reference", params, reference, namespace), folder / "logs" / "pm_reference.log"))

@@ -121,6 +121,10 @@ class PmReferenceNode(Node):
             self, "start.min_reference_subscribers", 0,
             "matched reference subscribers (the recorder) before planning from the newest "
             "state and publishing reference_trajectory"))
+        self._min_trajectory_subscribers = int(declare_extra(
+            self, "start.min_trajectory_subscribers", 0,
+            "matched reference_trajectory subscribers (controller, plant, recorder) before "
+            "planning: the latched trajectory reaches every one of them before the trial ends"))
         freeze_parameters(self)    # read once, here: `ros2 param set` is refused, not lost
         self._pending: Any = None
         self._gate_timer = self.create_timer(0.01, self._release_pending,
@@ -175,7 +179,7 @@ class PmReferenceNode(Node):
         """Start gate: plan from the newest held state once ``reference`` is matched."""
         if self._pending is None or self._t0_ns is not None:
             return
-        if self._reference_pub.get_subscription_count() < self._min_subscribers:
+        if not self.ready_to_plan():
             return
         self._gate_timer.cancel()
         pending, self._pending = self._pending, None
@@ -196,7 +200,7 @@ class PmReferenceNode(Node):
                 return
             t = stamp_ns(msg.header.stamp)
         if self._t0_ns is None:
-            if self._reference_pub.get_subscription_count() < self._min_subscribers:
+            if not self.ready_to_plan():
                 self._pending = data  # the gate timer plans from it once matched
                 return
             first = self._first_state(msg, t)
@@ -233,8 +237,10 @@ class PmReferenceNode(Node):
                                                                   since))
 
     def ready_to_plan(self) -> bool:
-        """Return True when ``reference`` has the subscribers to plan (start.*) matched."""
-        return self._reference_pub.get_subscription_count() >= self._min_subscribers
+        """Return True when the subscribers to plan for (``start.*``) are matched."""
+        return (self._reference_pub.get_subscription_count() >= self._min_subscribers
+                and self._trajectory_pub.get_subscription_count()
+                >= self._min_trajectory_subscribers)
 
     def compose(self, trajectory_sink: Callable[[bytes], None]) -> Callable[[bytes], None]:
         """Composed host: reference_trajectory's bytes also to ``trajectory_sink``.
