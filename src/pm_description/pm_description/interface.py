@@ -308,7 +308,9 @@ def _driver_section() -> list[str]:
         "over 1,370 and 2,628 samples late. The controller opens its own gate "
         "(`start.min_command_subscribers`, "
         f"`start.min_state_subscribers`) once `{trajectory}` is known and answers the newest "
-        "state it holds; pm_reference waits for `start.min_reference_subscribers`.",
+        "state it holds; pm_reference waits for `start.min_reference_subscribers` on "
+        f"`reference` and `start.min_trajectory_subscribers` on `{trajectory}` (sent once: "
+        "each reader matched before it, or a short trial can end before a late one has it).",
         "",
         "**Stamps.** Sample k is stamped epoch + k dt (integer ns); pm_sim's epoch, in both "
         "modes, is the ROS clock at sample 0 rounded up to the dt grid, at least one dt ahead "
