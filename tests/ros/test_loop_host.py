@@ -21,6 +21,7 @@ import numpy as np
 import pytest
 
 from pm_description import interface as api
+from pm_ros_common.stamps import stamp_ns
 from pm_description.scenario import load_scenario, paper_scenario_path
 from pm_ilc_controller.simulation import simulate
 from support.trials import by_stamp, check_against_offline, decode, run_bringup
@@ -108,7 +109,9 @@ NO_LATCHES = tuple(f"--param=pm_ilc_controller:faults.{kind}=false"
 
 def _first_stamps(topics: dict[str, list]) -> tuple[int, int]:
     states = sorted(by_stamp(topics["/" + api.STATE.name]))
-    commands = sorted(by_stamp(topics["/" + api.PRESSURE_COMMAND.name]))
+    # (not by_stamp: a realtime controller may send a second command for the sample it
+    # answered last -- its watchdog's or a fault's safe pressure -- with the same stamp)
+    commands = sorted(stamp_ns(m.header.stamp) for m in topics["/" + api.PRESSURE_COMMAND.name])
     return states[0], commands[0]
 
 
