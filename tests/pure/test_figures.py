@@ -5,29 +5,12 @@ from __future__ import annotations
 from pathlib import Path
 
 import numpy as np
-import pytest
 
 from pm_ilc_tools import figures
 from pm_ilc_tools.compare_cli import draw_comparison, run_offline, violating_iterations
 from pm_ilc_tools.energy import trial_energy
 from pm_description.scenario import load_scenario, paper_scenario_path
 from pm_ilc_controller.simulation import simulate
-
-
-@pytest.fixture
-def drawn(monkeypatch):
-    """Keep the figures instead of writing them: the list of every figure drawn."""
-    kept = []
-
-    def keep(fig, path: Path) -> Path:
-        fig.canvas.draw()
-        kept.append(fig)
-        return path
-
-    monkeypatch.setattr(figures, "_save", keep)
-    yield kept
-    for fig in kept:
-        figures.plt.close(fig)
 
 
 def _legends_clear_of_axes(fig) -> None:

@@ -284,21 +284,6 @@ def test_the_summary_is_the_percentiles_of_the_sets(serial_rows):
         assert got["at barrier"] == np.mean(columns["barrier_samples"][mask] > 0)
 
 
-@pytest.fixture
-def drawn(monkeypatch):
-    kept = []
-
-    def keep(fig, path: Path) -> Path:
-        fig.canvas.draw()
-        kept.append(fig)
-        return path
-
-    monkeypatch.setattr(figures, "_save", keep)
-    yield kept
-    for fig in kept:
-        figures.plt.close(fig)
-
-
 def test_the_figure_draws_the_distributions(drawn):
     rms = np.array([1e-4, 2e-4, 4e-4, np.nan, 3e-4, 1.5e-4])
     margin = np.array([0.2, -0.1, 0.05, np.nan, 0.3, 0.1])
